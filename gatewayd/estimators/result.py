@@ -1,0 +1,155 @@
+"""The result records estimators hand to outputs: `TiltBatch` (vectorised) and `TiltResult` (one sample).
+
+Estimators work on whole FIFO batches with numpy, so they return a `TiltBatch` of arrays; outputs
+take one `TiltResult` at a time (usually the latest). Angle definitions follow AN5551 and the
+replay contract of the foundation issue:
+
+- ``up``: unit up-vector in the sensor frame (the normalised reading of an ideal accelerometer at
+  rest); on a 2-axis sensor ``up_z = +sqrt(1 - x^2 - y^2)`` (the note's [0, 90] degree phi range).
+- ``pitch = asin(up_x)``, ``roll = atan2(up_y, up_z)``, ``inclination = acos(up_z)`` (eq. 8).
+- ``theta = asin(up_x)``, ``psi = asin(up_y)``, ``phi = asin(sqrt(up_x^2 + up_y^2))`` (eq. 4-7).
+- single-plane tilt about the sensor Z axis, all three of eq. 3: ``tilt_asin = asin(X)``,
+  ``tilt_acos = acos(Y)``, ``tilt_atan = atan2(X, Y)`` (the plane of a 2-axis sensor mounted upright).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from enum import IntFlag
+
+import numpy as np
+
+
+class ResultFlag(IntFlag):
+    """Why a result is not (fully) trustworthy. ``valid`` is False whenever an INVALIDATING flag is set."""
+
+    NONE = 0
+    SENSOR_FAULT = 0x0001  # driver error, NACK, reset, wrong identity: no fresh data
+    SATURATED = 0x0002  # a raw axis hit full scale
+    FIFO_OVERRUN = 0x0004  # samples were lost
+    SETTLING = 0x0008  # filter or estimator still settling after start
+    STALE = 0x0010  # no new sample within the configured timeout
+    NOT_AT_REST = 0x0020  # |a| far from 1 g: static tilt is disturbed by external acceleration
+    CALIBRATING = 0x0040
+    CALIBRATION_INVALID = 0x0080
+    TEMPERATURE_RANGE = 0x0100
+    DYNAMIC = 0x0200  # informational: produced by the dynamic estimator
+    TIMESTAMP_GAP = 0x0400
+    STUCK = 0x0800
+
+
+INVALIDATING = (
+    ResultFlag.SENSOR_FAULT
+    | ResultFlag.SATURATED
+    | ResultFlag.SETTLING
+    | ResultFlag.STALE
+    | ResultFlag.CALIBRATION_INVALID
+    | ResultFlag.TEMPERATURE_RANGE
+    | ResultFlag.STUCK
+)
+
+ANGLE_FIELDS = (
+    "pitch_deg", "roll_deg", "inclination_deg", "theta_deg", "psi_deg", "phi_deg",
+    "tilt_asin_deg", "tilt_acos_deg", "tilt_atan_deg",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class TiltResult:
+    """One estimate, as every output sees it."""
+
+    t: float  # s, sensor time
+    pitch_deg: float
+    roll_deg: float
+    inclination_deg: float
+    theta_deg: float
+    psi_deg: float
+    phi_deg: float
+    tilt_asin_deg: float
+    tilt_acos_deg: float
+    tilt_atan_deg: float
+    up: tuple[float, float, float]
+    temperature_c: float
+    error_deg: float  # estimated 1-sigma angle error (noise and known error sources)
+    valid: bool
+    flags: ResultFlag
+    sample_count: int  # samples consumed since start (monotonic, wraps only at 2**63)
+    mode: str = "static"  # "static" | "dynamic"
+    quaternion: tuple[float, float, float, float] | None = None  # w, x, y, z (dynamic mode)
+    gyro_bias_dps: tuple[float, float, float] | None = None
+
+    def as_dict(self) -> dict[str, object]:
+        out: dict[str, object] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, ResultFlag):
+                v = int(v)
+            elif isinstance(v, float) and not math.isfinite(v):
+                v = None
+            elif isinstance(v, tuple):
+                v = [None if isinstance(x, float) and not math.isfinite(x) else x for x in v]
+            out[f.name] = v
+        out["flag_names"] = [f.name for f in ResultFlag if f and f in self.flags]
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class TiltBatch:
+    """Per-sample arrays for one `SampleBatch` (length N); `at(i)` and `latest()` give `TiltResult`."""
+
+    t: np.ndarray
+    up: np.ndarray  # (N, 3)
+    pitch_deg: np.ndarray
+    roll_deg: np.ndarray
+    inclination_deg: np.ndarray
+    theta_deg: np.ndarray
+    psi_deg: np.ndarray
+    phi_deg: np.ndarray
+    tilt_asin_deg: np.ndarray
+    tilt_acos_deg: np.ndarray
+    tilt_atan_deg: np.ndarray
+    error_deg: np.ndarray
+    flags: np.ndarray  # (N,) int, ResultFlag bits
+    temperature_c: float
+    first_count: int  # sample_count of row 0
+    mode: str = "static"
+    quaternion: np.ndarray | None = None  # (N, 4)
+    gyro_bias_dps: np.ndarray | None = None  # (N, 3)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def valid(self) -> np.ndarray:
+        return (self.flags & int(INVALIDATING)) == 0
+
+    def at(self, i: int) -> TiltResult:
+        n = len(self)
+        if i < 0:
+            i += n
+        flags = ResultFlag(int(self.flags[i]))
+        return TiltResult(
+            t=float(self.t[i]),
+            pitch_deg=float(self.pitch_deg[i]),
+            roll_deg=float(self.roll_deg[i]),
+            inclination_deg=float(self.inclination_deg[i]),
+            theta_deg=float(self.theta_deg[i]),
+            psi_deg=float(self.psi_deg[i]),
+            phi_deg=float(self.phi_deg[i]),
+            tilt_asin_deg=float(self.tilt_asin_deg[i]),
+            tilt_acos_deg=float(self.tilt_acos_deg[i]),
+            tilt_atan_deg=float(self.tilt_atan_deg[i]),
+            up=(float(self.up[i, 0]), float(self.up[i, 1]), float(self.up[i, 2])),
+            temperature_c=float(self.temperature_c),
+            error_deg=float(self.error_deg[i]),
+            valid=not (flags & INVALIDATING),
+            flags=flags,
+            sample_count=self.first_count + i,
+            mode=self.mode,
+            quaternion=None if self.quaternion is None else tuple(float(v) for v in self.quaternion[i]),
+            gyro_bias_dps=None if self.gyro_bias_dps is None else tuple(float(v) for v in self.gyro_bias_dps[i]),
+        )
+
+    def latest(self) -> TiltResult:
+        return self.at(-1)
