@@ -8,26 +8,10 @@ take their section object as their Fusion-style ``Settings``. Nothing else lists
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
+from gatewayd.config.fields import section, setting
 from gatewayd.sensors import registers as regs
-
-
-def setting(default: Any = MISSING, *, doc: str, unit: str = "", min: float | None = None,
-            max: float | None = None, choices: tuple[Any, ...] | None = None,
-            default_factory: Any = MISSING, example: str = "") -> Any:
-    """A config key. ``min``/``max`` are inclusive; ``choices`` lists every allowed value."""
-    meta = {"doc": doc, "unit": unit, "min": min, "max": max, "choices": choices, "example": example}
-    if default_factory is not MISSING:
-        return field(default_factory=default_factory, metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def section(cls: type, doc: str) -> Any:
-    """A nested table. The section's own docstring documents it; ``doc`` is the one-liner in the index."""
-    return field(default_factory=cls, metadata={"doc": doc, "section": True})
-
 
 ALL_ODRS = tuple(sorted({*regs.supported_odrs(regs.IIS2ICLX), *regs.supported_odrs(regs.ISM330DHCX)}))
 ALL_ACCEL_FS = tuple(sorted({fs for table in regs.ACCEL_FS.values() for fs, _ in table.values()}))

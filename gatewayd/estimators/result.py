@@ -148,7 +148,8 @@ class TiltBatch:
             sample_count=self.first_count + i,
             mode=self.mode,
             quaternion=None if self.quaternion is None else tuple(float(v) for v in self.quaternion[i]),
-            gyro_bias_dps=None if self.gyro_bias_dps is None else tuple(float(v) for v in self.gyro_bias_dps[i]),
+            gyro_bias_dps=None if self.gyro_bias_dps is None
+            else tuple(float(v) for v in self.gyro_bias_dps[i]),
         )
 
     def latest(self) -> TiltResult:

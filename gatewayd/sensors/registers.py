@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-
 # Chip names as used in config (`sensor.chip`).
 IIS2ICLX = "iis2iclx"
 ISM330DHCX = "ism330dhcx"
