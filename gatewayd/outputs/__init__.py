@@ -12,6 +12,7 @@ The daemon reads two optional attributes of each table: ``enabled`` (default Tru
 from __future__ import annotations
 
 import importlib
+from collections.abc import Collection
 from typing import Any
 
 from gatewayd.outputs.base import Output, OutputHealth
@@ -30,10 +31,13 @@ def output_class(name: str) -> type[Output]:
     return cls
 
 
-def build_outputs(outputs_settings: Any) -> list[tuple[str, Output, float]]:
-    """(name, output, rate_hz) for every enabled table of an `OutputsSettings`, in registry order."""
+def build_outputs(outputs_settings: Any, only: Collection[str] | None = None
+                  ) -> list[tuple[str, Output, float]]:
+    """(name, output, rate_hz) for every enabled table of an `OutputsSettings` (or of ``only``)."""
     built = []
     for name in REGISTRY:
+        if only is not None and name not in only:
+            continue
         settings = getattr(outputs_settings, name, None)
         if settings is None or not getattr(settings, "enabled", True):
             continue

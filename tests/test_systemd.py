@@ -1,0 +1,224 @@
+"""sd_notify against a fake NOTIFY_SOCKET (alone and from the real daemon process); the shipped unit file."""
+
+from __future__ import annotations
+
+import array
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from gatewayd.systemd import Notifier
+
+REPO = Path(__file__).resolve().parents[1]
+UNIT = REPO / "systemd" / "gatewayd.service"
+
+
+class FakeSystemd:
+    """The receiving end of NOTIFY_SOCKET: an AF_UNIX datagram socket that also learns the sender's pid."""
+
+    def __init__(self, address: str | bytes) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+        self.sock.bind(address)
+        self.messages: list[tuple[int, str]] = []  # (sender pid, datagram)
+
+    def receive(self, timeout: float) -> list[tuple[int, str]]:
+        """Collect datagrams for up to ``timeout`` s (returns early on none pending after the deadline)."""
+        deadline = time.monotonic() + timeout
+        got = []
+        while (left := deadline - time.monotonic()) > 0:
+            self.sock.settimeout(left)
+            try:
+                data, anc, _, _ = self.sock.recvmsg(4096, socket.CMSG_SPACE(3 * 4))
+            except TimeoutError:
+                break
+            pid = -1
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS:
+                    pid = array.array("i", payload[:12])[0]  # struct ucred {pid, uid, gid}
+            got.append((pid, data.decode()))
+        self.messages += got
+        return got
+
+    def wait_for(self, prefix: str, timeout: float) -> tuple[int, str]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for pid, msg in self.receive(min(0.2, max(deadline - time.monotonic(), 0.01))):
+                if any(line.startswith(prefix) for line in msg.splitlines()):
+                    return pid, msg
+        raise AssertionError(f"no {prefix!r} within {timeout} s; got {self.messages}")
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def fake(tmp_path: Path):
+    path = str(tmp_path / "notify.sock")
+    f = FakeSystemd(path)
+    f.path = path  # type: ignore[attr-defined]
+    yield f
+    f.close()
+
+
+# --- the sender on its own -------------------------------------------------------------------------
+
+
+def test_without_socket_everything_is_a_silent_no_op() -> None:
+    n = Notifier(env={})
+    assert not n.enabled and n.watchdog_interval_s is None
+    assert n.ready("x") is False and n.status("x") is False and n.watchdog() is False
+    assert n.stopping() is False and n.reloading() is False
+
+
+def test_messages_arrive_as_datagrams(fake: FakeSystemd) -> None:
+    n = Notifier(env={"NOTIFY_SOCKET": fake.path})  # type: ignore[attr-defined]
+    assert n.ready("first line\nsecond line") and n.status("52 Hz") and n.stopping()
+    before_us = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+    assert n.reloading()
+    got = [m for _, m in fake.receive(0.2)]
+    assert got[:3] == ["READY=1\nSTATUS=first line second line", "STATUS=52 Hz", "STOPPING=1"]
+    reload_lines = got[3].splitlines()
+    assert reload_lines[0] == "RELOADING=1"
+    usec = int(reload_lines[1].removeprefix("MONOTONIC_USEC="))
+    assert 0 <= usec - before_us < 1_000_000  # CLOCK_MONOTONIC in µs, taken just now (1 s slack)
+    assert {pid for pid, _ in fake.messages} == {os.getpid()}
+    n.close()
+
+
+def test_abstract_socket_name() -> None:
+    name = f"gatewayd-test-{uuid.uuid4().hex}"
+    f = FakeSystemd(b"\0" + name.encode())
+    try:
+        n = Notifier(env={"NOTIFY_SOCKET": "@" + name})
+        assert n.ready()
+        assert [m for _, m in f.receive(0.2)] == ["READY=1"]
+    finally:
+        f.close()
+
+
+def test_watchdog_settings() -> None:
+    me = os.getpid()
+    n = Notifier(env={"NOTIFY_SOCKET": "/nonexistent", "WATCHDOG_USEC": "3000000"}, pid=me)
+    assert n.watchdog_timeout_s == 3.0 and n.watchdog_interval_s == 1.5  # ping at half the timeout
+    mine = {"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": str(me)}
+    assert Notifier(env=mine, pid=me).watchdog_interval_s == 1.5
+    # WATCHDOG_PID names another process: we must not ping (sd_watchdog_enabled semantics)
+    assert Notifier(env=mine, pid=me + 1).watchdog_interval_s is None
+    assert Notifier(env={"WATCHDOG_USEC": "soon"}).watchdog_interval_s is None
+    assert Notifier(env={"WATCHDOG_USEC": "0"}).watchdog_interval_s is None
+
+
+def test_vanished_socket_does_not_raise(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "gone.sock"
+    f = FakeSystemd(str(path))
+    n = Notifier(env={"NOTIFY_SOCKET": str(path)})
+    assert n.status("one")
+    f.close()
+    path.unlink()
+    with caplog.at_level("WARNING", logger="gatewayd.systemd"):
+        assert n.status("two") is False and n.status("three") is False
+    assert len([r for r in caplog.records if "sd_notify" in r.getMessage()]) == 1  # logged once, not per call
+    n.close()
+
+
+# --- with the real daemon --------------------------------------------------------------------------
+
+
+def daemon_config(tmp_path: Path) -> Path:
+    cfg = tmp_path / "gatewayd.toml"
+    cfg.write_text(f"""
+[gateway]
+state_dir = "{tmp_path}"
+[sensor]
+chip = "iis2iclx"
+odr_hz = 104
+[sensor.bus]
+kind = "emulator"
+[sensor.emulator]
+scenario = "fixed"
+errors = "ideal"
+speed = 4.0
+[daemon]
+status_interval_s = 0.5
+[outputs.jsonlines]
+path = "{tmp_path / 'out.jsonl'}"
+""")
+    return cfg
+
+
+def test_daemon_notifies_ready_status_watchdog_stopping(tmp_path: Path, fake: FakeSystemd) -> None:
+    env = dict(os.environ, NOTIFY_SOCKET=fake.path, WATCHDOG_USEC="400000")  # type: ignore[attr-defined]
+    cmd = [sys.executable, "-m", "gatewayd", "run", "--config", str(daemon_config(tmp_path))]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        pid, ready = fake.wait_for("READY=1", timeout=10.0)
+        assert pid == proc.pid  # sent by the main process itself: NotifyAccess=main is enough
+        t_ready = time.monotonic()
+        fake.receive(1.3)
+        after = [m for _, m in fake.messages[fake.messages.index((pid, ready)) + 1:]]
+        pings = [m for m in after if m == "WATCHDOG=1"]
+        statuses = [m for m in after if m.startswith("STATUS=")]
+        # WATCHDOG_USEC 0.4 s -> a ping every 0.2 s: about 6 in 1.3 s; >= 4 leaves room for a slow start
+        assert len(pings) >= 4, after
+        # status_interval_s 0.5 -> 2 STATUS lines in 1.3 s; they carry the sample rate
+        assert len(statuses) >= 2 and all("samples/s" in s for s in statuses), statuses
+        rate = float(statuses[-1].split("; ")[0].removeprefix("STATUS=").split()[0])
+        # 104 Hz emulated at speed 4 = 416 samples per wall second (25 % slack for scheduling on a busy box)
+        assert 0.75 * 416 < rate < 1.25 * 416, statuses[-1]
+        assert time.monotonic() - t_ready < 5
+        proc.send_signal(signal.SIGTERM)
+        fake.wait_for("STOPPING=1", timeout=5.0)
+        assert proc.wait(timeout=5.0) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        stderr = proc.stderr.read() if proc.stderr else ""
+    assert "systemd watchdog: pinging every 0.2 s" in stderr, stderr
+
+
+# --- the unit file ---------------------------------------------------------------------------------
+
+
+def gatewayd_script() -> str:
+    """This machine's real `gatewayd` console script (verify checks that ExecStart is executable)."""
+    candidate = Path(sys.prefix) / "bin" / "gatewayd"
+    if candidate.is_file() and os.access(candidate, os.X_OK):
+        return str(candidate)
+    found = shutil.which("gatewayd")
+    assert found, "the gatewayd console script is not installed (pip install -e .)"
+    return found
+
+
+def verify(unit_text: str, tmp_path: Path) -> subprocess.CompletedProcess[str]:
+    unit = tmp_path / "gatewayd.service"
+    unit.write_text(unit_text)
+    return subprocess.run(["systemd-analyze", "verify", "--recursive-errors=no", str(unit)],
+                          capture_output=True, text=True, timeout=30)
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_unit_file_verifies(tmp_path: Path) -> None:
+    text = UNIT.read_text()
+    shipped = "ExecStart=/opt/gatewayd/venv/bin/gatewayd run --config /etc/gatewayd/gatewayd.toml"
+    assert shipped in text
+    for line in ("Type=notify", "NotifyAccess=main", "Restart=on-failure",
+                 "ExecReload=/bin/kill -HUP $MAINPID", "DynamicUser=yes", "StateDirectory=gatewayd"):
+        assert line in text.splitlines(), line
+    watchdog = [x for x in text.splitlines() if x.startswith("WatchdogSec=")]
+    assert watchdog and watchdog[0] != "WatchdogSec=0"
+    local = text.replace("/opt/gatewayd/venv/bin/gatewayd", gatewayd_script())
+    res = verify(local, tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    # The same check rejects a broken unit, so passing above means something.
+    res = verify(local.replace("Type=notify", "Type=notfiy"), tmp_path)
+    assert res.returncode != 0 and "notfiy" in res.stdout + res.stderr
