@@ -1,0 +1,132 @@
+"""The real `gatewayd` command, run as a subprocess (`python -m gatewayd`): exit codes and what it prints."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from gatewayd.config.doc import render_default_toml, render_markdown
+from gatewayd.config.load import load_config, parse_config
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "config/examples/solar-tracker.toml"
+
+
+def gatewayd(*args: str | Path, tmp_path: Path) -> subprocess.CompletedProcess[str]:
+    """Run the CLI; GATEWAYD_CONFIG points at a missing file so /etc on this machine cannot leak in."""
+    env = {**os.environ, "GATEWAYD_CONFIG": str(tmp_path / "no-system-config.toml")}
+    return subprocess.run([sys.executable, "-m", "gatewayd", *map(str, args)], capture_output=True,
+                          text=True, timeout=60, cwd=tmp_path, env=env)
+
+
+@pytest.fixture
+def bad_config(tmp_path: Path) -> Path:
+    path = tmp_path / "gatewayd.toml"
+    path.write_text('[sensor]\nchip = "iis2iclx"\nodr_hz = 1666.0\nodr = 5\n', encoding="utf-8")
+    return path
+
+
+def test_check_config_bad_file_prints_every_problem_and_exits_2(bad_config: Path, tmp_path: Path) -> None:
+    r = gatewayd("check-config", bad_config, tmp_path=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.splitlines() == [
+        f"{bad_config}: sensor.odr = 5: unknown key; did you mean sensor.odr_hz?",
+        f"{bad_config}: sensor.odr_hz = 1666.0: expected one of 12.5, 26, 52, 104, 208, 416, 833 "
+        "for chip iis2iclx",
+        "2 problems found",
+    ]
+    assert r.stdout == ""
+
+
+def test_check_config_syntax_error_and_missing_file(tmp_path: Path) -> None:
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[sensor\n")
+    r = gatewayd("check-config", broken, tmp_path=tmp_path)
+    assert r.returncode == 2 and r.stderr.startswith(f"{broken}: line 1, column 8: invalid TOML: ")
+    r = gatewayd("check-config", tmp_path / "nope.toml", tmp_path=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.splitlines()[0] == f"{tmp_path / 'nope.toml'}: cannot read config file: no such file"
+
+
+def test_check_config_good_file_prints_summary_and_exits_0(tmp_path: Path) -> None:
+    r = gatewayd("check-config", EXAMPLE, tmp_path=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == f"{EXAMPLE}: OK"
+    assert "  sensor:    row07-tilt: iis2iclx on /dev/i2c-1 at 0x6A" in lines
+    assert "             26 Hz, ±1 g" in lines
+    assert "  estimator: static, average 26" in lines
+    assert "  outputs:   jsonlines (stdout)" in lines
+
+
+def test_check_config_print_is_the_effective_config(tmp_path: Path) -> None:
+    r = gatewayd("check-config", EXAMPLE, "--print", tmp_path=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert parse_config(tomllib.loads(r.stdout), "printed") == load_config(EXAMPLE)
+    assert "lpf2_divisor = 10\n" in r.stdout and "average_samples = 26\n" in r.stdout
+
+
+def test_config_doc_prints_the_markdown(tmp_path: Path) -> None:
+    r = gatewayd("config-doc", tmp_path=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == render_markdown()
+    assert r.stdout.startswith("# gatewayd configuration reference\n")
+
+
+def test_config_doc_output_and_check(tmp_path: Path) -> None:
+    out = tmp_path / "config.md"
+    r = gatewayd("config-doc", "--output", out, tmp_path=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert out.read_text(encoding="utf-8") == render_markdown()
+    assert gatewayd("config-doc", "--output", out, "--check", tmp_path=tmp_path).returncode == 0
+    out.write_text("stale\n")
+    r = gatewayd("config-doc", "--output", out, "--check", tmp_path=tmp_path)
+    assert r.returncode == 1 and "gatewayd config-doc --output docs/config.md" in r.stderr
+    toml_out = tmp_path / "gatewayd.toml"
+    assert gatewayd("config-doc", "--toml", "-o", toml_out, tmp_path=tmp_path).returncode == 0
+    assert toml_out.read_text(encoding="utf-8") == render_default_toml()
+
+
+def test_unknown_command_and_no_command_exit_2(tmp_path: Path) -> None:
+    r = gatewayd("frobnicate", tmp_path=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.startswith("usage: gatewayd")
+    assert "invalid choice: 'frobnicate'" in r.stderr
+    r = gatewayd(tmp_path=tmp_path)
+    assert r.returncode == 2 and "check-config" in r.stderr
+
+
+def test_run_with_bad_config_exits_2_before_starting(bad_config: Path, tmp_path: Path) -> None:
+    r = gatewayd("run", "--config", bad_config, tmp_path=tmp_path)
+    assert r.returncode == 2
+    assert f"{bad_config}: sensor.odr = 5: unknown key; did you mean sensor.odr_hz?" in r.stderr.splitlines()
+    assert "config:" not in r.stderr  # the daemon's first log line: nothing started
+    r = gatewayd("run", "--config", tmp_path / "typo.toml", tmp_path=tmp_path)
+    assert r.returncode == 2 and "cannot read config file: no such file" in r.stderr
+    r = gatewayd("run", "--log-level", "verbose", tmp_path=tmp_path)
+    assert r.returncode == 2 and "invalid choice: 'verbose'" in r.stderr
+
+
+def test_replay_bad_input_exits_2(tmp_path: Path) -> None:
+    out = tmp_path / "out.csv"
+    r = gatewayd("replay", tmp_path / "missing.csv", "-o", out, tmp_path=tmp_path)
+    missing = tmp_path / "missing.csv"
+    assert (r.returncode, r.stderr.strip()) == (2, f"gatewayd replay: {missing}: no such file")
+    rec = tmp_path / "in.csv"
+    rec.write_text("t,ax,ay\n0,0,0\n")
+    r = gatewayd("replay", rec, "-o", tmp_path / "no-dir" / "out.csv", tmp_path=tmp_path)
+    assert r.returncode == 2 and f"directory {tmp_path / 'no-dir'} does not exist" in r.stderr
+    r = gatewayd("replay", rec, "-o", rec, tmp_path=tmp_path)
+    assert r.returncode == 2 and "would overwrite the input" in r.stderr
+    # --mode passes the same rules as the file: the default chip (IIS2ICLX) has no gyro for dynamic tilt.
+    r = gatewayd("replay", rec, "-o", out, "--mode", "dynamic", tmp_path=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.splitlines()[0] == ('--mode: estimator.mode = "dynamic": expected "static" for chip '
+                                        'iis2iclx: dynamic tilt fuses the gyro (sensor.chip = "ism330dhcx")')
+    r = gatewayd("replay", rec, tmp_path=tmp_path)  # -o is required
+    assert r.returncode == 2 and "-o/--output" in r.stderr
