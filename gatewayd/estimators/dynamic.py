@@ -1,0 +1,568 @@
+"""Dynamic inclinometer: an error-state Kalman filter fusing gyro and accelerometer (AN5551 section 5).
+
+Why this shape: an accelerometer alone is wrong under motion, a gyro alone drifts. The filter
+integrates the gyro at every sample into a quaternion q (sensor -> earth, heading arbitrary) and
+rotates each accelerometer sample into that almost-inertial earth frame, where it is low-passed
+(2nd-order Butterworth, like VQF). Linear acceleration averages out there because velocity is
+bounded, so the low-passed vector is gravity even during 5-11 g of shaking. A 5-state error-state
+Kalman filter (2 tilt errors in the earth frame, 3 gyro-bias errors in the sensor frame) then
+corrects q and the bias from that vector, with a measurement noise that adapts to detected external
+acceleration, innovation gating, and a strong bias update whenever a rest detector fires.
+
+Cost: scalar Python per sample (quaternion step, one vector rotation, the low-pass), numpy only for
+batch I/O; the Kalman step runs at `update_rate_hz` on a sample-count schedule, so results do not
+depend on how samples are chunked into batches.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
+from gatewayd.estimators.result import ResultFlag, TiltBatch
+from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
+
+D2R = math.pi / 180.0
+R2D = 180.0 / math.pi
+G_MS2 = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class DynamicDiagnostics:
+    """Internal states for diagnostics (Fusion-style `internal states`)."""
+
+    gyro_bias_dps: tuple[float, float, float]
+    gyro_bias_sigma_dps: tuple[float, float, float]
+    tilt_sigma_deg: float
+    accel_noise_deg: float  # current accelerometer trust (1-sigma of its tilt information)
+    external_accel_g: float  # detected external acceleration (rms, smoothed)
+    at_rest: bool
+    rest_time_s: float
+    accel_rejections: int  # Kalman corrections down-weighted by the innovation gate
+    accel_corrections: int
+    shock_samples: int  # samples held out of the low-pass (|a| - 1 g beyond shock_threshold_g)
+    gyro_saturated_samples: int
+    gaps: int
+    restarts: int
+    samples: int
+
+
+def _butter2(tau_s: float, ts: float) -> tuple[float, float, float, float, float]:
+    """2nd-order Butterworth low-pass (bilinear), cut-off sqrt(2)/(2 pi tau) as in VQF."""
+    fc = math.sqrt(2.0) / (2.0 * math.pi * tau_s)
+    c = math.tan(math.pi * fc * ts)
+    d = c * c + math.sqrt(2.0) * c + 1.0
+    b0 = c * c / d
+    return b0, 2.0 * b0, b0, 2.0 * (c * c - 1.0) / d, (1.0 - math.sqrt(2.0) * c + c * c) / d
+
+
+def _quat_from_accel(ax: float, ay: float, az: float) -> tuple[float, float, float, float]:
+    """Sensor->earth quaternion that maps the measured specific force onto +z (heading arbitrary)."""
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    if not n > 0.0 or not math.isfinite(n):
+        return 1.0, 0.0, 0.0, 0.0
+    ax, ay, az = ax / n, ay / n, az / n
+    w = 1.0 + az
+    if w < 1e-9:  # upside down: 180 degrees about x
+        return 0.0, 1.0, 0.0, 0.0
+    # q = normalize(1 + a.z, a x z)
+    x, y = ay, -ax
+    m = math.sqrt(w * w + x * x + y * y)
+    return w / m, x / m, y / m, 0.0
+
+
+class DynamicTilt:
+    """Gyro + accelerometer tilt with gyro-bias estimation; `update(batch)` returns a `TiltBatch`."""
+
+    def __init__(self, settings: DynamicTiltSettings, info: SensorInfo) -> None:
+        if not info.has_gyro:
+            raise ValueError(f"dynamic tilt needs a gyroscope; {info.chip} on {info.bus} "
+                             f"address 0x{info.address:02X} has none (use estimator mode = \"static\")")
+        if info.accel_axes != 3:
+            raise ValueError(f"dynamic tilt needs a 3-axis accelerometer; {info.chip} has {info.accel_axes}")
+        if not info.odr_hz > 0:
+            raise ValueError(f"sensor ODR must be positive, got {info.odr_hz} Hz")
+        self.settings = settings
+        self.info = info
+        s = settings
+        self._ts = 1.0 / info.odr_hz
+        self._k = max(1, round(info.odr_hz / s.update_rate_hz))
+        self._lp = _butter2(s.accel_lowpass_s, self._ts)
+        self._lpf = _butter2(s.accel_lowpass_fast_s, self._ts)
+        self._gyro_sat = (s.gyro_saturation_fraction * info.gyro_full_scale_dps
+                          if info.gyro_full_scale_dps > 0 else math.inf)
+        self._acc_sat = (s.gyro_saturation_fraction * info.accel_full_scale_g
+                         if info.accel_full_scale_g > 0 else math.inf)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget everything: the next sample re-initialises the tilt from the accelerometer."""
+        s = self.settings
+        self._started = False
+        self._t_prev = 0.0
+        self._q = [1.0, 0.0, 0.0, 0.0]
+        self._b = [0.0, 0.0, 0.0]  # rad/s
+        # DF2T states z1 (x, y, z), z2 (x, y, z) in the earth frame: slow low-pass, then fast low-pass
+        self._lpz = [0.0] * 12
+        self._lpy = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0]
+        self._w2 = 0.0  # smoothed rotation rate power, dps^2
+        self._a2 = 0.0  # smoothed (|a| - 1 g)^2, g^2
+        self._w_fast = 0.0
+        pb = (s.gyro_bias_init_dps * D2R) ** 2
+        pt = (s.init_tilt_deg * D2R) ** 2
+        self._P = [[0.0] * 5 for _ in range(5)]
+        self._P[0][0] = self._P[1][1] = pt
+        self._P[2][2] = self._P[3][3] = self._P[4][4] = pb
+        self._reset_block()
+        self._rxy0 = self._rxy()
+        self._ext_ms = 0.0  # smoothed external acceleration power, g^2
+        self._rest_ref: list[float] | None = None  # [gx, gy, gz, ax, ay, az] low-passed block means
+        self._rest_time = 0.0
+        self._at_rest = False
+        self._noise_rad = s.init_tilt_deg * D2R
+        self._flags_now = int(ResultFlag.DYNAMIC | ResultFlag.SETTLING)
+        self._err_deg = s.init_tilt_deg * math.sqrt(2.0)
+        self._count = 0
+        self._n_rej = self._n_corr = self._n_shock = self._n_sat = self._n_gap = self._n_restart = 0
+        self._pending_tilt_var = 0.0  # extra tilt variance (gaps) for the next prediction
+        self._pending_sat_rad = 0.0  # worst-case angle missed while the gyro saturated (adds coherently)
+
+    def _reset_block(self) -> None:
+        # sums over the current Kalman block: dt, gyro (rad/s), |g|^2, acc, (|a|-1)^2, |w|^2 dt
+        self._blk = [0.0] * 10
+        self._blk_n = 0
+
+    def _rxy(self) -> tuple[float, ...]:
+        w, x, y, z = self._q
+        return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x))
+
+    def _init_from(self, ax: float, ay: float, az: float) -> None:
+        self._q = list(_quat_from_accel(ax, ay, az))
+        n = math.sqrt(ax * ax + ay * ay + az * az) or 1.0
+        self._set_lp(0.0, 0.0, n)
+        self._rxy0 = self._rxy()
+
+    def _set_lp(self, x: float, y: float, z: float) -> None:
+        z12: list[float] = []
+        for b0, _b1, b2, _a1, a2 in (self._lp, self._lpf):
+            z12 += [(1 - b0) * x, (1 - b0) * y, (1 - b0) * z, (b2 - a2) * x, (b2 - a2) * y, (b2 - a2) * z]
+        self._lpz = z12
+        self._lpy = [x, y, z, x, y, z]
+
+    @property
+    def gyro_bias_dps(self) -> tuple[float, float, float]:
+        return (self._b[0] * R2D, self._b[1] * R2D, self._b[2] * R2D)
+
+    def set_gyro_bias(self, bias_dps: tuple[float, float, float], sigma_dps: float) -> None:
+        """Seed the bias (e.g. from a stored calibration) with its 1-sigma uncertainty."""
+        self._b = [v * D2R for v in bias_dps]
+        for i in range(2, 5):
+            for j in range(5):
+                self._P[i][j] = self._P[j][i] = 0.0
+            self._P[i][i] = (sigma_dps * D2R) ** 2
+
+    def diagnostics(self) -> DynamicDiagnostics:
+        P = self._P
+        return DynamicDiagnostics(
+            gyro_bias_dps=self.gyro_bias_dps,
+            gyro_bias_sigma_dps=tuple(math.sqrt(max(P[i][i], 0.0)) * R2D for i in (2, 3, 4)),  # type: ignore[arg-type]
+            tilt_sigma_deg=math.sqrt(max(P[0][0] + P[1][1], 0.0)) * R2D,
+            accel_noise_deg=self._noise_rad * R2D,
+            external_accel_g=math.sqrt(self._ext_ms),
+            at_rest=self._at_rest,
+            rest_time_s=self._rest_time,
+            accel_rejections=self._n_rej,
+            accel_corrections=self._n_corr,
+            shock_samples=self._n_shock,
+            gyro_saturated_samples=self._n_sat,
+            gaps=self._n_gap,
+            restarts=self._n_restart,
+            samples=self._count,
+        )
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: SampleBatch) -> TiltBatch:
+        """Process one FIFO batch; per-sample results in a `TiltBatch` (mode "dynamic")."""
+        if batch.gyro_dps is None:
+            raise ValueError("dynamic tilt got a batch without gyro data")
+        n = len(batch)
+        first = self._count
+        if n == 0:
+            return _empty_batch(first, batch.temperature_c)
+        s = self.settings
+        t = np.asarray(batch.t, dtype=float)
+        acc = np.asarray(batch.accel_g, dtype=float)
+        gyr = np.asarray(batch.gyro_dps, dtype=float)
+        # Stateless per-sample quantities, vectorised (batch I/O): dt, norms, saturation.
+        t_prev = self._t_prev if self._started else t[0]
+        dt = np.diff(t, prepend=t_prev)
+        anorm = np.sqrt(np.einsum("ij,ij->i", acc, acc))
+        g_rad = gyr * D2R
+        gn2 = np.einsum("ij,ij->i", g_rad, g_rad)
+        sat = (np.abs(gyr) >= self._gyro_sat).any(axis=1) | ~np.isfinite(gyr).all(axis=1)
+        if batch.flags & BatchFlag.GYRO_SATURATED and not np.isfinite(self._gyro_sat):
+            sat[:] = True  # full scale unknown: trust the driver's word for the whole batch
+        shock = (np.abs(anorm - 1.0) > s.shock_threshold_g) | (np.abs(acc) >= self._acc_sat).any(axis=1) \
+            | ~np.isfinite(anorm)
+        da2 = np.where(np.isfinite(anorm), (anorm - 1.0) ** 2, 0.0)
+        gap_dt = 1.5 * self._ts
+        flags0 = int(ResultFlag.DYNAMIC)
+        first_flags = 0
+        if batch.flags & BatchFlag.FIFO_OVERRUN or batch.dropped:
+            first_flags |= int(ResultFlag.FIFO_OVERRUN)
+
+        ax_l, ay_l, az_l = acc[:, 0].tolist(), acc[:, 1].tolist(), acc[:, 2].tolist()
+        gx_l, gy_l, gz_l = g_rad[:, 0].tolist(), g_rad[:, 1].tolist(), g_rad[:, 2].tolist()
+        dt_l, gn2_l, da2_l = dt.tolist(), gn2.tolist(), da2.tolist()
+        sat_l, shock_l = sat.tolist(), shock.tolist()
+
+        rec: list[float] = []
+        ext = rec.extend
+        qw, qx, qy, qz = self._q
+        bx, by, bz = self._b
+        z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
+        yx, yy, yz, fx, fy, fz = self._lpy
+        b0, b1, b2, a1, a2 = self._lp
+        c0, c1, c2, d1, d2 = self._lpf
+        blk = self._blk
+        s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2 = blk
+        bn = self._blk_n
+        k = self._k
+        max_gap = s.max_gap_s
+        fl = self._flags_now
+        err = self._err_deg
+
+        for i in range(n):
+            ax = ax_l[i]
+            ay = ay_l[i]
+            az = az_l[i]
+            extra = first_flags if i == 0 else 0
+            if not self._started:
+                self._started = True
+                self._init_from(ax, ay, az)
+                qw, qx, qy, qz = self._q
+                z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
+                yx, yy, yz, fx, fy, fz = self._lpy
+                d = 0.0
+            else:
+                d = dt_l[i]
+                if d > gap_dt or d < 0.0:
+                    extra |= int(ResultFlag.TIMESTAMP_GAP)
+                    self._n_gap += 1
+                    if d > max_gap or d < 0.0:
+                        # Unknown motion during the gap: restart the tilt from the accelerometer.
+                        self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
+                            yx, yy, yz, fx, fy, fz)
+                        self._restart(ax, ay, az)
+                        qw, qx, qy, qz = self._q
+                        z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
+                        yx, yy, yz, fx, fy, fz = self._lpy
+                        d = 0.0
+                    else:
+                        # Bridged by the gyro (zero-order hold); the hold error grows with the gap.
+                        self._pending_tilt_var += (s.gyro_scale_error * math.sqrt(gn2_l[i]) * (d - self._ts)) ** 2 \
+                            + (d * D2R) ** 2
+            if sat_l[i]:
+                extra |= int(ResultFlag.SATURATED)
+                self._n_sat += 1
+                # The true rate is beyond full scale by an unknown amount: up to half of full scale.
+                self._pending_sat_rad += 0.5 * self._gyro_sat * D2R * d
+            # --- gyro strapdown: q <- q (x) exp((w - b) dt / 2)
+            hx = (gx_l[i] - bx) * d * 0.5
+            hy = (gy_l[i] - by) * d * 0.5
+            hz = (gz_l[i] - bz) * d * 0.5
+            h2 = hx * hx + hy * hy + hz * hz
+            c = 1.0 - 0.5 * h2
+            sn = 1.0 - h2 / 6.0
+            hx *= sn
+            hy *= sn
+            hz *= sn
+            qw, qx, qy, qz = (qw * c - qx * hx - qy * hy - qz * hz,
+                              qw * hx + qx * c + qy * hz - qz * hy,
+                              qw * hy - qx * hz + qy * c + qz * hx,
+                              qw * hz + qx * hy - qy * hx + qz * c)
+            # --- accelerometer into the earth frame, then the 2nd-order low-pass there
+            if shock_l[i]:
+                self._n_shock += 1
+                ex, ey, ez = fx, fy, fz
+            else:
+                tx = 2.0 * (qy * az - qz * ay)
+                ty = 2.0 * (qz * ax - qx * az)
+                tz = 2.0 * (qx * ay - qy * ax)
+                ex = ax + qw * tx + qy * tz - qz * ty
+                ey = ay + qw * ty + qz * tx - qx * tz
+                ez = az + qw * tz + qx * ty - qy * tx
+            yx = b0 * ex + z1x
+            z1x = b1 * ex - a1 * yx + z2x
+            z2x = b2 * ex - a2 * yx
+            yy = b0 * ey + z1y
+            z1y = b1 * ey - a1 * yy + z2y
+            z2y = b2 * ey - a2 * yy
+            yz = b0 * ez + z1z
+            z1z = b1 * ez - a1 * yz + z2z
+            z2z = b2 * ez - a2 * yz
+            fx = c0 * ex + f1x
+            f1x = c1 * ex - d1 * fx + f2x
+            f2x = c2 * ex - d2 * fx
+            fy = c0 * ey + f1y
+            f1y = c1 * ey - d1 * fy + f2y
+            f2y = c2 * ey - d2 * fy
+            fz = c0 * ez + f1z
+            f1z = c1 * ez - d1 * fz + f2z
+            f2z = c2 * ez - d2 * fz
+            # --- block sums for the Kalman step and the rest detector
+            s_dt += d
+            s_gx += gx_l[i]
+            s_gy += gy_l[i]
+            s_gz += gz_l[i]
+            s_g2 += gn2_l[i]
+            s_ax += ax
+            s_ay += ay
+            s_az += az
+            s_da2 += da2_l[i]
+            s_w2 += gn2_l[i] * d
+            bn += 1
+            if bn >= k:
+                self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2]
+                self._blk_n = bn
+                self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
+                            yx, yy, yz, fx, fy, fz)
+                self._kalman_step(ex - fx, ey - fy, ez - fz)
+                qw, qx, qy, qz = self._q
+                bx, by, bz = self._b
+                z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
+                yx, yy, yz, fx, fy, fz = self._lpy
+                s_dt = s_gx = s_gy = s_gz = s_g2 = s_ax = s_ay = s_az = s_da2 = s_w2 = 0.0
+                bn = 0
+                fl = self._flags_now
+                err = self._err_deg
+            ext((qw, qx, qy, qz, bx, by, bz, err, fl | extra))
+
+        self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
+                            yx, yy, yz, fx, fy, fz)
+        self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2]
+        self._blk_n = bn
+        self._t_prev = float(t[-1])
+        self._count += n
+        out = np.asarray(rec, dtype=float).reshape(n, 9)
+        return _make_batch(t, out, first, batch.temperature_c)
+
+    def _store(self, qw: float, qx: float, qy: float, qz: float, *lp: float) -> None:
+        self._q = [qw, qx, qy, qz]
+        self._lpz = list(lp[:12])
+        self._lpy = list(lp[12:])
+
+    def _restart(self, ax: float, ay: float, az: float) -> None:
+        """After a long gap: tilt from the accelerometer, bias kept, tilt uncertainty back to start-up."""
+        self._n_restart += 1
+        self._init_from(ax, ay, az)
+        P = self._P
+        for i in range(5):
+            P[0][i] = P[i][0] = P[1][i] = P[i][1] = 0.0
+        P[0][0] = P[1][1] = (self.settings.init_tilt_deg * D2R) ** 2
+        self._pending_tilt_var = self._pending_sat_rad = 0.0
+        self._rest_ref = None
+        self._rest_time = 0.0
+
+    # ------------------------------------------------------------------ Kalman step (block rate)
+    def _kalman_step(self, dax: float, day: float, daz: float) -> None:
+        s = self.settings
+        P = self._P
+        s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2 = self._blk
+        n = self._blk_n
+        # -- prediction of the covariance: d(tilt)/dt = -R_xy db
+        r0 = self._rxy0
+        r1 = self._rxy()
+        h = -0.5 * s_dt
+        G = [[h * (r0[j] + r1[j]) for j in range(3)], [h * (r0[3 + j] + r1[3 + j]) for j in range(3)]]
+        GB = [[sum(G[i][m] * P[2 + m][2 + j] for m in range(3)) for j in range(3)] for i in range(2)]
+        A = [[P[i][j] + sum(G[i][m] * P[j][2 + m] + P[i][2 + m] * G[j][m] + GB[i][m] * G[j][m]
+                            for m in range(3)) for j in range(2)] for i in range(2)]
+        for i in range(2):
+            for j in range(3):
+                P[i][2 + j] = P[2 + j][i] = P[i][2 + j] + GB[i][j]
+        qt = (s.gyro_noise_dps * D2R) ** 2 * s_dt + s.gyro_scale_error ** 2 * s_w2 * 1.0 \
+            + self._pending_tilt_var + self._pending_sat_rad ** 2
+        self._pending_tilt_var = self._pending_sat_rad = 0.0
+        P[0][0] = A[0][0] + qt
+        P[1][1] = A[1][1] + qt
+        P[0][1] = P[1][0] = 0.5 * (A[0][1] + A[1][0])
+        qb = (s.gyro_bias_walk_dps * D2R) ** 2 * s_dt
+        for i in range(2, 5):
+            P[i][i] += qb
+
+        dx = [0.0] * 5
+        # -- rest detection on block means (vibration shows up in the spread within a block)
+        inv = 1.0 / n
+        mg = (s_gx * inv, s_gy * inv, s_gz * inv)
+        ma = (s_ax * inv, s_ay * inv, s_az * inv)
+        g_spread = math.sqrt(max(s_g2 * inv - (mg[0] ** 2 + mg[1] ** 2 + mg[2] ** 2), 0.0)) * R2D
+        a_spread = math.sqrt(max(s_da2 * inv - (math.sqrt(ma[0] ** 2 + ma[1] ** 2 + ma[2] ** 2) - 1.0) ** 2,
+                                 0.0))
+        ref = self._rest_ref
+        cur = [*mg, *ma]
+        if ref is None:
+            self._rest_ref = ref = cur
+        alpha = min(1.0, s_dt / 0.5)  # reference: block means low-passed over 0.5 s
+        for i in range(6):
+            ref[i] += alpha * (cur[i] - ref[i])
+        dg = math.sqrt(sum((cur[i] - ref[i]) ** 2 for i in range(3))) * R2D
+        dacc = math.sqrt(sum((cur[i] - ref[i]) ** 2 for i in range(3, 6)))
+        still = (dg < s.rest_gyro_dps and g_spread < s.rest_gyro_dps and dacc < s.rest_accel_g
+                 and a_spread < s.rest_accel_g
+                 and math.sqrt(mg[0] ** 2 + mg[1] ** 2 + mg[2] ** 2) * R2D < s.rest_max_bias_dps)
+        self._rest_time = self._rest_time + s_dt if still else 0.0
+        self._at_rest = self._rest_time >= s.rest_time_s
+        if self._at_rest:
+            rb = (s.rest_bias_noise_dps * D2R) ** 2
+            for m in range(3):
+                _scalar_update(P, dx, 2 + m, mg[m] - (self._b[m] + dx[2 + m]), rb)
+
+        # -- external acceleration: power of (a_E - lowpass) and of (|a| - 1 g), fast attack, slow release
+        e2 = max(dax * dax + day * day + daz * daz, s_da2 * inv)
+        if e2 > self._ext_ms:
+            self._ext_ms = e2
+        else:
+            self._ext_ms += min(1.0, s_dt / s.ext_accel_tau_s) * (e2 - self._ext_ms)
+        ext_rms = math.sqrt(self._ext_ms)
+
+        # -- accelerometer (low-passed, earth frame) as a tilt measurement
+        # -- blend fast and slow low-pass: rotation (gyro errors grow with rate) favours the fast one,
+        #    sustained external acceleration the slow one; decided on smoothed rate vs |a| - 1 g power
+        al = min(1.0, s_dt / s.blend_tau_s)
+        self._w2 += al * (s_g2 * inv * R2D * R2D - self._w2)
+        self._a2 += al * (s_da2 * inv - self._a2)
+        ratio = math.sqrt(self._w2) / (1000.0 * math.sqrt(self._a2) + 1e-6)
+        rp = ratio ** s.blend_sharpness
+        wf = rp / (rp + s.blend_ratio ** s.blend_sharpness)
+        self._w_fast = wf
+        ly = self._lpy
+        yx = wf * ly[3] + (1.0 - wf) * ly[0]
+        yy = wf * ly[4] + (1.0 - wf) * ly[1]
+        yz = wf * ly[5] + (1.0 - wf) * ly[2]
+        hn = math.hypot(yx, yy)
+        ang = math.atan2(hn, yz)
+        scale = ang / hn if hn > 1e-12 else 1.0
+        m0 = yy * scale  # tilt error about earth x
+        m1 = -yx * scale  # about earth y
+        base = s.accel_rest_noise_deg if self._at_rest else s.accel_noise_deg
+        noise = math.hypot(base, s.accel_disturbed_gain * ext_rms * G_MS2) * D2R
+        self._noise_rad = noise
+        # colored (low-passed) noise as white at the block rate with the same low-frequency density
+        r = 2.0 * noise * noise * s.accel_lowpass_s / max(s_dt, 1e-9)
+        S = 0.5 * (P[0][0] + P[1][1]) + r
+        chi2 = (m0 * m0 + m1 * m1) / (2.0 * S)
+        gate2 = s.innovation_gate ** 2
+        if chi2 > gate2:
+            r += (chi2 / gate2 - 1.0) * S
+            self._n_rej += 1
+        self._n_corr += 1
+        _scalar_update(P, dx, 0, m0 - dx[0], r)
+        _scalar_update(P, dx, 1, m1 - dx[1], r)
+
+        # -- apply the correction: q <- dq(dtheta) (x) q; LP states rotate with the frame; bias
+        ex, ey = dx[0], dx[1]
+        qw, qx, qy, qz = self._q
+        cw, cx, cy = 1.0, 0.5 * ex, 0.5 * ey
+        nw, nx, ny, nz = (cw * qw - cx * qx - cy * qy,
+                          cw * qx + cx * qw + cy * qz,
+                          cw * qy - cx * qz + cy * qw,
+                          cw * qz + cx * qy - cy * qx)
+        nn = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        self._q = [nw * nn, nx * nn, ny * nn, nz * nn]
+        self._rotate_lp(ex, ey)
+        b = self._b
+        b[0] += dx[2]
+        b[1] += dx[3]
+        b[2] += dx[4]
+        self._rxy0 = self._rxy()
+        tilt_var = max(P[0][0] + P[1][1], 0.0)
+        self._err_deg = math.sqrt(tilt_var) * R2D
+        fl = int(ResultFlag.DYNAMIC)
+        if self._err_deg > s.settle_error_deg:
+            fl |= int(ResultFlag.SETTLING)
+        if ext_rms > s.ext_accel_threshold_g:
+            fl |= int(ResultFlag.EXTERNAL_ACCEL)
+        if self._at_rest:
+            fl |= int(ResultFlag.AT_REST)
+        self._flags_now = fl
+
+    def _rotate_lp(self, ex: float, ey: float) -> None:
+        """Rotate the low-pass states by the small correction rotation (exact rotation of vectors)."""
+        c = math.cos(0.5 * math.hypot(ex, ey))
+        hn = math.hypot(ex, ey)
+        if hn < 1e-15:
+            return
+        sf = math.sin(0.5 * hn) / hn
+        w, x, y = c, ex * sf, ey * sf
+        # rotation matrix of (w, x, y, 0)
+        r00, r01, r02 = 1 - 2 * y * y, 2 * x * y, 2 * w * y
+        r10, r11, r12 = 2 * x * y, 1 - 2 * x * x, -2 * w * x
+        r20, r21, r22 = -2 * w * y, 2 * w * x, 1 - 2 * (x * x + y * y)
+        for z in (self._lpz, self._lpy):
+            for o in range(0, len(z), 3):
+                vx, vy, vz = z[o], z[o + 1], z[o + 2]
+                z[o] = r00 * vx + r01 * vy + r02 * vz
+                z[o + 1] = r10 * vx + r11 * vy + r12 * vz
+                z[o + 2] = r20 * vx + r21 * vy + r22 * vz
+
+
+def _scalar_update(P: list[list[float]], dx: list[float], j: int, res: float, r: float) -> None:
+    """Kalman update with a scalar measurement of state j (H = e_j): dx += K res, P -= K S K^T."""
+    S = P[j][j] + r
+    if not S > 0.0:
+        return
+    col = [P[i][j] for i in range(5)]
+    f = res / S
+    for i in range(5):
+        dx[i] += col[i] * f
+    for i in range(5):
+        ci = col[i] / S
+        row = P[i]
+        for m in range(5):
+            row[m] -= ci * col[m]
+
+
+def _angles(up: np.ndarray) -> dict[str, np.ndarray]:
+    ux, uy, uz = up[:, 0], up[:, 1], up[:, 2]
+    deg = np.degrees
+    return {
+        "pitch_deg": deg(np.arcsin(np.clip(ux, -1, 1))),
+        "roll_deg": deg(np.arctan2(uy, uz)),
+        "inclination_deg": deg(np.arccos(np.clip(uz, -1, 1))),
+        "theta_deg": deg(np.arcsin(np.clip(ux, -1, 1))),
+        "psi_deg": deg(np.arcsin(np.clip(uy, -1, 1))),
+        "phi_deg": deg(np.arcsin(np.clip(np.sqrt(ux * ux + uy * uy), 0, 1))),
+        "tilt_asin_deg": deg(np.arcsin(np.clip(ux, -1, 1))),
+        "tilt_acos_deg": deg(np.arccos(np.clip(uy, -1, 1))),
+        "tilt_atan_deg": deg(np.arctan2(ux, uy)),
+    }
+
+
+def _make_batch(t: np.ndarray, out: np.ndarray, first: int, temperature_c: float) -> TiltBatch:
+    q = out[:, 0:4]
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    up = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)
+    return TiltBatch(t=t.copy(), up=up, error_deg=out[:, 7].copy(), flags=out[:, 8].astype(np.int64),
+                     temperature_c=temperature_c, first_count=first, mode="dynamic", quaternion=q,
+                     gyro_bias_dps=out[:, 4:7] * R2D, **_angles(up))
+
+
+def _empty_batch(first: int, temperature_c: float) -> TiltBatch:
+    e = np.zeros(0)
+    return TiltBatch(t=e, up=np.zeros((0, 3)), error_deg=e, flags=np.zeros(0, dtype=np.int64),
+                     temperature_c=temperature_c, first_count=first, mode="dynamic",
+                     quaternion=np.zeros((0, 4)), gyro_bias_dps=np.zeros((0, 3)),
+                     **{k: e for k in ("pitch_deg", "roll_deg", "inclination_deg", "theta_deg", "psi_deg",
+                                       "phi_deg", "tilt_asin_deg", "tilt_acos_deg", "tilt_atan_deg")})
+
+
+def gravity_and_linear_accel(batch: SampleBatch, tilt: TiltBatch) -> tuple[np.ndarray, np.ndarray]:
+    """Gravity (= up, in g) and linear acceleration (accel - gravity, in g) in the sensor frame."""
+    return tilt.up.copy(), np.asarray(batch.accel_g, dtype=float) - tilt.up

@@ -1,0 +1,112 @@
+"""Settings of the dynamic inclinometer (`DynamicTilt`), nested in the config as ``[estimator.dynamic]``.
+
+The knobs follow ST MotionDI's spirit: how much the accelerometer is trusted when undisturbed and when
+external acceleration is detected, the gyro's noise and bias behaviour, and the rest detector that
+lets the filter learn the gyro bias fast. The defaults are one parameter set for every motion (tuned
+once on the BROAD trials, see docs/fusion.md); they suit the ISM330DHCX at 104-1666 Hz.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gatewayd.config.fields import setting
+
+
+@dataclass(frozen=True, slots=True)
+class DynamicTiltSettings:
+    """Dynamic tilt: error-state Kalman filter on the gravity direction and the gyro bias."""
+
+    accel_lowpass_s: float = setting(
+        4.5, unit="s", min=0.05, max=60.0,
+        doc="Time constant of the 2nd-order low-pass applied to the accelerometer in the (almost "
+            "inertial) earth frame before it corrects the tilt. Longer rejects sustained linear "
+            "acceleration (vehicles, shaking) better but lets gyro errors live longer.")
+    accel_lowpass_fast_s: float = setting(
+        1.5, unit="s", min=0.05, max=60.0,
+        doc="Time constant of the second, faster earth-frame low-pass, preferred while rotation "
+            "dominates over external acceleration (gyro scale errors then matter more than leakage).")
+    blend_ratio: float = setting(
+        0.8, unit="dps/mg", min=0.001, max=1000.0,
+        doc="Crossover of the fast/slow blend: rms rotation rate (dps) over rms(|a| - 1 g) (mg) at which "
+            "both low-passes weigh equally; above it the fast one dominates.")
+    blend_sharpness: float = setting(
+        4.0, unit="1", min=0.5, max=20.0,
+        doc="Exponent of the blend around the crossover (larger = closer to a hard switch).")
+    blend_tau_s: float = setting(
+        5.0, unit="s", min=0.1, max=120.0,
+        doc="Averaging time of the rotation-rate and |a| - 1 g powers that drive the blend.")
+    accel_noise_deg: float = setting(
+        0.05, unit="deg", min=0.001, max=30.0,
+        doc="Accelerometer trust in normal conditions: 1-sigma tilt noise of the low-passed "
+            "accelerometer direction when no external acceleration is detected (MotionDI ATime). "
+            "Smaller = faster correction of the gyro.")
+    accel_rest_noise_deg: float = setting(
+        0.05, unit="deg", min=0.001, max=30.0,
+        doc="The same while the sensor is at rest: the accelerometer is then the best tilt reference.")
+    accel_disturbed_gain: float = setting(
+        0.0, unit="deg/(m/s^2)", min=0.0, max=1000.0,
+        doc="Accelerometer trust under external acceleration (MotionDI FrTime): the tilt noise grows "
+            "by this many degrees per m/s^2 of detected external acceleration (rms).")
+    ext_accel_tau_s: float = setting(
+        1.0, unit="s", min=0.01, max=60.0,
+        doc="Release time of the external-acceleration detector: after a disturbance stops, trust "
+            "returns with this time constant (the rise is immediate).")
+    ext_accel_threshold_g: float = setting(
+        0.05, unit="g", min=0.001, max=16.0,
+        doc="Detected external acceleration (rms) above this sets the EXTERNAL_ACCEL flag.")
+    shock_threshold_g: float = setting(
+        50.0, unit="g", min=0.05, max=64.0,
+        doc="Samples whose |a| differs from 1 g by more than this (shocks, taps) do not enter the "
+            "low-pass; the previous low-pass value is held instead.")
+    innovation_gate: float = setting(
+        1000.0, unit="sigma", min=1.0, max=1000.0,
+        doc="Accelerometer corrections whose innovation exceeds this many predicted sigmas are "
+            "down-weighted (measurement noise inflated to the gate) and counted as rejections.")
+    gyro_noise_dps: float = setting(
+        0.01, unit="dps/sqrt(Hz)", min=0.0, max=10.0,
+        doc="Gyro rate noise density (ISM330DHCX datasheet: 5 mdps/sqrt(Hz)); drives tilt uncertainty growth.")
+    gyro_scale_error: float = setting(
+        0.01, unit="1", min=0.0, max=0.5,
+        doc="Relative gyro scale and cross-axis error; makes the tilt uncertainty grow with the rotation "
+            "rate, so that the accelerometer corrects faster after fast rotations.")
+    gyro_bias_walk_dps: float = setting(
+        0.003, unit="dps/sqrt(s)", min=0.0, max=10.0,
+        doc="Gyro bias random walk (temperature drift); how fast the bias estimate may move in motion.")
+    gyro_bias_init_dps: float = setting(
+        2.0, unit="dps", min=0.0, max=100.0,
+        doc="1-sigma uncertainty of the initial gyro bias (0 dps unless a calibration provides one).")
+    gyro_saturation_fraction: float = setting(
+        0.98, unit="1", min=0.5, max=1.0,
+        doc="A gyro axis at this fraction of full scale counts as saturated: the sample is flagged and "
+            "the tilt uncertainty grows so the accelerometer re-levels quickly afterwards.")
+    init_tilt_deg: float = setting(
+        5.0, unit="deg", min=0.01, max=90.0,
+        doc="1-sigma tilt uncertainty at start-up (initialised from the accelerometer) and after a long gap.")
+    settle_error_deg: float = setting(
+        2.0, unit="deg", min=0.01, max=90.0,
+        doc="SETTLING is flagged until the estimated tilt error falls below this.")
+    rest_gyro_dps: float = setting(
+        2.0, unit="dps", min=0.01, max=50.0,
+        doc="Rest detection: gyro deviation from its recent mean (and spread within a block) below this.")
+    rest_accel_g: float = setting(
+        0.05, unit="g", min=0.001, max=1.0,
+        doc="Rest detection: accelerometer deviation from its recent mean (and |a| spread) below this.")
+    rest_time_s: float = setting(
+        1.5, unit="s", min=0.05, max=60.0,
+        doc="Rest detection: both conditions must hold this long before AT_REST is set.")
+    rest_max_bias_dps: float = setting(
+        15.0, unit="dps", min=0.1, max=200.0,
+        doc="Largest gyro offset believed at rest (MotionDI MaxGyro): faster steady rotation is motion.")
+    rest_bias_noise_dps: float = setting(
+        0.5, unit="dps", min=0.001, max=50.0,
+        doc="Measurement noise of the at-rest gyro-bias update per correction step (smaller = faster "
+            "bias learning at rest).")
+    update_rate_hz: float = setting(
+        30.0, unit="Hz", min=1.0, max=2000.0,
+        doc="Rate of the Kalman correction (the gyro is integrated at every sample); like MotionDI's "
+            "decimation, it trades CPU for nothing measurable above ~20 Hz.")
+    max_gap_s: float = setting(
+        0.2, unit="s", min=0.001, max=60.0,
+        doc="Timestamp gaps up to this are bridged by integrating the gyro (with added uncertainty); "
+            "longer gaps restart the tilt from the accelerometer.")
