@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -99,11 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             _print_problems(exc)
             return EXIT_USAGE
-    logging.basicConfig(level=cfg.gateway.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    log = logging.getLogger("gatewayd")
-    log.info("config: %s", path if path else "built-in default (no config file)")
-    try:
+    try:  # the daemon sets up logging itself (journald priorities under systemd)
         from gatewayd.daemon import run_daemon
     except ModuleNotFoundError as exc:
         if exc.name != "gatewayd.daemon":

@@ -104,8 +104,13 @@ def test_unknown_command_and_no_command_exit_2(tmp_path: Path) -> None:
 def test_run_with_bad_config_exits_2_before_starting(bad_config: Path, tmp_path: Path) -> None:
     r = gatewayd("run", "--config", bad_config, tmp_path=tmp_path)
     assert r.returncode == 2
-    assert f"{bad_config}: sensor.odr = 5: unknown key; did you mean sensor.odr_hz?" in r.stderr.splitlines()
-    assert "config:" not in r.stderr  # the daemon's first log line: nothing started
+    # Only the problems: the daemon's first log line ("gatewayd starting: ...") never comes.
+    assert r.stderr.splitlines() == [
+        f"{bad_config}: sensor.odr = 5: unknown key; did you mean sensor.odr_hz?",
+        f"{bad_config}: sensor.odr_hz = 1666.0: expected one of 12.5, 26, 52, 104, 208, 416, 833 "
+        "for chip iis2iclx",
+        "2 problems found",
+    ]
     r = gatewayd("run", "--config", tmp_path / "typo.toml", tmp_path=tmp_path)
     assert r.returncode == 2 and "cannot read config file: no such file" in r.stderr
     r = gatewayd("run", "--log-level", "verbose", tmp_path=tmp_path)

@@ -9,12 +9,14 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from dataclasses import fields
+from dataclasses import dataclass, fields
+from enum import StrEnum
 from pathlib import Path
 
 import pytest
 
 from gatewayd.config.doc import render_default_toml, render_markdown
+from gatewayd.config.fields import setting
 from gatewayd.config.load import (
     GYRO_KEYS,
     RULES,
@@ -30,6 +32,7 @@ from gatewayd.config.load import (
     load_config,
     loads_config,
     parse_config,
+    parse_section,
     resolve_config,
 )
 from gatewayd.config.schema import Config
@@ -146,7 +149,7 @@ def test_not_in_choices(tmp_path: Path) -> None:
     path, p = one_problem(tmp_path, "[sensor]\naddress = 0x6C\n")
     assert str(p) == f"{path}: sensor.address = 0x6C: expected one of 0x6A, 0x6B"
     path, p = one_problem(tmp_path, "[sensor]\nodr_hz = 100\n")
-    assert str(p) == (f"{path}: sensor.odr_hz = 100.0: expected one of 12.5, 26, 52, 104, 208, 416, 833, "
+    assert str(p) == (f"{path}: sensor.odr_hz = 100: expected one of 12.5, 26, 52, 104, 208, 416, 833, "
                       "1666, 3332, 6667 (Hz)")
 
 
@@ -464,3 +467,64 @@ def test_apply_overrides_validates_like_a_file() -> None:
 def test_get_value() -> None:
     assert get_value(Config(), "sensor.bus.kind") == "emulator"
     assert math.isclose(get_value(Config(), "sensor.odr_hz"), 52.0)
+
+
+# --- the loader is generic over the types components may declare ---------------------------------
+
+
+class Axis(StrEnum):
+    X = "x"
+    Y = "y"
+
+
+@dataclass(frozen=True, slots=True)
+class _Point:
+    """A point of a calibration table."""
+
+    temp_c: float = setting(25.0, doc="Temperature.", unit="degC", min=-40.0, max=105.0)
+    offset: tuple[float, float] = setting((0.0, 0.0), doc="Offset x, y.", unit="g", min=-0.5, max=0.5)
+
+
+@dataclass(frozen=True, slots=True)
+class _Table:
+    """Settings with arrays, optional values, an enum and an array of tables."""
+
+    gains: tuple[float, ...] = setting((1.0, 1.0), doc="Gains.", min=0.5, max=2.0)
+    axis: Axis = setting(Axis.X, doc="Axis.")
+    limit: float | None = setting(None, doc="Optional limit.")
+    points: tuple[_Point, ...] = setting((), doc="Points.")
+
+
+def test_generic_types(tmp_path: Path) -> None:
+    text = """
+gains = [1, 1.5, 2]
+axis = "y"
+limit = 3
+[[points]]
+temp_c = -10
+offset = [0.01, -0.02]
+[[points]]
+offset = [0.0, 0.1]
+"""
+    obj = parse_section(_Table, tomllib.loads(text), "cal.toml", "cal")
+    assert obj == _Table(gains=(1.0, 1.5, 2.0), axis=Axis.Y, limit=3.0,
+                         points=(_Point(-10.0, (0.01, -0.02)), _Point(25.0, (0.0, 0.1))))
+    assert tomllib.loads(dumps_toml(config_to_dict(obj))) == config_to_dict(obj)
+    bad = """
+gains = [1, 3]
+axis = "z"
+[[points]]
+offset = [0.0]
+[[points]]
+offset = [0.0, 0.9]
+tmp_c = 1
+"""
+    with pytest.raises(ConfigError) as info:
+        parse_section(_Table, tomllib.loads(bad), "cal.toml", "cal")
+    assert str(info.value).splitlines() == [
+        "cal.toml: cal.gains[1] = 3: expected a number from 0.5 to 2",
+        'cal.toml: cal.axis = "z": expected one of "x", "y"',
+        "cal.toml: cal.points[0].offset = [0.0]: expected an array of 2 values (array [float, float])",
+        "cal.toml: cal.points[1].offset[1] = 0.9: expected a number from -0.5 g to 0.5 g",
+        "cal.toml: cal.points[1].tmp_c = 1: unknown key; did you mean cal.points[1].temp_c?",
+    ]

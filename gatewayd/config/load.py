@@ -412,7 +412,7 @@ class _Parser:
         converted = self.scalar(value, base, key)
         if converted is _BAD:
             return _BAD
-        return self.check_meta(converted, meta, key)
+        return self.check_meta(converted, meta, key, value)
 
     def scalar(self, value: Any, tp: Any, key: str) -> Any:
         expected = _expect_type(tp)
@@ -447,17 +447,19 @@ class _Parser:
             return value
         return self.problem(key, value, expected, ProblemKind.TYPE)
 
-    def check_meta(self, value: Any, meta: Mapping[str, Any], key: str) -> Any:
+    def check_meta(self, value: Any, meta: Mapping[str, Any], key: str, raw: Any = NO_VALUE) -> Any:
+        """Choices and range of a converted value; messages show ``raw``, the value as the file wrote it."""
+        shown = value if raw is NO_VALUE else raw
         choices = meta.get("choices")
         unit = meta.get("unit") or ""
         if choices is not None and value not in choices:
             u = f" ({unit})" if unit else ""
-            return self.problem(key, value, f"one of {format_choices(tuple(choices), key)}{u}",
+            return self.problem(key, shown, f"one of {format_choices(tuple(choices), key)}{u}",
                                 ProblemKind.CHOICE)
         lo, hi = meta.get("min"), meta.get("max")
         if isinstance(value, int | float) and not isinstance(value, bool) and (
                 (lo is not None and value < lo) or (hi is not None and value > hi)):
-            return self.problem(key, value, _range_text(value, lo, hi, unit, key), ProblemKind.RANGE)
+            return self.problem(key, shown, _range_text(value, lo, hi, unit, key), ProblemKind.RANGE)
         return value
 
 
@@ -670,6 +672,19 @@ def parse_config(data: Mapping[str, Any], source: str) -> Config:
     if problems:
         raise ConfigError(problems)
     return cfg
+
+
+def parse_section(cls: type, data: Mapping[str, Any], source: str, prefix: str = "") -> Any:
+    """Validate one table against any Settings dataclass declared with `setting` (no cross-key rules).
+
+    For files other than the main config that reuse the same key declarations (e.g. a stored
+    calibration); ``prefix`` is the dotted path used in messages.
+    """
+    parser = _Parser(source)
+    obj = parser.section(cls, data, prefix)
+    if parser.problems or obj is _BAD:
+        raise ConfigError(parser.problems)
+    return obj
 
 
 _TOML_POS = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
