@@ -208,8 +208,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             _print_problems(exc)
             return EXIT_USAGE
-    from gatewayd.replay import replay_csv
-
+    try:
+        from gatewayd.replay import replay_csv
+    except ModuleNotFoundError as exc:
+        if exc.name != "gatewayd.replay":
+            raise
+        _err("gatewayd replay: offline replay (gatewayd.replay) is not part of this build")
+        return EXIT_FAILURE
     try:
         return int(replay_csv(in_path, out_path, cfg, args.mode))
     except ConfigError as exc:

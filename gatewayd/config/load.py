@@ -233,7 +233,7 @@ def _field_default(f: Any) -> Any:
 def iter_sections(cls: type = Config, prefix: str = "", doc: str = "",
                   array: bool = False) -> Iterator[SectionInfo]:
     """Every table, parents before children, in schema order."""
-    yield SectionInfo(prefix, cls, doc or (cls.__doc__ or "").strip().splitlines()[0], array)
+    yield SectionInfo(prefix, cls, doc or ((cls.__doc__ or "").strip().splitlines() or [""])[0], array)
     for f in fields(cls):
         tp, _ = _strip_optional(_hints(cls)[f.name])
         key = f"{prefix}.{f.name}" if prefix else f.name
