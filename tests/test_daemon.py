@@ -1,0 +1,394 @@
+"""The daemon end to end: `gatewayd run` as a real process (pose, SIGTERM, SIGHUP), and an in-process
+`Daemon` on the emulated bus for fault injection and misbehaving outputs."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gatewayd.config.load import loads_config
+from gatewayd.config.schema import Config
+from gatewayd.daemon import Daemon, Mailbox, OutputRunner
+from gatewayd.estimators.result import ResultFlag, TiltResult
+from gatewayd.outputs.base import Output
+from gatewayd.pipeline import fault_result
+from gatewayd.systemd import Notifier
+
+# --- the noise bound -------------------------------------------------------------------------------
+# AN5551 gives the IIS2ICLX noise as ~95 µg RMS at ODR 50 Hz (bandwidth ODR/2 = 25 Hz); white noise
+# scales with sqrt(bandwidth). The 16-bit quantisation at +-2 g (61 µg/LSB) adds 61/sqrt(12) µg RMS.
+# For a 2-axis sensor pitch = asin(x) and roll = asin(y / cos(pitch)), so one sample's angle noise
+# is sigma_a / cos(pitch) and sigma_a / (cos(pitch) cos(roll)) radians. A single line may be off
+# by 6 sigma at most (Gaussian: p ~ 2e-9 per line); the mean of n lines by 5 sigma / sqrt(n).
+
+
+def accel_sigma_g(odr_hz: float) -> float:
+    return math.hypot(95e-6 * math.sqrt((odr_hz / 2) / 25.0), 61e-6 / math.sqrt(12))
+
+
+def angle_sigmas_deg(odr_hz: float, pitch_deg: float, roll_deg: float) -> tuple[float, float]:
+    s = accel_sigma_g(odr_hz)
+    cp, cr = math.cos(math.radians(pitch_deg)), math.cos(math.radians(roll_deg))
+    return math.degrees(s / cp), math.degrees(s / (cp * cr))
+
+
+def assert_pose(lines: list[dict[str, Any]], odr_hz: float, pitch: float, roll: float) -> None:
+    sp, sr = angle_sigmas_deg(odr_hz, pitch, roll)
+    assert lines
+    for d in lines:
+        assert abs(d["pitch_deg"] - pitch) < 6 * sp, (d["pitch_deg"], pitch, 6 * sp)
+        assert abs(d["roll_deg"] - roll) < 6 * sr, (d["roll_deg"], roll, 6 * sr)
+    n = len(lines)
+    assert abs(statistics.fmean(d["pitch_deg"] for d in lines) - pitch) < 5 * sp / math.sqrt(n)
+    assert abs(statistics.fmean(d["roll_deg"] for d in lines) - roll) < 5 * sr / math.sqrt(n)
+
+
+def config_text(tmp_path: Path, *, pitch: float = 10.0, roll: float = -20.0, odr: int = 104,
+                speed: float = 4.0, rate_hz: float = 10.0, extra: str = "") -> str:
+    return f"""
+[gateway]
+id = "test-gw"
+state_dir = "{tmp_path}"
+[sensor]
+chip = "iis2iclx"
+odr_hz = {odr}
+accel_full_scale_g = 2.0
+[sensor.bus]
+kind = "emulator"
+[sensor.emulator]
+scenario = "fixed"
+pitch_deg = {pitch}
+roll_deg = {roll}
+errors = "ideal"
+seed = 3
+speed = {speed}
+[daemon]
+recovery_backoff_s = 0.05
+recovery_backoff_max_s = 0.2
+[outputs.jsonlines]
+path = "-"
+rate_hz = {rate_hz}
+{extra}
+"""
+
+
+# --- the real process ------------------------------------------------------------------------------
+
+
+class DaemonProcess:
+    """`python -m gatewayd run ...` with its stdout (JSON lines) and stderr (log) read by threads."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "gatewayd", "run", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=env if env is not None else dict(os.environ))
+        self.lines: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.log: list[str] = []
+        self._threads = [threading.Thread(target=self._read_out, daemon=True),
+                         threading.Thread(target=self._read_err, daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def _read_out(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(json.loads(line))
+
+    def _read_err(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.log.append(line.rstrip("\n"))
+
+    def results(self, n: int, timeout: float = 10.0, valid_only: bool = True) -> list[dict[str, Any]]:
+        """The next ``n`` (valid) results."""
+        out: list[dict[str, Any]] = []
+        deadline = time.monotonic() + timeout
+        while len(out) < n:
+            try:
+                d = self.lines.get(timeout=max(deadline - time.monotonic(), 0.001))
+            except queue.Empty:
+                raise AssertionError(f"only {len(out)} of {n} results in {timeout} s; log:\n"
+                                     + "\n".join(self.log)) from None
+            if d["valid"] or not valid_only:
+                out.append(d)
+        return out
+
+    def drain(self) -> None:
+        while not self.lines.empty():
+            self.lines.get_nowait()
+
+    def wait_log(self, text: str, timeout: float = 5.0) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in self.log:
+                if text in line:
+                    return line
+            time.sleep(0.02)
+        raise AssertionError(f"no log line with {text!r} in {timeout} s; log:\n" + "\n".join(self.log))
+
+    def terminate(self, timeout: float = 5.0) -> tuple[int, float]:
+        """SIGTERM; returns (exit code, seconds it took)."""
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(timeout=timeout)
+        return rc, time.monotonic() - t0
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        for t in self._threads:
+            t.join(timeout=2)
+
+
+@pytest.fixture
+def spawn():
+    procs: list[DaemonProcess] = []
+
+    def start(*args: str, env: dict[str, str] | None = None) -> DaemonProcess:
+        p = DaemonProcess(*args, env=env)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        p.kill()
+
+
+def test_run_reports_the_pose_and_stops_on_sigterm(tmp_path: Path, spawn: Any) -> None:
+    cfg = tmp_path / "gatewayd.toml"
+    cfg.write_text(config_text(tmp_path, pitch=10.0, roll=-20.0, odr=104, speed=5.0, rate_hz=10.0))
+    d = spawn("--config", str(cfg))
+    lines = d.results(30)
+    assert_pose(lines, 104, 10.0, -20.0)
+    # rate_hz = 10 in sensor time: the first sample of each 0.1 s, so consecutive lines are 0.1 s apart
+    # give or take one sample period (the first line may come from a partial interval: skipped)
+    dts = [b["t"] - a["t"] for a, b in itertools.pairwise(lines[1:])]
+    assert all(abs(dt - 0.1) < 1.0 / 104 + 1e-4 for dt in dts), dts
+    assert all(x["flags"] == 0 and x["flag_names"] == [] for x in lines)
+    rc, took = d.terminate()
+    assert rc == 0 and took < 3.0
+    assert any("stopped:" in x for x in d.log)
+
+
+def test_sighup_refuses_a_bad_file_and_applies_a_good_one(tmp_path: Path, spawn: Any) -> None:
+    cfg = tmp_path / "gatewayd.toml"
+    cfg.write_text(config_text(tmp_path, pitch=10.0, roll=-20.0, odr=104, rate_hz=0.0))
+    d = spawn("--config", str(cfg))
+    assert_pose(d.results(50)[::10], 104, 10.0, -20.0)
+
+    cfg.write_text(config_text(tmp_path, odr=100, rate_hz=0.0).replace('kind = "emulator"', 'kind = "usb"'))
+    d.proc.send_signal(signal.SIGHUP)
+    refused = d.wait_log("reload refused")
+    assert str(cfg) in refused and "sensor.odr_hz = 100" in refused and "sensor.bus.kind" in refused
+    d.drain()
+    after = d.results(100)  # lines keep coming, from the old config
+    assert_pose(after[::10], 104, 10.0, -20.0)
+
+    cfg.write_text(config_text(tmp_path, pitch=-5.0, roll=30.0, odr=52, rate_hz=0.0))
+    d.proc.send_signal(signal.SIGHUP)
+    d.wait_log("reloaded")
+    deadline = time.monotonic() + 10
+    while True:  # skip what was in flight before the sensor re-opened at the new pose
+        line = d.results(1)[0]
+        if abs(line["pitch_deg"] + 5.0) < 1.0 or time.monotonic() > deadline:
+            break
+    new = d.results(60)
+    assert_pose(new[::6], 52, -5.0, 30.0)
+    dt = statistics.median(b["t"] - a["t"] for a, b in itertools.pairwise(new))
+    # every sample (rate_hz = 0) at the new ODR: 1/52 s apart; 0.5 % covers the 25 µs timestamp tick
+    assert abs(dt - 1 / 52) < 0.005 / 52
+    assert d.terminate()[0] == 0
+
+
+def test_sighup_with_the_embedded_default_has_nothing_to_reload(tmp_path: Path, spawn: Any) -> None:
+    env = dict(os.environ, GATEWAYD_CONFIG=str(tmp_path / "absent.toml"))
+    d = spawn(env=env)
+    d.results(2, valid_only=False)
+    d.proc.send_signal(signal.SIGHUP)
+    d.wait_log("nothing to reload")
+    d.results(2, valid_only=False)  # still running
+    assert d.terminate()[0] == 0
+
+
+# --- in process: outputs ---------------------------------------------------------------------------
+
+
+class Collect(Output):
+    name = "collect"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.results: list[TiltResult] = []
+
+    async def start(self) -> None: ...
+
+    async def publish(self, result: TiltResult) -> None:
+        self.results.append(result)
+
+    async def stop(self) -> None: ...
+
+
+class Slow(Collect):
+    async def publish(self, result: TiltResult) -> None:
+        await asyncio.sleep(0.25)
+        self.results.append(result)
+
+
+class Boom(Collect):
+    async def publish(self, result: TiltResult) -> None:
+        raise RuntimeError("output on fire")
+
+
+def load(text: str) -> Config:
+    return loads_config(text, "<test>")
+
+
+async def start(cfg: Config, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]:
+    d = Daemon(cfg, None, notifier=Notifier(env={}), **kw)
+    task = asyncio.create_task(d.run(install_signals=False))
+    await asyncio.wait_for(d.ready.wait(), 5.0)
+    return d, task
+
+
+async def stop(d: Daemon, task: asyncio.Task[int]) -> int:
+    d.request_stop()
+    return await asyncio.wait_for(task, 5.0)
+
+
+async def test_slow_and_raising_outputs_block_nothing(tmp_path: Path) -> None:
+    fast, slow, boom = Collect(), Slow(), Boom()
+    cfg = load(config_text(tmp_path, odr=104, speed=4.0))
+    d, task = await start(cfg, outputs=[("fast", fast, 0.0), ("slow", slow, 0.0), ("boom", boom, 0.0)])
+    s0, t0 = d.stats.samples, time.monotonic()
+    await asyncio.sleep(1.5)
+    samples, elapsed = d.stats.samples - s0, time.monotonic() - t0
+    assert await stop(d, task) == 0
+    # the sensor loop kept its pace: 104 Hz at speed 4 = 416 samples per wall second (20 % slack)
+    assert samples > 0.8 * 416 * elapsed
+    counts = [r.sample_count for r in fast.results]
+    assert counts == list(range(counts[0], counts[0] + len(counts)))  # every sample, none dropped
+    assert len(fast.results) >= d.stats.samples - cfg.sensor.fifo_watermark * 2  # at most the last batch
+    assert fast.health().dropped == 0 and fast.health().published == len(fast.results)
+    # 0.25 s per publish: ~7 of ~600 results made it; the rest were superseded in its mailbox
+    assert 3 <= len(slow.results) <= 10 and slow.health().dropped > 100
+    h = boom.health()
+    assert h.errors > 100 and not h.ok and "output on fire" in h.last_error
+
+
+def test_rate_is_applied_in_sensor_time() -> None:
+    runner = OutputRunner("x", Collect(), rate_hz=10.0)
+    runner.configure(odr_hz=833.0, batch_samples=16)
+    assert runner.mailbox.capacity == 1  # 10 Hz is less than one result per 16-sample batch
+    t = 5.0 + 0.0003 + 0.4 + (1 / 833.0) * __import__("numpy").arange(833 * 2)  # 2 s of 833 Hz samples
+    due = []
+    for i in range(0, len(t), 16):
+        runner.offer_batch(fault_result(t[i:i + 16], i))
+        while (r := runner.mailbox.take()) is not None:
+            due.append(r.t)
+    assert len(due) == 20  # 10 Hz for 2 s
+    assert all(abs(b - a - 0.1) < 1 / 833 for a, b in itertools.pairwise(due))
+    every = OutputRunner("y", Collect(), rate_hz=0.0)
+    every.configure(odr_hz=833.0, batch_samples=16)
+    assert every.mailbox.capacity == 16  # room for one batch, so nothing is lost while it keeps up
+
+
+def test_mailbox_keeps_the_newest() -> None:
+    box = Mailbox(3)
+    for i in range(5):
+        box.put(fault_result(float(i), i).latest())
+    assert box.dropped == 2 and len(box) == 3
+    assert [box.take().sample_count for _ in range(3)] == [2, 3, 4]  # type: ignore[union-attr]
+    assert box.take() is None
+
+
+# --- in process: faults ----------------------------------------------------------------------------
+
+
+class KeepBus:
+    """An open_bus that keeps one emulated chip across re-opens, like the real chip on the board."""
+
+    def __init__(self) -> None:
+        self.bus: Any = None
+
+    def __call__(self, settings: Any, clock: Any) -> Any:
+        from gatewayd.emulator import make_emulated_bus
+
+        if self.bus is None:
+            self.bus = make_emulated_bus(settings, clock)
+        return self.bus
+
+
+async def wait_until(cond: Any, timeout: float, what: str) -> float:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"{what}: not within {timeout} s")
+        await asyncio.sleep(0.005)
+    return time.monotonic() - t0
+
+
+async def test_disconnect_flags_outputs_at_once_and_recovers(tmp_path: Path,
+                                                             caplog: pytest.LogCaptureFixture) -> None:
+    out = Collect()
+    keep = KeepBus()
+    cfg = load(config_text(tmp_path, odr=104, speed=4.0))
+    caplog.set_level(logging.INFO, logger="gatewayd")
+    d, task = await start(cfg, open_bus=keep, outputs=[("collect", out, 0.0)])
+    faults = keep.bus.faults(cfg.sensor.address)
+    n0 = len(out.results)
+    faults.disconnect()  # cable cut: every transfer NACKs
+    # the next read (one poll period, 16/104/4 = 38 ms) fails: 0.3 s leaves room for a busy machine
+    took = await wait_until(lambda: any(r.flags & ResultFlag.SENSOR_FAULT for r in out.results[n0:]), 0.3,
+                            "SENSOR_FAULT result")
+    assert took < 0.3
+    bad = next(r for r in out.results[n0:] if r.flags & ResultFlag.SENSOR_FAULT)
+    assert not bad.valid and math.isnan(bad.pitch_deg)
+    await asyncio.sleep(1.0)  # backoff 0.05, 0.1, 0.2, 0.2 ... s: several failed re-opens
+    assert d.stats.open_attempts >= 5 and d.stats.faults == 1 and d.fault is not None
+    fault_logs = [r for r in caplog.records if r.getMessage().startswith("sensor fault:")]
+    assert len(fault_logs) == 1  # logged once, not once per attempt
+    faults.reconnect()
+    n1 = len(out.results)
+    await wait_until(lambda: any(r.valid for r in out.results[n1:]), 2.0, "valid results after reconnect")
+    assert d.fault is None and d.stats.recoveries == 1
+    assert any("sensor recovered" in r.getMessage() for r in caplog.records)
+    assert await stop(d, task) == 0
+
+
+@pytest.mark.parametrize(("read_timeout_s", "flag", "within"), [
+    # read timeout 0.2 s of sensor time = 50 ms wall at speed 4, floored at 0.1 s: STALE comes first
+    (0.2, ResultFlag.STALE, 0.5),
+    # read timeout 30 s: the once-a-second verify_configuration() finds the reset registers
+    (30.0, ResultFlag.SENSOR_FAULT, 1.6),
+])
+async def test_brownout_is_caught_and_recovered(tmp_path: Path, read_timeout_s: float, flag: ResultFlag,
+                                                within: float) -> None:
+    out = Collect()
+    keep = KeepBus()
+    cfg = load(config_text(tmp_path, odr=104, speed=4.0).replace(
+        "[sensor.bus]", f"read_timeout_s = {read_timeout_s}\n[sensor.bus]"))
+    d, task = await start(cfg, open_bus=keep, outputs=[("collect", out, 0.0)])
+    await asyncio.sleep(0.1)
+    n0 = len(out.results)
+    keep.bus.faults(cfg.sensor.address).brownout()  # registers back to reset values: the chip stops
+    await wait_until(lambda: any(r.flags & flag for r in out.results[n0:]), within, f"{flag.name} result")
+    n1 = len(out.results)
+    await wait_until(lambda: any(r.valid for r in out.results[n1:]), 2.0, "valid results after re-open")
+    assert d.stats.faults == 1 and d.stats.recoveries == 1
+    assert await stop(d, task) == 0
