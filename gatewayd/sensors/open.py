@@ -1,0 +1,83 @@
+"""From ``[sensor]`` settings to a bus and a driver: the only place that knows the implementations."""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+from gatewayd.sensors import registers as R
+from gatewayd.sensors.base import SensorDriver
+from gatewayd.sensors.bus import SensorBus
+from gatewayd.sensors.clock import Clock, ScaledClock, SystemClock
+
+if TYPE_CHECKING:
+    from gatewayd.config.schema import SensorSettings
+
+REQUIRED_BUS_METHODS = ("read_byte_data", "write_byte_data", "read_i2c_block_data",
+                        "write_i2c_block_data", "close")  # i2c_rdwr is optional (block reads instead)
+
+
+def bus_name(settings: SensorSettings) -> str:
+    """How messages name the bus: /dev/i2c-N, emulator, or the factory."""
+    kind = settings.bus.kind
+    if kind == "i2c":
+        return f"/dev/i2c-{settings.bus.number}"
+    if kind == "factory":
+        return f"factory {settings.bus.factory}"
+    return "emulator"
+
+
+def default_clock(settings: SensorSettings) -> Clock:
+    """Wall time on hardware; the emulator's `speed` scales it."""
+    if settings.bus.kind == "emulator":
+        return ScaledClock(settings.emulator.speed)
+    return SystemClock()
+
+
+def open_bus(settings: SensorSettings, clock: Clock) -> SensorBus:
+    """The bus ``[sensor.bus]`` asks for; ValueError naming the key for a bad factory."""
+    kind = settings.bus.kind
+    if kind == "i2c":
+        from gatewayd.sensors.i2c import I2cBus
+
+        return I2cBus(settings.bus.number)
+    if kind == "emulator":
+        from gatewayd.emulator import make_emulated_bus
+
+        return make_emulated_bus(settings, clock)
+    if kind == "factory":
+        return _factory_bus(settings.bus.factory, settings)
+    raise ValueError(f"sensor.bus.kind = {kind!r}: expected one of 'i2c', 'emulator', 'factory'")
+
+
+def _factory_bus(spec: str, settings: SensorSettings) -> SensorBus:
+    key = "sensor.bus.factory"
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not module_name or not attr:
+        raise ValueError(f"{key} = {spec!r}: expected \"module:callable\", e.g. \"mypkg.bridge:open_bus\"")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"{key} = {spec!r}: cannot import module {module_name!r}: {exc}") from exc
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ValueError(f"{key} = {spec!r}: module {module_name!r} has no callable {attr!r}")
+    bus = factory()
+    missing = [m for m in REQUIRED_BUS_METHODS if not callable(getattr(bus, m, None))]
+    if missing:
+        raise ValueError(f"{key} = {spec!r}: the returned {type(bus).__name__} lacks the bus method(s) "
+                         f"{', '.join(missing)} (smbus2.SMBus subset: {', '.join(REQUIRED_BUS_METHODS)})")
+    return bus
+
+
+def make_driver(settings: SensorSettings, bus: SensorBus, clock: Clock) -> SensorDriver:
+    """The driver for ``sensor.chip`` (not opened yet)."""
+    if settings.chip == R.IIS2ICLX:
+        from gatewayd.sensors.iis2iclx import Iis2iclxDriver
+
+        return Iis2iclxDriver(settings, bus, clock, bus_name(settings))
+    if settings.chip == R.ISM330DHCX:
+        from gatewayd.sensors.ism330dhcx import Ism330dhcxDriver
+
+        return Ism330dhcxDriver(settings, bus, clock, bus_name(settings))
+    raise ValueError(f"sensor.chip = {settings.chip!r}: expected one of {', '.join(R.CHIPS)}")
