@@ -1,0 +1,254 @@
+"""`StaticTilt`: the static inclinometer of AN5551 sections 1, 2 and 4.1, Fusion-shaped.
+
+Per batch: moving average over ``average_samples`` (eq. 10), then the first-order low-pass
+(``lowpass_hz``), then the unit up vector and every angle of `gatewayd.estimators.result`. Both
+filters keep their state across batches, so the output does not depend on how the FIFO was chunked.
+
+``error_deg`` is the 1-sigma error of the tilt direction (the up vector) that the chip's noise
+predicts: noise density * sqrt(1.6 * BW) (eq. 13), reduced by the two filters, turned into an angle
+at the current pose. It is the error of pitch, theta, psi, phi and inclination; roll's own error is
+``error_deg / cos(pitch)`` (roll is undefined at pitch +-90), and the single-plane angles of an
+upright 2-axis sensor are better than it (tilt_atan: sigma / Vxy).
+
+Flags: SETTLING until the averaging window is full (after start or `reset`); NOT_AT_REST when the
+filtered |a| is more than ``rest_tolerance_g`` from 1 g (3 axes), or on 2 axes when x^2 + y^2 alone
+exceeds (1 g + tolerance)^2 (the only rest violation a 2-axis sensor can see); and the batch's
+conditions (saturation, overrun, timestamp gap, temperature range, stuck output) on the rows whose
+filter memory holds an affected sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gatewayd.config.schema import EstimatorSettings
+from gatewayd.estimators import an5551
+from gatewayd.estimators.result import ResultFlag, TiltBatch
+from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
+
+# Batch conditions that travel to the result rows. BatchFlag.SETTLING is not among them: the driver
+# has already dropped the settling samples, the rows it hands over are good. GYRO_SATURATED does not
+# touch a static (accelerometer-only) estimate.
+BATCH_TO_RESULT: tuple[tuple[BatchFlag, ResultFlag], ...] = (
+    (BatchFlag.ACCEL_SATURATED, ResultFlag.SATURATED),
+    (BatchFlag.FIFO_OVERRUN, ResultFlag.FIFO_OVERRUN),
+    (BatchFlag.TIMESTAMP_GAP, ResultFlag.TIMESTAMP_GAP),
+    (BatchFlag.TEMPERATURE_RANGE, ResultFlag.TEMPERATURE_RANGE),
+    (BatchFlag.STUCK, ResultFlag.STUCK),
+)
+_BATCH_TO_RESULT_INT = tuple((int(b), int(r)) for b, r in BATCH_TO_RESULT)
+_CARRIED_BATCH_BITS = sum(b for b, _ in _BATCH_TO_RESULT_INT)
+_ACCEL_SATURATED = int(BatchFlag.ACCEL_SATURATED)
+_SETTLING = int(ResultFlag.SETTLING)
+_NOT_AT_REST = int(ResultFlag.NOT_AT_REST)
+
+
+@dataclass(frozen=True, slots=True)
+class StaticTiltInternalStates:
+    """Diagnostics: what the estimator holds after the last `update`."""
+
+    samples: int  # samples consumed since start/reset
+    window_fill: int  # samples in the averaging window (average_samples when settled)
+    lowpass_alpha: float  # 1.0 = low-pass off
+    noise_sigma_g: float  # per-sample noise, eq. 13 and quantisation
+    filtered_sigma_g: float  # after the average and the low-pass
+    variance_reduction: float  # filtered/per-sample noise variance
+    accel_norm_g: float  # |a| of the last filtered sample (Vxy on a 2-axis sensor)
+    settle_samples: int  # rows a disturbed sample stays in the filter memory
+    flags_pending: dict[str, int]  # rows still to flag for each carried condition
+
+
+class StaticTilt:
+    """Accelerometer-only tilt (AN5551), vectorised over whole FIFO batches."""
+
+    mode = "static"
+
+    def __init__(self, settings: EstimatorSettings, info: SensorInfo) -> None:
+        if info.accel_axes not in (2, 3):
+            raise ValueError(f"sensor {info.chip} on {info.bus}: accel_axes must be 2 or 3, "
+                             f"not {info.accel_axes}")
+        if info.odr_hz <= 0.0 or not math.isfinite(info.odr_hz):
+            raise ValueError(f"sensor {info.chip} on {info.bus}: odr_hz must be > 0, not {info.odr_hz}")
+        self.settings = settings
+        self.info = info
+        self._n = int(settings.average_samples)
+        if self._n < 1:
+            raise ValueError(f"estimator.average_samples must be >= 1, not {settings.average_samples}")
+        self._alpha = an5551.lowpass_alpha(settings.lowpass_hz, info.odr_hz)
+        density = an5551.NOISE_DENSITY_G_PER_SQRT_HZ.get(info.chip)
+        if density is None:
+            raise ValueError(f"no noise density known for chip {info.chip!r} "
+                             f"(known: {sorted(an5551.NOISE_DENSITY_G_PER_SQRT_HZ)})")
+        self._sigma = an5551.noise_rms_g(density, info.bandwidth_hz, info.accel_sensitivity_g_per_lsb)
+        self._reduction = an5551.variance_reduction(self._n, self._alpha, info.lpf2_divisor)
+        self._sigma_f = self._sigma * math.sqrt(self._reduction)
+        self._settle = an5551.settle_samples(self._n, self._alpha)
+        self._rest_tol = float(settings.rest_tolerance_g)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the filter memory (after a sensor re-open or a reconfiguration): settles again."""
+        self._count = 0
+        self._hist = np.zeros((0, 3))  # last (n - 1) inputs of the moving average
+        self._lp: np.ndarray | None = None  # low-pass output of the previous sample
+        self._pending = {rf: 0 for _, rf in _BATCH_TO_RESULT_INT}
+        self._last_flags = ResultFlag.SETTLING if self._n > 1 else ResultFlag.NONE
+        self._last_norm = math.nan
+
+    # -- Fusion-style diagnostics -----------------------------------------------------------------
+
+    @property
+    def flags(self) -> ResultFlag:
+        """Flags of the latest output row."""
+        return self._last_flags
+
+    @property
+    def internal_states(self) -> StaticTiltInternalStates:
+        return StaticTiltInternalStates(
+            samples=self._count,
+            window_fill=min(self._count, self._n),
+            lowpass_alpha=self._alpha,
+            noise_sigma_g=self._sigma,
+            filtered_sigma_g=self._sigma_f,
+            variance_reduction=self._reduction,
+            accel_norm_g=self._last_norm,
+            settle_samples=self._settle,
+            flags_pending={ResultFlag(f).name or str(f): v for f, v in self._pending.items() if v},
+        )
+
+    # -- the algorithm ---------------------------------------------------------------------------
+
+    def _average(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Eq. 10 with the window carried over batches; returns the means and each row's window fill."""
+        n = self._n
+        hist = self._hist
+        h = hist.shape[0]
+        z = np.concatenate([hist, a]) if h else a
+        ref = z[0]  # subtract a nearby value so the running sum stays small (precision over long runs)
+        c = np.empty((z.shape[0] + 1, 3))
+        c[0] = 0.0
+        np.cumsum(z - ref, axis=0, out=c[1:])
+        end = np.arange(h + 1, h + a.shape[0] + 1)
+        start = np.maximum(0, end - n)
+        count = end - start
+        out = (c[end] - c[start]) / count[:, None] + ref
+        self._hist = z[-(n - 1):].copy() if n > 1 else hist
+        return out, count
+
+    def update(self, batch: SampleBatch) -> TiltBatch:
+        """Angles for every sample of ``batch`` (one row per sample)."""
+        count0 = self._count
+        nrows = len(batch)
+        axes = self.info.accel_axes
+        if nrows == 0:
+            return _empty(batch, count0)
+        a = np.asarray(batch.accel_g, dtype=float)
+        if a.shape != (nrows, 3):
+            raise ValueError(f"sensor {self.info.chip} on {self.info.bus}: accel_g has shape {a.shape}, "
+                             f"expected ({nrows}, 3)")
+        if axes == 2:
+            a = a.copy()
+            a[:, 2] = 0.0  # the NaN z column must not enter the filters
+        if self._n > 1:
+            f, fill = self._average(a)
+        else:
+            f, fill = a, None
+        if self._alpha < 1.0:
+            y0 = f[0] if self._lp is None else self._lp
+            f = an5551.lowpass(f, self._alpha, y0)
+            self._lp = f[-1].copy()
+        self._count = count0 + nrows
+
+        up, norm = an5551.up_vector(f, axes)
+        ux, uy, uz = up[:, 0], up[:, 1], up[:, 2]
+        vxy = np.hypot(ux, uy)
+        if axes == 3:
+            phi = an5551.phi_3axis_deg(uz, vxy)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = np.degrees(self._sigma_f / norm)
+        else:
+            phi = an5551.tilt_asin_deg(vxy)  # eq. 6-7: asin(sqrt(X^2 + Y^2))
+            # radial error of asin(Vxy), at least the tangential one (sigma) near level
+            err = np.maximum(an5551.asin_error_deg(norm, self._sigma_f), math.degrees(self._sigma_f))
+        flags = self._flags(batch, a, norm, fill, nrows)
+        if fill is not None and fill[0] < self._n:
+            err = err * np.sqrt(self._n / fill)  # fewer samples averaged while settling
+        self._last_flags = ResultFlag(int(flags[-1]))
+        self._last_norm = float(norm[-1])
+        asin_x = an5551.pitch_deg(ux)  # eq. 3, 4 and 8 share asin(X): computed once, copied
+        return TiltBatch(
+            t=np.asarray(batch.t, dtype=float),
+            up=up,
+            pitch_deg=asin_x,
+            roll_deg=an5551.roll_deg(uy, uz),
+            inclination_deg=an5551.inclination_deg(uz, vxy),
+            theta_deg=asin_x.copy(),
+            psi_deg=an5551.psi_deg(uy),
+            phi_deg=phi,
+            tilt_asin_deg=asin_x.copy(),
+            tilt_acos_deg=an5551.tilt_acos_deg(uy),
+            tilt_atan_deg=an5551.tilt_atan_deg(ux, uy),
+            error_deg=err,
+            flags=flags,
+            temperature_c=float(batch.temperature_c),
+            first_count=count0,
+            mode=self.mode,
+        )
+
+    def _flags(self, batch: SampleBatch, a: np.ndarray, norm: np.ndarray, fill: np.ndarray | None,
+               nrows: int) -> np.ndarray:
+        flags = np.zeros(nrows, dtype=np.int64)
+        if fill is not None and fill[0] < self._n:
+            flags[fill < self._n] |= _SETTLING
+        if self.info.accel_axes == 3:
+            off = np.abs(norm - 1.0) > self._rest_tol
+        else:
+            off = norm > 1.0 + self._rest_tol
+        if off.any():
+            flags[off] |= _NOT_AT_REST
+        bflags = int(batch.flags)
+        pending = self._pending
+        if not (bflags & _CARRIED_BATCH_BITS) and not any(pending.values()):
+            return flags
+        rows = np.arange(nrows)
+        settle = self._settle
+        for bf, rf in _BATCH_TO_RESULT_INT:
+            hit: np.ndarray | None = None
+            if bf & bflags:
+                hit = np.ones(nrows, dtype=bool)
+                if bf == _ACCEL_SATURATED:
+                    rail = self._saturated_rows(a)
+                    if rail.any():  # the driver's words were at the rail on these rows
+                        hit = rail
+            left = pending[rf]
+            if hit is None and left == 0:
+                continue
+            # a row is affected while an affected sample is still in its filter memory
+            if hit is not None:
+                last = np.maximum.accumulate(np.where(hit, rows, -settle - 1))
+                mark = rows - last < settle
+                tail = settle - (nrows - last[-1])  # rows of the next batches still affected
+            else:
+                mark = np.zeros(nrows, dtype=bool)
+                tail = 0
+            mark |= rows < left
+            flags[mark] |= rf
+            pending[rf] = int(max(0, left - nrows, tail))
+        return flags
+
+    def _saturated_rows(self, a: np.ndarray) -> np.ndarray:
+        """Rows with an axis at the full-scale rail (within one LSB)."""
+        fs = self.info.accel_full_scale_g - self.info.accel_sensitivity_g_per_lsb * 1.5
+        cols = a[:, : self.info.accel_axes]
+        return np.any(np.abs(cols) >= fs, axis=1)
+
+
+def _empty(batch: SampleBatch, count: int, mode: str = "static") -> TiltBatch:
+    z = np.zeros(0)
+    return TiltBatch(t=z, up=np.zeros((0, 3)), pitch_deg=z, roll_deg=z, inclination_deg=z, theta_deg=z,
+                     psi_deg=z, phi_deg=z, tilt_asin_deg=z, tilt_acos_deg=z, tilt_atan_deg=z, error_deg=z,
+                     flags=np.zeros(0, dtype=np.int64), temperature_c=float(batch.temperature_c),
+                     first_count=count, mode=mode)

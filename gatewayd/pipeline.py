@@ -1,0 +1,99 @@
+"""The processing pipeline the daemon and `gatewayd replay` share: calibration -> estimator.
+
+Pure computation (no I/O, no asyncio): a `SampleBatch` in, a `TiltBatch` out. The daemon owns the
+driver and the outputs; when the sensor fails it publishes `fault_result(...)` instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import importlib.util
+import math
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+
+from gatewayd.calibration.stage import CalibrationStage
+from gatewayd.config.schema import Config, EstimatorSettings
+from gatewayd.estimators.result import ANGLE_FIELDS, ResultFlag, TiltBatch
+from gatewayd.estimators.static import StaticTilt
+from gatewayd.sensors.base import SampleBatch, SensorInfo
+
+DYNAMIC_MODULE = "gatewayd.estimators.dynamic"
+
+
+class Estimator(Protocol):
+    """What the pipeline needs of an estimator (StaticTilt, DynamicTilt)."""
+
+    def update(self, batch: SampleBatch) -> TiltBatch: ...
+
+    def reset(self) -> None: ...
+
+
+def make_estimator(settings: EstimatorSettings, info: SensorInfo) -> Estimator:
+    """The estimator ``settings.mode`` names: StaticTilt, or DynamicTilt (EKF) imported lazily, so a
+    build without it still runs static mode."""
+    if settings.mode == "static":
+        return StaticTilt(settings, info)
+    if settings.mode == "dynamic":
+        if importlib.util.find_spec(DYNAMIC_MODULE) is None:
+            raise NotImplementedError(
+                f"dynamic tilt (EKF) is not available yet: module {DYNAMIC_MODULE} is missing; "
+                "set estimator.mode = \"static\"")
+        if not info.has_gyro:
+            raise ValueError(f"estimator.mode = \"dynamic\" needs a gyro, and sensor.chip = \"{info.chip}\" "
+                             "has none: use estimator.mode = \"static\" or an ISM330DHCX")
+        module = importlib.import_module(DYNAMIC_MODULE)
+        # DynamicTilt takes its own settings: the nested [estimator.dynamic] section when the schema
+        # has it, else the module's defaults.
+        dyn = getattr(settings, "dynamic", None)
+        if dyn is None:
+            dyn = module.DynamicTiltSettings()
+        return module.DynamicTilt(dyn, info)
+    raise ValueError(f"estimator.mode = {settings.mode!r}: expected \"static\" or \"dynamic\"")
+
+
+class Pipeline:
+    """calibration -> estimator, with the calibration stage's flags on every result row."""
+
+    def __init__(self, config: Config, info: SensorInfo, *, mode: str | None = None,
+                 calibration: CalibrationStage | None = None) -> None:
+        settings = config.estimator
+        if mode is not None and mode != settings.mode:
+            settings = dataclasses.replace(settings, mode=mode)
+        self.config = config
+        self.info = info
+        self.settings = settings
+        self.calibration = calibration or CalibrationStage(info=info)
+        self.estimator = make_estimator(settings, info)
+
+    @property
+    def mode(self) -> str:
+        return self.settings.mode
+
+    def update(self, batch: SampleBatch) -> TiltBatch:
+        result = self.estimator.update(self.calibration.update(batch))
+        extra = int(self.calibration.flags)
+        if extra and len(result):
+            result = dataclasses.replace(result, flags=result.flags | extra)
+        return result
+
+    def reset(self) -> None:
+        """After a sensor re-open: the estimator settles again."""
+        self.estimator.reset()
+
+
+def fault_result(t: float | Sequence[float] | np.ndarray, count: int,
+                 flags: ResultFlag = ResultFlag.SENSOR_FAULT, *, mode: str = "static",
+                 temperature_c: float = math.nan) -> TiltBatch:
+    """An invalid result (NaN angles, SENSOR_FAULT set) at the times ``t``, for outputs during a fault."""
+    tt = np.atleast_1d(np.asarray(t, dtype=float))
+    n = tt.shape[0]
+    nan = np.full(n, math.nan)
+    angles = {name: nan.copy() for name in ANGLE_FIELDS}
+    return TiltBatch(
+        t=tt, up=np.full((n, 3), math.nan), error_deg=nan.copy(),
+        flags=np.full(n, int(flags | ResultFlag.SENSOR_FAULT), dtype=np.int64),
+        temperature_c=float(temperature_c), first_count=int(count), mode=mode, **angles)

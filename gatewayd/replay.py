@@ -1,0 +1,281 @@
+"""`gatewayd replay`: a recorded CSV through the same pipeline as the daemon (calibration -> estimator).
+
+IN: a header row, then one sample per row. Columns (names case-insensitive, any order; other
+columns, e.g. ground truth, are ignored): ``t`` (s, strictly increasing), ``ax``, ``ay`` (g),
+``az`` (g; absent = a 2-axis sensor), optionally ``gx``, ``gy``, ``gz`` (dps, all three or none) and
+``temp`` (degrees C).
+
+OUT: ``t, pitch_deg, roll_deg, inclination_deg, up_x, up_y, up_z, valid``, then ``theta_deg, psi_deg,
+phi_deg, tilt_asin_deg, tilt_acos_deg, tilt_atan_deg, error_deg, flags`` (ResultFlag bits), and in
+dynamic mode ``qw, qx, qy, qz, gyro_bias_x_dps, gyro_bias_y_dps, gyro_bias_z_dps``.
+
+The sensor is described by the config's sensor section (chip, full scale, LPF2) and by the file
+itself: the ODR is 1 / median sample interval of the first chunk, the axis count comes from the
+columns. Rows are read and processed in chunks, so a file of any length runs in bounded memory.
+As the driver would, the replay marks batches: ACCEL_SATURATED where a reading reaches the full
+scale, TIMESTAMP_GAP on the first sample after an interval of more than 1.5 sample periods, and
+TEMPERATURE_RANGE outside the chips' -40..105 degrees C.
+
+Bad input raises `ReplayError` (a ValueError) naming the file, line and column; the CLI prints it
+and exits 2. The output is written to a temporary file beside the target and renamed at the end,
+so a failed replay leaves no partial output behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import itertools
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from operator import itemgetter
+from pathlib import Path
+from typing import NoReturn, TextIO
+
+import numpy as np
+
+from gatewayd.config.schema import Config
+from gatewayd.estimators.result import TiltBatch
+from gatewayd.pipeline import Pipeline
+from gatewayd.sensors import registers as regs
+from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
+
+CHUNK_ROWS = 50_000
+GAP_PERIODS = 1.5  # an interval longer than this many sample periods is a timestamp gap (as the driver)
+OPERATING_TEMPERATURE_C = (-40.0, 105.0)  # both chips (shared/reference/sensors.md section 6)
+
+OUT_COLUMNS = ("t", "pitch_deg", "roll_deg", "inclination_deg", "up_x", "up_y", "up_z", "valid",
+               "theta_deg", "psi_deg", "phi_deg", "tilt_asin_deg", "tilt_acos_deg", "tilt_atan_deg",
+               "error_deg", "flags")
+DYNAMIC_COLUMNS = ("qw", "qx", "qy", "qz", "gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps")
+_FMT = {"t": "%.9f", "valid": "%d", "flags": "%d", "error_deg": "%.6g", "up_x": "%.9f", "up_y": "%.9f",
+        "up_z": "%.9f"}
+_DEFAULT_FMT = "%.6f"
+
+
+class ReplayError(ValueError):
+    """Bad replay input: the message names the file, line and column."""
+
+
+def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None = None) -> int:
+    """Replay ``in_path`` into ``out_path``; returns 0 (raises ReplayError on bad input)."""
+    in_path, out_path = Path(in_path), Path(out_path)
+    if in_path.resolve() == out_path.resolve():
+        raise ReplayError(f"{out_path}: the output would overwrite the input")
+    try:
+        fh = open(in_path, newline="", encoding="utf-8")  # noqa: SIM115 (closed in finally)
+    except OSError as exc:
+        raise ReplayError(f"{in_path}: cannot read: {exc.strerror or exc}") from None
+    tmp_name = None
+    try:
+        reader = _CsvReader(fh, in_path)
+        chunks = reader.chunks()
+        first = next(chunks, None)
+        if first is None or len(first.t) < 2:
+            raise ReplayError(f"{in_path}: needs at least 2 samples to derive the sampling rate")
+        info = sensor_info(config, in_path, first.t, reader.axes, reader.has_gyro)
+        pipeline = Pipeline(config, info, mode=mode)
+        columns = OUT_COLUMNS + (DYNAMIC_COLUMNS if pipeline.mode == "dynamic" else ())
+        fmt = [_FMT.get(c, _DEFAULT_FMT) for c in columns]
+        fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
+            out.write(",".join(columns) + "\n")
+            period = 1.0 / info.odr_hz
+            last_t = -math.inf
+            for chunk in _chain(first, chunks):
+                for batch in _batches(chunk, info, period, last_t):
+                    res = pipeline.update(batch)
+                    _write(out, res, columns, fmt)
+                last_t = float(chunk.t[-1])
+        os.chmod(tmp_name, 0o644)
+        os.replace(tmp_name, out_path)
+        tmp_name = None
+        return 0
+    finally:
+        fh.close()
+        if tmp_name is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp_name)
+
+
+def sensor_info(config: Config, in_path: Path, t: np.ndarray, axes: int, has_gyro: bool) -> SensorInfo:
+    """The SensorInfo a replay runs with: config's sensor section plus the file's rate and axes."""
+    s = config.sensor
+    dt = float(np.median(np.diff(t)))
+    odr = 1.0 / dt
+    sens_g = next((mg * 1e-3 for rng, mg in regs.ACCEL_FS.get(s.chip, {}).values()
+                   if rng == s.accel_full_scale_g), s.accel_full_scale_g / 32768.0)
+    gyro_fs, gyro_sens = 0.0, 0.0
+    if has_gyro:
+        gyro_fs = s.gyro_full_scale_dps
+        gyro_sens = regs.GYRO_FS.get(gyro_fs, (0, gyro_fs / 32.768))[1] * 1e-3
+    return SensorInfo(chip=s.chip, bus=f"replay {in_path}", address=s.address, accel_axes=axes,
+                      has_gyro=has_gyro, odr_hz=odr, accel_full_scale_g=s.accel_full_scale_g,
+                      accel_sensitivity_g_per_lsb=sens_g, gyro_full_scale_dps=gyro_fs,
+                      gyro_sensitivity_dps_per_lsb=gyro_sens, lpf2_divisor=s.lpf2_divisor)
+
+
+# --- reading ------------------------------------------------------------------------------------
+
+class _Chunk:
+    __slots__ = ("accel", "gyro", "lines", "t", "temp")
+
+    def __init__(self, t: np.ndarray, accel: np.ndarray, gyro: np.ndarray | None, temp: np.ndarray | None,
+                 lines: np.ndarray) -> None:
+        self.t, self.accel, self.gyro, self.temp, self.lines = t, accel, gyro, temp, lines
+
+
+class _CsvReader:
+    """Header check, then chunks of parsed rows with their line numbers for messages."""
+
+    def __init__(self, fh: TextIO, path: Path) -> None:
+        self.path = path
+        self._reader = csv.reader(fh)
+        header = None
+        for row in self._reader:
+            if any(cell.strip() for cell in row):
+                header = [c.strip().lower() for c in row]
+                break
+        if header is None:
+            raise ReplayError(f"{path}: empty file (expected a header row: "
+                              "t, ax, ay[, az, gx, gy, gz, temp])")
+        self._header_line = self._reader.line_num
+        seen: dict[str, int] = {}
+        for i, name in enumerate(header):
+            if name in seen and name:
+                raise ReplayError(f"{path}:{self._header_line}: column {name!r} appears twice "
+                                  f"(columns {seen[name] + 1} and {i + 1})")
+            seen[name] = i
+        self.ncols = len(header)
+        for need in ("t", "ax", "ay"):
+            if need not in seen:
+                raise ReplayError(f"{path}:{self._header_line}: missing column {need!r} "
+                                  f"(header: {', '.join(header)})")
+        self.axes = 3 if "az" in seen else 2
+        gyro = [g for g in ("gx", "gy", "gz") if g in seen]
+        if gyro and len(gyro) != 3:
+            missing = [g for g in ("gx", "gy", "gz") if g not in seen]
+            raise ReplayError(f"{path}:{self._header_line}: gyro columns need all of gx, gy, gz; "
+                              f"missing {', '.join(missing)}")
+        self.has_gyro = bool(gyro)
+        self.names = ["t", "ax", "ay"] + (["az"] if self.axes == 3 else []) + gyro \
+            + (["temp"] if "temp" in seen else [])
+        self._idx = [seen[n] for n in self.names]
+        self._get = itemgetter(*self._idx)
+
+    def chunks(self) -> Iterator[_Chunk]:
+        rows: list[tuple[str, ...]] = []
+        lines: list[int] = []
+        prev_t = -math.inf
+        prev_line = self._header_line
+        for row in self._reader:
+            if len(row) != self.ncols:
+                if not any(cell.strip() for cell in row):
+                    continue  # blank line
+                raise ReplayError(f"{self.path}:{self._reader.line_num}: expected {self.ncols} columns "
+                                  f"as in the header, found {len(row)}")
+            rows.append(self._get(row))
+            lines.append(self._reader.line_num)
+            if len(rows) >= CHUNK_ROWS:
+                chunk = self._parse(rows, lines, prev_t, prev_line)
+                prev_t, prev_line = float(chunk.t[-1]), lines[-1]
+                rows, lines = [], []
+                yield chunk
+        if rows:
+            yield self._parse(rows, lines, prev_t, prev_line)
+
+    def _parse(self, rows: list[tuple[str, ...]], lines: list[int], prev_t: float,
+               prev_line: int) -> _Chunk:
+        try:
+            data = np.array(rows, dtype=float)
+        except ValueError:
+            data = None
+        if data is None or data.ndim != 2:
+            self._raise_bad_cell(rows, lines)
+        bad = ~np.isfinite(data)
+        if bad.any():
+            r, c = np.argwhere(bad)[0]
+            raise ReplayError(f"{self.path}:{lines[r]}: column {self.names[c]!r}: {rows[r][c]!r} is not "
+                              "a finite number")
+        t = data[:, 0]
+        dt = np.diff(np.concatenate([[prev_t], t]))
+        nonincr = np.flatnonzero(dt <= 0.0)
+        if nonincr.size:
+            r = int(nonincr[0])
+            before = prev_t if r == 0 else t[r - 1]
+            before_line = prev_line if r == 0 else lines[r - 1]
+            raise ReplayError(f"{self.path}:{lines[r]}: column 't': {rows[r][0]!r} is not after "
+                              f"{before!r} (line {before_line}): time must strictly increase")
+        k = 3 + (self.axes == 3)
+        accel = np.full((len(rows), 3), math.nan)
+        accel[:, : self.axes] = data[:, 1:k]
+        gyro = data[:, k:k + 3] if self.has_gyro else None
+        temp = data[:, -1] if self.names[-1] == "temp" else None
+        return _Chunk(t, accel, gyro, temp, np.asarray(lines))
+
+    def _raise_bad_cell(self, rows: list[tuple[str, ...]], lines: list[int]) -> NoReturn:
+        for row, line in zip(rows, lines, strict=True):
+            for name, cell in zip(self.names, row, strict=True):
+                try:
+                    float(cell)
+                except ValueError:
+                    raise ReplayError(f"{self.path}:{line}: column {name!r}: {cell!r} is not a number") \
+                        from None
+        raise ReplayError(f"{self.path}: rows {lines[0]}-{lines[-1]} could not be read as numbers")
+
+
+def _chain(first: _Chunk, rest: Iterator[_Chunk]) -> Iterator[_Chunk]:
+    yield first
+    yield from rest
+
+
+# --- batching as the driver would ---------------------------------------------------------------
+
+def _batches(chunk: _Chunk, info: SensorInfo, period: float, last_t: float) -> Iterator[SampleBatch]:
+    """Split a chunk where the driver's batch flags would change: a gap sample is a batch of its own
+    with TIMESTAMP_GAP (the estimator carries the flag through its filter memory), and runs of
+    out-of-range temperature are batches with TEMPERATURE_RANGE."""
+    n = len(chunk.t)
+    dt = np.diff(np.concatenate([[last_t], chunk.t]))
+    gap = dt > GAP_PERIODS * period
+    gap[0] &= math.isfinite(last_t)
+    lo, hi = OPERATING_TEMPERATURE_C
+    hot = np.zeros(n, dtype=bool) if chunk.temp is None else (chunk.temp < lo) | (chunk.temp > hi)
+    sat = np.any(np.abs(chunk.accel[:, : info.accel_axes]) >= info.accel_full_scale_g, axis=1)
+    cuts = set(np.flatnonzero(gap).tolist()) | set((np.flatnonzero(gap) + 1).tolist())
+    cuts |= set((np.flatnonzero(np.diff(hot)) + 1).tolist())
+    bounds = sorted({0, n, *(c for c in cuts if 0 < c < n)})
+    for s, e in itertools.pairwise(bounds):
+        flags = BatchFlag.NONE
+        if gap[s]:
+            flags |= BatchFlag.TIMESTAMP_GAP
+        if hot[s]:
+            flags |= BatchFlag.TEMPERATURE_RANGE
+        if sat[s:e].any():
+            flags |= BatchFlag.ACCEL_SATURATED
+        temp = math.nan if chunk.temp is None else float(chunk.temp[e - 1])
+        yield SampleBatch(t=chunk.t[s:e], accel_g=chunk.accel[s:e],
+                          gyro_dps=None if chunk.gyro is None else chunk.gyro[s:e],
+                          temperature_c=temp, flags=flags, accel_axes=info.accel_axes)
+
+
+# --- writing ------------------------------------------------------------------------------------
+
+def _write(out: TextIO, res: TiltBatch, columns: tuple[str, ...], fmt: list[str]) -> None:
+    n = len(res)
+    if n == 0:
+        return
+    cols = {
+        "t": res.t, "up_x": res.up[:, 0], "up_y": res.up[:, 1], "up_z": res.up[:, 2],
+        "valid": res.valid.astype(float), "flags": res.flags.astype(float),
+    }
+    q = res.quaternion
+    b = res.gyro_bias_dps
+    for i, name in enumerate(("qw", "qx", "qy", "qz")):
+        cols[name] = q[:, i] if q is not None else np.full(n, math.nan)
+    for i, name in enumerate(("gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps")):
+        cols[name] = b[:, i] if b is not None else np.full(n, math.nan)
+    table = np.column_stack([cols[c] if c in cols else getattr(res, c) for c in columns])
+    np.savetxt(out, table, fmt=fmt, delimiter=",")
