@@ -66,7 +66,7 @@ class Trial:
 
     def segment(self, start_s: float, stop_s: float) -> Trial:
         """A time slice (for fast tests); the filter then starts wherever the slice starts."""
-        i0, i1 = (int(round(v * self.fs)) for v in (start_s, stop_s))
+        i0, i1 = (round(v * self.fs) for v in (start_s, stop_s))
         return Trial(self.name, self.fs, self.t[i0:i1] - self.t[i0], self.accel_g[i0:i1],
                      self.gyro_dps[i0:i1], self.up_ref[i0:i1], self.mask[i0:i1])
 

@@ -211,7 +211,6 @@ class DynamicTilt:
             | ~np.isfinite(anorm)
         da2 = np.where(np.isfinite(anorm), (anorm - 1.0) ** 2, 0.0)
         gap_dt = 1.5 * self._ts
-        flags0 = int(ResultFlag.DYNAMIC)
         first_flags = 0
         if batch.flags & BatchFlag.FIFO_OVERRUN or batch.dropped:
             first_flags |= int(ResultFlag.FIFO_OVERRUN)
@@ -256,8 +255,6 @@ class DynamicTilt:
                     self._n_gap += 1
                     if d > max_gap or d < 0.0:
                         # Unknown motion during the gap: restart the tilt from the accelerometer.
-                        self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
-                            yx, yy, yz, fx, fy, fz)
                         self._restart(ax, ay, az)
                         qw, qx, qy, qz = self._q
                         z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
@@ -265,7 +262,8 @@ class DynamicTilt:
                         d = 0.0
                     else:
                         # Bridged by the gyro (zero-order hold); the hold error grows with the gap.
-                        self._pending_tilt_var += (s.gyro_scale_error * math.sqrt(gn2_l[i]) * (d - self._ts)) ** 2 \
+                        held = d - self._ts
+                        self._pending_tilt_var += (s.gyro_scale_error * math.sqrt(gn2_l[i]) * held) ** 2 \
                             + (d * D2R) ** 2
             if sat_l[i]:
                 extra |= int(ResultFlag.SATURATED)
@@ -455,6 +453,12 @@ class DynamicTilt:
         self._noise_rad = noise
         # colored (low-passed) noise as white at the block rate with the same low-frequency density
         r = 2.0 * noise * noise * s.accel_lowpass_s / max(s_dt, 1e-9)
+        if not self._at_rest and not s.motion_bias:
+            # The low-passed measurement lags the tilt by ~ the low-pass time; feeding that lag into the
+            # bias (via the tilt-bias covariance) makes a delayed loop that can run away without rests.
+            for i in range(2):
+                for j in range(2, 5):
+                    P[i][j] = P[j][i] = 0.0
         S = 0.5 * (P[0][0] + P[1][1]) + r
         chi2 = (m0 * m0 + m1 * m1) / (2.0 * S)
         gate2 = s.innovation_gate ** 2

@@ -18,7 +18,7 @@ class DynamicTiltSettings:
     """Dynamic tilt: error-state Kalman filter on the gravity direction and the gyro bias."""
 
     accel_lowpass_s: float = setting(
-        4.5, unit="s", min=0.05, max=60.0,
+        3.5, unit="s", min=0.05, max=60.0,
         doc="Time constant of the 2nd-order low-pass applied to the accelerometer in the (almost "
             "inertial) earth frame before it corrects the tilt. Longer rejects sustained linear "
             "acceleration (vehicles, shaking) better but lets gyro errors live longer.")
@@ -27,11 +27,11 @@ class DynamicTiltSettings:
         doc="Time constant of the second, faster earth-frame low-pass, preferred while rotation "
             "dominates over external acceleration (gyro scale errors then matter more than leakage).")
     blend_ratio: float = setting(
-        0.8, unit="dps/mg", min=0.001, max=1000.0,
+        1.05, unit="dps/mg", min=0.001, max=1000.0,
         doc="Crossover of the fast/slow blend: rms rotation rate (dps) over rms(|a| - 1 g) (mg) at which "
             "both low-passes weigh equally; above it the fast one dominates.")
     blend_sharpness: float = setting(
-        4.0, unit="1", min=0.5, max=20.0,
+        6.0, unit="1", min=0.5, max=20.0,
         doc="Exponent of the blend around the crossover (larger = closer to a hard switch).")
     blend_tau_s: float = setting(
         5.0, unit="s", min=0.1, max=120.0,
@@ -65,7 +65,8 @@ class DynamicTiltSettings:
             "down-weighted (measurement noise inflated to the gate) and counted as rejections.")
     gyro_noise_dps: float = setting(
         0.01, unit="dps/sqrt(Hz)", min=0.0, max=10.0,
-        doc="Gyro rate noise density (ISM330DHCX datasheet: 5 mdps/sqrt(Hz)); drives tilt uncertainty growth.")
+        doc="Gyro rate noise density (ISM330DHCX datasheet: 5 mdps/sqrt(Hz)); drives tilt "
+            "uncertainty growth.")
     gyro_scale_error: float = setting(
         0.01, unit="1", min=0.0, max=0.5,
         doc="Relative gyro scale and cross-axis error; makes the tilt uncertainty grow with the rotation "
@@ -102,6 +103,11 @@ class DynamicTiltSettings:
         0.5, unit="dps", min=0.001, max=50.0,
         doc="Measurement noise of the at-rest gyro-bias update per correction step (smaller = faster "
             "bias learning at rest).")
+    motion_bias: bool = setting(
+        True,
+        doc="Also learn the gyro bias in motion through the tilt-bias covariance (off: at rest only). "
+            "The low-passed accelerometer lags the tilt, so without rests this loop can wander under "
+            "repeated shocks (see docs/fusion.md).")
     update_rate_hz: float = setting(
         30.0, unit="Hz", min=1.0, max=2000.0,
         doc="Rate of the Kalman correction (the gyro is integrated at every sample); like MotionDI's "

@@ -37,7 +37,7 @@ class ResultFlag(IntFlag):
     DYNAMIC = 0x0200  # informational: produced by the dynamic estimator
     TIMESTAMP_GAP = 0x0400
     STUCK = 0x0800
-    EXTERNAL_ACCEL = 0x1000  # dynamic mode: external (linear) acceleration detected, accelerometer down-weighted
+    EXTERNAL_ACCEL = 0x1000  # dynamic: external (linear) acceleration detected
     AT_REST = 0x2000  # dynamic mode: rest detected (gyro bias being learnt); informational
 
 

@@ -1,0 +1,309 @@
+"""Dynamic tilt accuracy and cost: gatewayd's DynamicTilt against VQF, imufusion and ahrs.
+
+One command (peers from benchmarks/requirements-fusion.txt; this script installs nothing):
+
+    pip install -r benchmarks/requirements-fusion.txt
+    nice -n 10 python benchmarks/fusion.py            # all BROAD trials + emulator scenarios
+    python benchmarks/fusion.py --trials 15 24 --no-emulator
+
+Inclination error per sample = angle between the estimated and the true up vector (benchmarks/broad.py).
+BROAD: 21 trials in ../shared/data/imu/broad, evaluated in the movement phase (BROAD's rule). Emulator:
+ISM330DHCX physics with a seeded "typical" error model (gatewayd.emulator.physics) on vehicle, 50 Hz
+vibration, shocks and a solar tracker with wind bumps, evaluated after a 10 s start-up.
+Prints per trial and per group RMSE / p95 / max and µs per sample; writes docs/fusion.json and
+docs/fusion.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.broad import (  # noqa: E402
+    GROUPS,
+    error_stats,
+    inclination_error_deg,
+    load_trial,
+    trial_paths,
+    up_from_quat,
+)
+from gatewayd.estimators.dynamic import DynamicTilt  # noqa: E402
+from gatewayd.estimators.dynamic_settings import DynamicTiltSettings  # noqa: E402
+from gatewayd.sensors.base import SampleBatch, SensorInfo  # noqa: E402
+
+G = 9.81
+
+
+@dataclass
+class Case:
+    name: str
+    group: str
+    fs: float
+    t: np.ndarray
+    accel_g: np.ndarray
+    gyro_dps: np.ndarray
+    up_ref: np.ndarray
+    mask: np.ndarray
+
+
+# ----------------------------------------------------------------------------- filters
+def run_ours(c: Case) -> np.ndarray:
+    info = SensorInfo(chip="ism330dhcx", bus="benchmark", address=0x6B, accel_axes=3, has_gyro=True,
+                      odr_hz=c.fs, accel_full_scale_g=16.0, accel_sensitivity_g_per_lsb=0.488e-3,
+                      gyro_full_scale_dps=4000.0, gyro_sensitivity_dps_per_lsb=0.14)
+    f = DynamicTilt(DynamicTiltSettings(), info)
+    # FIFO-sized batches, as the daemon feeds it (the result does not depend on the chunking)
+    ups = []
+    step = 64
+    for i in range(0, len(c.t), step):
+        sl = slice(i, i + step)
+        ups.append(f.update(SampleBatch(t=c.t[sl], accel_g=c.accel_g[sl], gyro_dps=c.gyro_dps[sl])).up)
+    return np.concatenate(ups)
+
+
+def run_vqf(c: Case) -> np.ndarray:
+    from vqf import VQF
+    v = VQF(1.0 / c.fs)
+    out = v.updateBatch(np.ascontiguousarray(np.radians(c.gyro_dps)), np.ascontiguousarray(c.accel_g * G))
+    return up_from_quat(out["quat6D"])
+
+
+def run_imufusion(c: Case) -> np.ndarray:
+    """x-io Fusion with acceleration rejection (10 deg, 5 s), 2000 dps range and its Bias (gyro offset)."""
+    import imufusion
+    s = imufusion.AhrsSettings(sample_rate=c.fs)
+    s.acceleration_rejection = 10.0
+    s.rejection_timeout = 5.0
+    s.gyroscope_range = 2000.0
+    ahrs = imufusion.Ahrs()
+    ahrs.set_settings(s)
+    bias = imufusion.Bias()
+    bias.set_settings(imufusion.BiasSettings(sample_rate=c.fs))
+    q = np.empty((len(c.t), 4))
+    for i in range(len(c.t)):
+        ahrs.update_no_magnetometer(bias.update(c.gyro_dps[i]), c.accel_g[i])
+        q[i] = ahrs.get_quaternion()
+    return up_from_quat(q)
+
+
+def _ahrs_loop(filt, c: Case, q0: np.ndarray, uses_rate: bool) -> np.ndarray:
+    gyr = np.radians(c.gyro_dps)
+    acc = c.accel_g * G
+    q = np.empty((len(c.t), 4))
+    qi = q0
+    for i in range(len(c.t)):
+        qi = (filt.updateIMU(qi, gyr=gyr[i], acc=acc[i]) if uses_rate
+              else filt.update(qi, gyr=gyr[i], acc=acc[i]))
+        q[i] = qi
+    return up_from_quat(q)
+
+
+def _q_from_acc(a: np.ndarray) -> np.ndarray:
+    from gatewayd.estimators.dynamic import _quat_from_accel
+    return np.array(_quat_from_accel(*a))
+
+
+def run_madgwick(c: Case) -> np.ndarray:
+    from ahrs.filters import Madgwick
+    return _ahrs_loop(Madgwick(frequency=c.fs), c, _q_from_acc(c.accel_g[0]), True)
+
+
+def run_mahony(c: Case) -> np.ndarray:
+    from ahrs.filters import Mahony
+    return _ahrs_loop(Mahony(frequency=c.fs), c, _q_from_acc(c.accel_g[0]), True)
+
+
+def run_ekf(c: Case) -> np.ndarray:
+    from ahrs.filters import EKF
+    return _ahrs_loop(EKF(frequency=c.fs), c, _q_from_acc(c.accel_g[0]), False)
+
+
+FILTERS: dict[str, Callable[[Case], np.ndarray]] = {
+    "gatewayd": run_ours,
+    "vqf": run_vqf,
+    "imufusion": run_imufusion,
+    "madgwick": run_madgwick,
+    "mahony": run_mahony,
+    "ahrs_ekf": run_ekf,
+}
+
+
+# ----------------------------------------------------------------------------- data
+def broad_cases(prefixes: list[str]) -> list[Case]:
+    out = []
+    for p in trial_paths():
+        if prefixes and not any(p.name.startswith(x.zfill(2) + "_") for x in prefixes):
+            continue
+        tr = load_trial(p)
+        out.append(Case(tr.name, "BROAD " + tr.group, tr.fs, tr.t, tr.accel_g, tr.gyro_dps, tr.up_ref,
+                        tr.mask))
+    return out
+
+
+def emulator_cases(duration_s: float = 120.0, odr_hz: float = 416.0) -> list[Case]:
+    """ISM330DHCX physics + seeded typical error model; truth from the scenario."""
+    try:
+        from gatewayd.emulator import motion
+        from gatewayd.emulator.errors import ErrorModel
+        from gatewayd.emulator.physics import SensorPhysics
+    except ImportError as exc:  # pragma: no cover - emulator not landed
+        print(f"emulator scenarios skipped: {exc}")
+        return []
+
+    @dataclass(frozen=True)
+    class Shocks(motion.PoseScenario):
+        """Fixed tilted pose hit by 10 g shocks (one 10 ms sine period, push and stop) every 0.7 s."""
+
+        pitch_deg: float = 12.0
+        roll_deg: float = -20.0
+        peak_g: float = 10.0
+
+        def rotation(self, t: np.ndarray) -> np.ndarray:
+            return np.broadcast_to(motion.pose_matrix(self.pitch_deg, self.roll_deg), (t.shape[0], 3, 3))
+
+        def angular_rate_dps(self, t: np.ndarray) -> np.ndarray:
+            return np.zeros((t.shape[0], 3))
+
+        def linear_accel_world_g(self, t: np.ndarray) -> np.ndarray:
+            ph = np.mod(t, 0.7)
+            pulse = np.where(ph < 0.01, np.sin(2.0 * np.pi * ph / 0.01), 0.0)  # push, stop
+            d = np.array([0.6, 0.3, 0.74])
+            return self.peak_g * pulse[:, None] * (d / np.linalg.norm(d))[None, :]
+
+    scenarios = {
+        "vehicle (braking, cornering, bumps)": motion.Vehicle(grade_deg=3.0),
+        "vibration 50 Hz 0.25 g": motion.Vibration(pitch_deg=10.0, roll_deg=5.0),
+        "shocks 10 g": Shocks(),
+        "solar tracker + wind bumps": motion.SolarTrackerDay(time_scale=720.0, start_h=6.0, wind_deg=1.5),
+    }
+    out = []
+    t = np.arange(int(duration_s * odr_hz)) / odr_hz
+    for i, (name, scn) in enumerate(scenarios.items()):
+        # accelerometer as after calibration (noise only), gyro as a typical device off the reel (bias,
+        # scale, noise): accelerometer offsets would floor every filter alike at ~2 deg and are the
+        # calibration stage's job, not the fusion's
+        typ = ErrorModel.typical("ism330dhcx", seed=7 + i)
+        model = ErrorModel.ideal("ism330dhcx").replace(
+            **{f"gyro_{k}": getattr(typ.gyro, k) for k in ("bias_dps", "sensitivity_error", "cross_axis")})
+        phys = SensorPhysics(scn, model, seed=7 + i)
+        s = phys.sample(t, odr_hz)
+        truth = phys.truth(t)
+        mask = t >= 10.0
+        out.append(Case(name, "emulator", odr_hz, t, s.accel_g, s.gyro_dps, truth.up, mask))
+    return out
+
+
+# ----------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", nargs="*", default=[], help="BROAD trial numbers (default: all)")
+    ap.add_argument("--no-emulator", action="store_true")
+    ap.add_argument("--filters", nargs="*", default=list(FILTERS), choices=list(FILTERS))
+    ap.add_argument("--out", type=Path, default=ROOT / "docs")
+    args = ap.parse_args(argv)
+
+    missing = []
+    for mod in ("vqf", "imufusion", "ahrs"):
+        try:
+            __import__(mod)
+        except ImportError:
+            missing.append(mod)
+    if missing:
+        print(f"missing peers {missing}: pip install -r {ROOT / 'benchmarks/requirements-fusion.txt'}",
+              file=sys.stderr)
+        return 2
+
+    cases = broad_cases(args.trials)
+    if not cases:
+        print("no BROAD trials found (expected <repo>/../shared/data/imu/broad or $GATEWAYD_BROAD_DIR)")
+    if not args.no_emulator:
+        cases += emulator_cases()
+    names = args.filters
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    curves: dict[str, dict[str, list[float]]] = {}
+    print(f"{'case':40s} " + " ".join(f"{n:>22s}" for n in names))
+    print(f"{'':40s} " + " ".join(f"{'rmse/p95/max  us':>22s}" for _ in names))
+    for c in cases:
+        row = {}
+        for n in names:
+            t0 = time.perf_counter()
+            up = FILTERS[n](c)
+            us = 1e6 * (time.perf_counter() - t0) / len(c.t)
+            st = error_stats(inclination_error_deg(up, c.up_ref), c.mask)
+            st["us_per_sample"] = us
+            row[n] = st
+        results[c.name] = {"group": c.group, **row}  # type: ignore[dict-item]
+        print(f"{c.name[:40]:40s} " + " ".join(
+            f"{row[n]['rmse']:5.2f}/{row[n]['p95']:5.2f}/{row[n]['max']:5.1f} {row[n]['us_per_sample']:5.1f}"
+            for n in names), flush=True)
+        curves[c.name] = {n: [row[n]["rmse"]] for n in names}
+
+    # per group and overall (BROAD: mean of per-trial RMSE, BROAD style)
+    summary: dict[str, dict[str, dict[str, float]]] = {}
+    groups = sorted({v["group"] for v in results.values()}, key=lambda g: (g == "emulator", g))
+    for g in [*groups, "BROAD all"]:
+        members = [v for v in results.values() if (v["group"] == g or (g == "BROAD all" and
+                                                                        str(v["group"]).startswith("BROAD")))]
+        if not members:
+            continue
+        summary[g] = {}
+        for n in names:
+            r = [m[n]["rmse"] for m in members]
+            summary[g][n] = {"mean_rmse": float(np.mean(r)), "worst_rmse": float(np.max(r)),
+                             "max": float(np.max([m[n]["max"] for m in members])),
+                             "us_per_sample": float(np.mean([m[n]["us_per_sample"] for m in members]))}
+    print("\nper group: mean per-trial RMSE (worst trial RMSE) [max], us/sample")
+    for g, row in summary.items():
+        cells = [f"{row[n]['mean_rmse']:5.2f} ({row[n]['worst_rmse']:5.2f}) [{row[n]['max']:5.1f}] "
+                 f"{row[n]['us_per_sample']:5.1f}" for n in names]
+        print(f"{g:40s} " + " ".join(cells))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    doc = {"filters": names, "settings": {k: getattr(DynamicTiltSettings(), k)
+                                         for k in DynamicTiltSettings.__dataclass_fields__},
+           "cases": results, "groups": summary,
+           "groups_broad": {g: list(v) for g, v in GROUPS.items()}}
+    (args.out / "fusion.json").write_text(json.dumps(doc, indent=1, default=float))
+    _plot(summary, names, args.out / "fusion.png")
+    print(f"\nwrote {args.out / 'fusion.json'} and {args.out / 'fusion.png'}")
+    return 0
+
+
+def _plot(summary: dict[str, dict[str, dict[str, float]]], names: list[str], path: Path) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib missing: no plot")
+        return
+    groups = list(summary)
+    x = np.arange(len(groups))
+    w = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(12, 5))
+    for i, n in enumerate(names):
+        vals = [summary[g][n]["mean_rmse"] for g in groups]
+        ax.bar(x + (i - (len(names) - 1) / 2) * w, vals, w, label=n)
+    ax.set_xticks(x, [g.replace("BROAD ", "BROAD\n") for g in groups], fontsize=8)
+    ax.set_yscale("log")
+    ax.set_ylabel("inclination RMSE, mean over trials [deg] (log)")
+    ax.set_title("Dynamic tilt: gatewayd DynamicTilt vs open 6D filters (causal, one parameter set)")
+    ax.grid(axis="y", which="both", alpha=0.3)
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
