@@ -87,11 +87,18 @@ class _Worker:
             with contextlib.suppress(RuntimeError):  # loop closed: nobody waits any more
                 loop.call_soon_threadsafe(_settle, fut, res, exc)
 
-    async def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+    async def call(self, fn: Callable[..., Any], *args: Any, timeout: float | None = None) -> Any:
+        """``fn(*args)`` on the thread; TimeoutError after ``timeout`` s (the call itself goes on)."""
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
+        # a timer on the future, not asyncio.wait_for: no extra task per call at 50 calls/s
+        handle = None if timeout is None else loop.call_later(timeout, _settle, fut, None, TimeoutError())
         self._q.put((loop, fut, fn, args))
-        return await fut
+        try:
+            return await fut
+        finally:
+            if handle is not None:
+                handle.cancel()
 
     def close(self) -> None:
         self._q.put(None)
@@ -331,7 +338,8 @@ class Daemon:
         self.exit_code = 0
         self._worker = _Worker("gatewayd-sensor")
         self._stop = asyncio.Event()
-        self._wake = asyncio.Event()  # interrupts the sensor task's sleeps (stop, reload)
+        self._woken = False  # set by stop/reload: the sensor task's sleeps return early
+        self._sleeper: asyncio.Future[Any] | None = None
         self._restart_sensor = False
         self._reload_lock = asyncio.Lock()
         self._last_sample_wall = time.monotonic()
@@ -372,7 +380,7 @@ class Daemon:
         if not self._stop.is_set():
             log.info("stopping")
             self._stop.set()
-            self._wake.set()
+            self._wake_up()
 
     def request_reload(self) -> None:
         self._spawn(self.reload(), "reload")
@@ -437,11 +445,22 @@ class Daemon:
         return poll, timeout
 
     async def _sleep(self, seconds: float) -> None:
-        """Sleep, but return early on stop or a sensor restart."""
-        if seconds <= 0 or self._wake.is_set():
+        """Sleep, but return early on stop or a sensor restart (a bare timer: no task per poll)."""
+        if seconds <= 0 or self._woken:
             return
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._wake.wait(), seconds)
+        loop = asyncio.get_running_loop()
+        fut = self._sleeper = loop.create_future()
+        handle = loop.call_later(seconds, _settle, fut, None, None)
+        try:
+            await fut
+        finally:
+            handle.cancel()
+            self._sleeper = None
+
+    def _wake_up(self) -> None:
+        self._woken = True
+        if self._sleeper is not None:
+            _settle(self._sleeper, None, None)
 
     async def _sensor_main(self) -> None:
         try:
@@ -455,7 +474,7 @@ class Daemon:
         backoff = self.config.daemon.recovery_backoff_s
         failed_opens = 0
         while not self._stop.is_set():
-            self._wake.clear()
+            self._woken = False
             self._restart_sensor = False
             self.stats.open_attempts += 1
             try:
@@ -493,7 +512,7 @@ class Daemon:
         settings = self.config.sensor
         worker = self._worker
         try:
-            driver, info = await asyncio.wait_for(worker.call(self._open_blocking, settings), OPEN_TIMEOUT_S)
+            driver, info = await worker.call(self._open_blocking, settings, timeout=OPEN_TIMEOUT_S)
         except TimeoutError:
             self._replace_worker()
             raise SensorIOError(f"sensor open did not finish within {OPEN_TIMEOUT_S:g} s (bus hung?)",
@@ -528,7 +547,7 @@ class Daemon:
         if driver is None:
             return
         try:
-            await asyncio.wait_for(self._worker.call(driver.close), STOP_TIMEOUT_S)
+            await self._worker.call(driver.close, timeout=STOP_TIMEOUT_S)
         except TimeoutError:
             self._replace_worker()
             log.warning("sensor close did not return within %g s; abandoned", STOP_TIMEOUT_S)
@@ -562,8 +581,8 @@ class Daemon:
             if verify:
                 next_verify = t0 + VERIFY_INTERVAL_S
             try:
-                batch, tb = await asyncio.wait_for(
-                    self._worker.call(self._step, driver, self.pipeline, verify), timeout + 1.0)
+                batch, tb = await self._worker.call(self._step, driver, self.pipeline, verify,
+                                                    timeout=timeout + 1.0)
             except TimeoutError:
                 self._replace_worker()
                 raise _Stale(f"sensor read did not return within {timeout + 1.0:.2f} s (bus hung?)") from None
@@ -642,7 +661,7 @@ class Daemon:
                 check_state_dir(new.gateway.state_dir)
         if "sensor" in changed:
             self._restart_sensor = True  # the sensor task closes and re-opens, with a new pipeline
-            self._wake.set()
+            self._wake_up()
         elif _pipeline_changes(old, new) and self.info is not None:
             from gatewayd.pipeline import Pipeline
 

@@ -11,6 +11,7 @@ import math
 import os
 import queue
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -260,7 +261,8 @@ def load(text: str) -> Config:
 
 
 async def start(cfg: Config, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]:
-    d = Daemon(cfg, None, notifier=Notifier(env={}), **kw)
+    kw.setdefault("notifier", Notifier(env={}))
+    d = Daemon(cfg, None, **kw)
     task = asyncio.create_task(d.run(install_signals=False))
     await asyncio.wait_for(d.ready.wait(), 5.0)
     return d, task
@@ -371,14 +373,16 @@ async def test_disconnect_flags_outputs_at_once_and_recovers(tmp_path: Path,
     assert await stop(d, task) == 0
 
 
-@pytest.mark.parametrize(("read_timeout_s", "flag", "within"), [
+@pytest.mark.parametrize(("read_timeout_s", "flag", "within", "reason"), [
     # read timeout 0.2 s of sensor time = 50 ms wall at speed 4, floored at 0.1 s: STALE comes first
-    (0.2, ResultFlag.STALE, 0.5),
+    (0.2, ResultFlag.STALE, 0.5, "no sample for"),
     # read timeout 30 s: the once-a-second verify_configuration() finds the reset registers
-    (30.0, ResultFlag.SENSOR_FAULT, 1.6),
+    (30.0, ResultFlag.SENSOR_FAULT, 1.6, "register"),
 ])
-async def test_brownout_is_caught_and_recovered(tmp_path: Path, read_timeout_s: float, flag: ResultFlag,
-                                                within: float) -> None:
+async def test_brownout_is_caught_and_recovered(tmp_path: Path, caplog: pytest.LogCaptureFixture,
+                                                read_timeout_s: float, flag: ResultFlag, within: float,
+                                                reason: str) -> None:
+    caplog.set_level(logging.INFO, logger="gatewayd")
     out = Collect()
     keep = KeepBus()
     cfg = load(config_text(tmp_path, odr=104, speed=4.0).replace(
@@ -391,4 +395,43 @@ async def test_brownout_is_caught_and_recovered(tmp_path: Path, read_timeout_s: 
     n1 = len(out.results)
     await wait_until(lambda: any(r.valid for r in out.results[n1:]), 2.0, "valid results after re-open")
     assert d.stats.faults == 1 and d.stats.recoveries == 1
+    fault_logs = [r.getMessage() for r in caplog.records if r.getMessage().startswith("sensor fault:")]
+    assert len(fault_logs) == 1 and reason in fault_logs[0], fault_logs
     assert await stop(d, task) == 0
+
+
+async def test_watchdog_pings_only_while_samples_are_fresh(tmp_path: Path) -> None:
+    path = str(tmp_path / "notify.sock")
+    sd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sd.bind(path)
+    sd.setblocking(False)
+
+    def pings() -> int:
+        n = 0
+        while True:
+            try:
+                n += sd.recv(4096) == b"WATCHDOG=1"
+            except BlockingIOError:
+                return n
+
+    keep = KeepBus()
+    notifier = Notifier(env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})  # a ping every 50 ms
+    cfg = load(config_text(tmp_path, odr=104, speed=4.0))
+    try:
+        d, task = await start(cfg, open_bus=keep, notifier=notifier, outputs=[])
+        pings()
+        await asyncio.sleep(0.5)
+        assert pings() >= 5  # ~10 in 0.5 s; half of them is slack for a busy machine
+        keep.bus.faults(cfg.sensor.address).disconnect()
+        await wait_until(lambda: d.fault is not None, 0.3, "fault")
+        pings()
+        await asyncio.sleep(0.5)
+        assert pings() == 0  # no fresh samples: systemd would restart us after WatchdogSec
+        keep.bus.faults(cfg.sensor.address).reconnect()
+        await wait_until(lambda: d.fault is None, 2.0, "recovery")
+        pings()
+        await asyncio.sleep(0.5)
+        assert pings() >= 5
+        assert await stop(d, task) == 0
+    finally:
+        sd.close()
