@@ -38,13 +38,13 @@ def make_estimator(settings: EstimatorSettings, info: SensorInfo) -> Estimator:
     if settings.mode == "static":
         return StaticTilt(settings, info)
     if settings.mode == "dynamic":
+        if not info.has_gyro:
+            raise ValueError(f"estimator.mode = \"dynamic\" needs a gyro, and sensor.chip = \"{info.chip}\" "
+                             "has none: use estimator.mode = \"static\" or an ISM330DHCX")
         if importlib.util.find_spec(DYNAMIC_MODULE) is None:
             raise NotImplementedError(
                 f"dynamic tilt (EKF) is not available yet: module {DYNAMIC_MODULE} is missing; "
                 "set estimator.mode = \"static\"")
-        if not info.has_gyro:
-            raise ValueError(f"estimator.mode = \"dynamic\" needs a gyro, and sensor.chip = \"{info.chip}\" "
-                             "has none: use estimator.mode = \"static\" or an ISM330DHCX")
         module = importlib.import_module(DYNAMIC_MODULE)
         # DynamicTilt takes its own settings: the nested [estimator.dynamic] section when the schema
         # has it, else the module's defaults.

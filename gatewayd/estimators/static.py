@@ -7,7 +7,7 @@ filters keep their state across batches, so the output does not depend on how th
 ``error_deg`` is the 1-sigma error of the tilt direction (the up vector) that the chip's noise
 predicts: noise density * sqrt(1.6 * BW) (eq. 13), reduced by the two filters, turned into an angle
 at the current pose. It is the error of pitch, theta, psi, phi and inclination; roll's own error is
-``error_deg / cos(pitch)`` (roll is undefined at pitch +-90), and the single-plane angles of an
+``error_deg / cos(pitch)`` on 3 axes (roll is undefined at pitch +-90), and the single-plane angles of an
 upright 2-axis sensor are better than it (tilt_atan: sigma / Vxy).
 
 Flags: SETTLING until the averaging window is full (after start or `reset`); NOT_AT_REST when the
