@@ -166,6 +166,7 @@ class Lsm6dsxChip:
         self.readonly_writes: list[tuple[int, int]] = []
         self.page_writes: list[tuple[int, int, int]] = []  # (page, address, value)
         self.fifo_lost_words = 0
+        self.timestamp_reset_at = math.nan  # clock time of the last 0xAA write (tests compare times)
         self._power_on_reset(clock.now())
 
     # ------------------------------------------------------------------ state
@@ -217,8 +218,21 @@ class Lsm6dsxChip:
         """The stored user-bank byte, without bus side effects (tests)."""
         return self._regs[register]
 
+    def sample_instant(self, k: int, stream: str = "xl") -> float:
+        """Clock time of grid sample ``k`` of a stream (tests: ground truth for the driver's times)."""
+        s = self._xl if stream == "xl" else self._g
+        return self._t0 + k / s.f
+
+    @property
+    def samples_generated(self) -> int:
+        """Accelerometer grid index of the next sample (tests: ground truth for lost-sample counts)."""
+        self._advance(self.clock.now())
+        return self._xl.k_next
+
     @property
     def fifo_level(self) -> int:
+        """Unread FIFO words now (generates what is due, like a bus access)."""
+        self._advance(self.clock.now())
         return self._fifo_count
 
     # ------------------------------------------------------------------ bus side
@@ -354,7 +368,7 @@ class Lsm6dsxChip:
         if addr == R.REG["TIMESTAMP2"]:
             if value == R.TIMESTAMP_RESET_VALUE:
                 self._ts_base = 0
-                self._ts_base_t = now
+                self._ts_base_t = self.timestamp_reset_at = now
             return
         if addr in self._readonly:
             self.readonly_writes.append((addr, value))

@@ -327,10 +327,16 @@ class Lsm6dsxDriver(SensorDriver):
     def read_batch(self) -> SampleBatch:
         level, status2 = self.fifo_status()
         data = self._read_fifo_words(level) if level else b""
-        return self.decode(self._carry + data, status2)
+        return self.decode(data, status2)
 
     def decode(self, data: bytes, status2: int = 0) -> SampleBatch:
-        """Turn FIFO words into a SampleBatch (vectorised; keeps the timing/settling state of the stream)."""
+        """Turn FIFO words into a SampleBatch (vectorised; keeps the timing/settling state of the stream).
+
+        Words left over from the previous call (a gyro word whose accel partner was not yet in the
+        FIFO) are prepended here.
+        """
+        if self._carry:
+            data = self._carry + data
         flags = BatchFlag.NONE
         if status2 & (R.FIFO_STATUS2_OVR_IA | R.FIFO_STATUS2_OVR_LATCHED):
             flags |= BatchFlag.FIFO_OVERRUN
@@ -442,10 +448,12 @@ class Lsm6dsxDriver(SensorDriver):
         if dropped_gap:
             flags |= BatchFlag.TIMESTAMP_GAP
 
-        # settling: the known count after start, plus DRDY_MASK markers until the first valid tick
-        marker = xl[:, 0] >= R.DRDY_MASK_INVALID_MIN
+        # settling: the known count after start (LPF2_SETTLING_SAMPLES), plus DRDY_MASK marker words
+        # Past the known count only a whole-word marker (every axis >= 0x7FFD) still counts as settling:
+        # a single axis at the +rail is a saturated reading (ACCEL_SATURATED), not a marker.
+        marker = (xl[:, : self.ACCEL_AXES] >= R.DRDY_MASK_INVALID_MIN).all(axis=1)
         if gy is not None:
-            marker |= gy[:, 0] >= R.DRDY_MASK_INVALID_MIN
+            marker |= (gy >= R.DRDY_MASK_INVALID_MIN).all(axis=1)
         keep = complete.copy()
         n_settle = 0
         if not self._settled and n_ticks:
