@@ -197,10 +197,12 @@ class OutputRunner:
             idx = np.flatnonzero(buckets != prev).tolist()  # != also restarts after a timestamp reset
             self._last_bucket = int(buckets[-1])
         self.mailbox.put_many(tb.at(i) for i in idx)
+        self.output.health().dropped = self.mailbox.dropped
 
     def offer(self, result: TiltResult) -> None:
         """An urgent result (fault, stale): delivered next, whatever the rate."""
         self.mailbox.put(result)
+        self.output.health().dropped = self.mailbox.dropped
 
     def health_text(self) -> str:
         h = self.output.health()
@@ -344,6 +346,7 @@ class Daemon:
         self._reload_lock = asyncio.Lock()
         self._last_sample_wall = time.monotonic()
         self._tasks: list[asyncio.Task[Any]] = []
+        self._sensor_task: asyncio.Task[None] | None = None
         self._retry_in = 0.0
         self._fault_since = 0.0
 
@@ -364,8 +367,8 @@ class Daemon:
                  self.config.sensor.address, self.config.sensor.bus.kind, self.config.sensor.odr_hz,
                  self.config_path or "embedded default")
         self._start_outputs(self._build_outputs(self.config))
-        self._tasks = [asyncio.create_task(self._sensor_main(), name="sensor"),
-                       asyncio.create_task(self._status_main(), name="status")]
+        self._sensor_task = asyncio.create_task(self._sensor_main(), name="sensor")
+        self._tasks += [asyncio.create_task(self._status_main(), name="status")]
         if self.notifier.watchdog_interval_s is not None:
             self._tasks.append(asyncio.create_task(self._watchdog_main(), name="watchdog"))
         try:
@@ -393,6 +396,15 @@ class Daemon:
 
     async def _shutdown(self) -> None:
         self.notifier.stopping()
+        self._wake_up()
+        if self._sensor_task is not None:
+            # let it leave by itself (it checks the stop flag after each step), so a driver being
+            # opened right now is still closed; cancel only if a bus call hangs
+            done, _ = await asyncio.wait({self._sensor_task}, timeout=STOP_TIMEOUT_S)
+            if not done:
+                self._sensor_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await self._sensor_task
         for t in self._tasks:
             t.cancel()
         for t in list(self._tasks):
@@ -641,14 +653,21 @@ class Daemon:
                 self.stats.reloads_refused += 1
                 problems = "; ".join(str(p) for p in exc.problems) or str(exc)
                 log.error("reload refused, the running configuration stays: %s", problems)
-                self.notifier.ready(self._status_text())
+                self._reload_done()
                 return False
             changed = self.apply(new)
             self.stats.reloads += 1
             log.info("reloaded %s: %s", self.config_path, ", ".join(changed) + " changed" if changed
                      else "no change")
-            self.notifier.ready(self._status_text())
+            self._reload_done()
             return True
+
+    def _reload_done(self) -> None:
+        """READY=1 ends the reload for systemd, but only once the first batch made us ready at all."""
+        if self.ready.is_set():
+            self.notifier.ready(self._status_text())
+        else:
+            self.notifier.status(self._status_text())
 
     def apply(self, new: Config) -> list[str]:
         """Switch to ``new``, rebuilding only what its changed sections need; returns their names."""

@@ -278,7 +278,7 @@ async def test_slow_and_raising_outputs_block_nothing(tmp_path: Path) -> None:
     cfg = load(config_text(tmp_path, odr=104, speed=4.0))
     d, task = await start(cfg, outputs=[("fast", fast, 0.0), ("slow", slow, 0.0), ("boom", boom, 0.0)])
     s0, t0 = d.stats.samples, time.monotonic()
-    await asyncio.sleep(1.5)
+    await asyncio.sleep(1.0)
     samples, elapsed = d.stats.samples - s0, time.monotonic() - t0
     assert await stop(d, task) == 0
     # the sensor loop kept its pace: 104 Hz at speed 4 = 416 samples per wall second (20 % slack)
@@ -287,8 +287,9 @@ async def test_slow_and_raising_outputs_block_nothing(tmp_path: Path) -> None:
     assert counts == list(range(counts[0], counts[0] + len(counts)))  # every sample, none dropped
     assert len(fast.results) >= d.stats.samples - cfg.sensor.fifo_watermark * 2  # at most the last batch
     assert fast.health().dropped == 0 and fast.health().published == len(fast.results)
-    # 0.25 s per publish: ~7 of ~600 results made it; the rest were superseded in its mailbox
-    assert 3 <= len(slow.results) <= 10 and slow.health().dropped > 100
+    # 0.25 s per publish: ~5 of ~450 results made it (+1 s of start-up and stop: at most 10);
+    # the rest were superseded in its mailbox
+    assert 3 <= len(slow.results) <= 10 and slow.health().dropped > 0.8 * samples
     h = boom.health()
     assert h.errors > 100 and not h.ok and "output on fire" in h.last_error
 
@@ -420,18 +421,18 @@ async def test_watchdog_pings_only_while_samples_are_fresh(tmp_path: Path) -> No
     try:
         d, task = await start(cfg, open_bus=keep, notifier=notifier, outputs=[])
         pings()
-        await asyncio.sleep(0.5)
-        assert pings() >= 5  # ~10 in 0.5 s; half of them is slack for a busy machine
+        await asyncio.sleep(0.4)
+        assert pings() >= 4  # ~8 in 0.4 s; half of them is slack for a busy machine
         keep.bus.faults(cfg.sensor.address).disconnect()
         await wait_until(lambda: d.fault is not None, 0.3, "fault")
         pings()
-        await asyncio.sleep(0.5)
+        await asyncio.sleep(0.4)
         assert pings() == 0  # no fresh samples: systemd would restart us after WatchdogSec
         keep.bus.faults(cfg.sensor.address).reconnect()
         await wait_until(lambda: d.fault is None, 2.0, "recovery")
         pings()
-        await asyncio.sleep(0.5)
-        assert pings() >= 5
+        await asyncio.sleep(0.4)
+        assert pings() >= 4
         assert await stop(d, task) == 0
     finally:
         sd.close()
