@@ -129,6 +129,7 @@ class DynamicTilt:
         self._count = 0
         self._n_rej = self._n_corr = self._n_shock = self._n_sat = self._n_gap = self._n_restart = 0
         self._pending_tilt_var = 0.0  # extra tilt variance (gaps) for the next prediction
+        self._was_sat = False
         self._pending_sat_rad = 0.0  # worst-case angle missed while the gyro saturated (adds coherently)
 
     def _reset_block(self) -> None:
@@ -235,6 +236,7 @@ class DynamicTilt:
         max_gap = s.max_gap_s
         fl = self._flags_now
         err = self._err_deg
+        was_sat = self._was_sat
 
         for i in range(n):
             ax = ax_l[i]
@@ -295,6 +297,16 @@ class DynamicTilt:
                 ex = ax + qw * tx + qy * tz - qz * ty
                 ey = ay + qw * ty + qz * tx - qx * tz
                 ez = az + qw * tz + qx * ty - qy * tx
+            if was_sat and not sat_l[i]:
+                # The frame turned by an unknown angle while the gyro was clipped: the low-pass memory
+                # is in a stale frame. Restart it from this sample so the (inflated) Kalman step
+                # re-levels from what the accelerometer says now, not from seconds-old history.
+                self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
+                            yx, yy, yz, fx, fy, fz)
+                self._set_lp(ex, ey, ez)
+                z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
+                yx, yy, yz, fx, fy, fz = self._lpy
+            was_sat = sat_l[i]
             yx = b0 * ex + z1x
             z1x = b1 * ex - a1 * yx + z2x
             z2x = b2 * ex - a2 * yx
@@ -345,6 +357,7 @@ class DynamicTilt:
                             yx, yy, yz, fx, fy, fz)
         self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2]
         self._blk_n = bn
+        self._was_sat = was_sat
         self._t_prev = float(t[-1])
         self._count += n
         out = np.asarray(rec, dtype=float).reshape(n, 9)
@@ -386,6 +399,7 @@ class DynamicTilt:
                 P[i][2 + j] = P[2 + j][i] = P[i][2 + j] + GB[i][j]
         qt = (s.gyro_noise_dps * D2R) ** 2 * s_dt + s.gyro_scale_error ** 2 * s_w2 * 1.0 \
             + self._pending_tilt_var + self._pending_sat_rad ** 2
+        disrupted = self._pending_sat_rad > 0.0 or self._pending_tilt_var > 0.0
         self._pending_tilt_var = self._pending_sat_rad = 0.0
         P[0][0] = A[0][0] + qt
         P[1][1] = A[1][1] + qt
@@ -453,9 +467,11 @@ class DynamicTilt:
         self._noise_rad = noise
         # colored (low-passed) noise as white at the block rate with the same low-frequency density
         r = 2.0 * noise * noise * s.accel_lowpass_s / max(s_dt, 1e-9)
-        if not self._at_rest and not s.motion_bias:
+        if disrupted or (not self._at_rest and not s.motion_bias):
             # The low-passed measurement lags the tilt by ~ the low-pass time; feeding that lag into the
             # bias (via the tilt-bias covariance) makes a delayed loop that can run away without rests.
+            # After a gap or gyro saturation the innovation is the missed rotation, not bias: never
+            # let it into the bias.
             for i in range(2):
                 for j in range(2, 5):
                     P[i][j] = P[j][i] = 0.0
