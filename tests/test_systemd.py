@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import array
 import os
+import re
 import shutil
 import signal
 import socket
@@ -156,7 +157,9 @@ path = "{tmp_path / 'out.jsonl'}"
 
 
 def test_daemon_notifies_ready_status_watchdog_stopping(tmp_path: Path, fake: FakeSystemd) -> None:
-    env = dict(os.environ, NOTIFY_SOCKET=fake.path, WATCHDOG_USEC="400000")  # type: ignore[attr-defined]
+    # JOURNAL_STREAM is how systemd tells a service its stderr goes to the journal
+    env = dict(os.environ, NOTIFY_SOCKET=fake.path, WATCHDOG_USEC="400000",  # type: ignore[attr-defined]
+               JOURNAL_STREAM="8:12345")
     cmd = [sys.executable, "-m", "gatewayd", "run", "--config", str(daemon_config(tmp_path))]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -184,6 +187,10 @@ def test_daemon_notifies_ready_status_watchdog_stopping(tmp_path: Path, fake: Fa
             proc.wait()
         stderr = proc.stderr.read() if proc.stderr else ""
     assert "systemd watchdog: pinging every 0.2 s" in stderr, stderr
+    # one line per event with a syslog priority prefix journald maps to the entry's level, no timestamp
+    lines = stderr.splitlines()
+    assert lines and all(re.match(r"<[2-7]>gatewayd[.\w]*: ", x) for x in lines), lines
+    assert any(x.startswith("<6>gatewayd.daemon: ready") for x in lines)
 
 
 # --- the unit file ---------------------------------------------------------------------------------
