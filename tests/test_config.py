@@ -261,6 +261,16 @@ def test_read_timeout_longer_than_one_fifo_batch(tmp_path: Path) -> None:
     loads_config("[sensor]\nodr_hz = 12.5\nread_timeout_s = 3\n", "x.toml")
 
 
+def test_fifo_watermark_fits_half_the_fifo_per_chip(tmp_path: Path) -> None:
+    # ISM330DHCX: gyro + accel + a timestamp word every 8th sample = 2.125 words per sample, so 150 samples
+    # take ceil(318.75) = 319 words; half the 416-word FIFO (208) holds floor(208 / 2.125) = 97 samples.
+    path, p = one_problem(tmp_path, '[sensor]\nchip = "ism330dhcx"\nodr_hz = 833\nfifo_watermark = 150\n')
+    assert str(p) == (f"{path}: sensor.fifo_watermark = 150: expected at most 97 on ism330dhcx (150 samples "
+                      "take 319 FIFO words; the limit is 208, half the 416-word FIFO)")
+    # IIS2ICLX: 1.125 words per sample, so the same 150 samples (169 words) fit.
+    assert loads_config("[sensor]\nodr_hz = 833\nfifo_watermark = 150\n", "x.toml").sensor.fifo_watermark == 150
+
+
 def test_lowpass_below_nyquist(tmp_path: Path) -> None:
     path, p = one_problem(tmp_path, "[estimator]\nlowpass_hz = 26\n")  # ODR 52 Hz: Nyquist 26 Hz
     assert str(p) == (f"{path}: estimator.lowpass_hz = 26.0: expected 0 (off) or below 26 Hz, half of "

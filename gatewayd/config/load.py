@@ -612,6 +612,19 @@ def _timeout_rule(c: Config) -> str | None:
             "takes to fill); 2 to 3 times that leaves room for jitter")
 
 
+def _watermark_rule(c: Config) -> str | None:
+    """The driver's own register arithmetic decides (words per sample differ by chip): one definition."""
+    from gatewayd.sensors.open import driver_class
+
+    try:
+        driver_class(c.sensor.chip).build_config(c.sensor)
+    except ValueError as exc:
+        key, _, why = str(exc).partition(": ")
+        if key.startswith("sensor.fifo_watermark"):
+            return why
+    return None
+
+
 def _id_rule(key: str) -> Callable[[Config], str | None]:
     def check(c: Config) -> str | None:
         return None if _ID.fullmatch(get_value(c, key)) else \
@@ -639,6 +652,8 @@ RULES: tuple[Rule, ...] = (
          _timeout_rule),
     Rule("estimator.lowpass_hz", ("sensor.odr_hz",), "0 (off) or below half of sensor.odr_hz.",
          _lowpass_rule),
+    Rule("sensor.fifo_watermark", ("sensor.chip", "sensor.odr_hz"), "The FIFO words it takes must fit in "
+         "half the FIFO (IIS2ICLX at most 184 samples, ISM330DHCX 97).", _watermark_rule),
     Rule("gateway.id", (), "Letters, digits, '-' and '_' only.", _id_rule("gateway.id")),
     Rule("sensor.id", (), "Letters, digits, '-' and '_' only.", _id_rule("sensor.id")),
 )

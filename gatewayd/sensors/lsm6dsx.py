@@ -151,9 +151,9 @@ class Lsm6dsxDriver(SensorDriver):
         wtm = math.ceil(int(s.fifo_watermark) * words_per_sample)
         limit = R.FIFO_DEPTH_WORDS // 2  # leave half the FIFO as margin against read latency
         if wtm > limit:
-            raise ValueError(f"sensor.fifo_watermark = {s.fifo_watermark}: {wtm} FIFO words on {chip}, "
-                             f"more than {limit} (half the {R.FIFO_DEPTH_WORDS}-word FIFO); use at most "
-                             f"{int(limit / words_per_sample)}")
+            raise ValueError(f"sensor.fifo_watermark = {s.fifo_watermark}: at most "
+                             f"{int(limit / words_per_sample)} on {chip} ({s.fifo_watermark} samples take "
+                             f"{wtm} FIFO words; the limit is {limit}, half the {R.FIFO_DEPTH_WORDS}-word FIFO)")
         bdr_g = odr if cls.HAS_GYRO else 0
         return ChipConfig(
             ctrl1_xl=(odr << 4) | (fs << 2) | (lpf2 << 1),

@@ -12,6 +12,7 @@ from gatewayd.sensors.clock import Clock, ScaledClock, SystemClock
 
 if TYPE_CHECKING:
     from gatewayd.config.schema import SensorSettings
+    from gatewayd.sensors.lsm6dsx import Lsm6dsxDriver
 
 REQUIRED_BUS_METHODS = ("read_byte_data", "write_byte_data", "read_i2c_block_data",
                         "write_i2c_block_data", "close")  # i2c_rdwr is optional (block reads instead)
@@ -70,14 +71,19 @@ def _factory_bus(spec: str, settings: SensorSettings) -> SensorBus:
     return bus
 
 
-def make_driver(settings: SensorSettings, bus: SensorBus, clock: Clock) -> SensorDriver:
-    """The driver for ``sensor.chip`` (not opened yet)."""
-    if settings.chip == R.IIS2ICLX:
+def driver_class(chip: str) -> type[Lsm6dsxDriver]:
+    """The driver class for ``sensor.chip``; config validation asks it for the register arithmetic."""
+    if chip == R.IIS2ICLX:
         from gatewayd.sensors.iis2iclx import Iis2iclxDriver
 
-        return Iis2iclxDriver(settings, bus, clock, bus_name(settings))
-    if settings.chip == R.ISM330DHCX:
+        return Iis2iclxDriver
+    if chip == R.ISM330DHCX:
         from gatewayd.sensors.ism330dhcx import Ism330dhcxDriver
 
-        return Ism330dhcxDriver(settings, bus, clock, bus_name(settings))
-    raise ValueError(f"sensor.chip = {settings.chip!r}: expected one of {', '.join(R.CHIPS)}")
+        return Ism330dhcxDriver
+    raise ValueError(f"sensor.chip = {chip!r}: expected one of {', '.join(R.CHIPS)}")
+
+
+def make_driver(settings: SensorSettings, bus: SensorBus, clock: Clock) -> SensorDriver:
+    """The driver for ``sensor.chip`` (not opened yet)."""
+    return driver_class(settings.chip)(settings, bus, clock, bus_name(settings))
