@@ -115,3 +115,14 @@ def test_reset_mid_run_detected() -> None:
         drv.verify_configuration()
     drv.open()
     assert len(run(clock, drv, 0.4)[-1]) > 0
+
+
+@pytest.mark.parametrize("fs_dps", [125.0, 250.0, 500.0, 1000.0, 2000.0, 4000.0])
+def test_every_gyro_full_scale_decodes_the_true_rate(fs_dps: float) -> None:
+    # Chip encodes and driver decodes with the nibble/sensitivity of the reference sheet (125 dps is
+    # nibble 0x2 at 4.375 mdps/LSB, not FS/32768); a mismatch shows as a rate off by a factor of 2.
+    clock, _, drv = setup(gyro_full_scale_dps=fs_dps)
+    drv.open()
+    g = np.concatenate([b.gyro_dps for b in run(clock, drv, 1.0)])
+    lsb = {125.0: 4.375, 250.0: 8.75, 500.0: 17.5, 1000.0: 35.0, 2000.0: 70.0, 4000.0: 140.0}[fs_dps] * 1e-3
+    assert np.all(np.abs(g.mean(0) - RATE) < 5 * SIGMA_DPS / math.sqrt(len(g)) + 0.5 * lsb)

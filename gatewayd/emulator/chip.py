@@ -643,12 +643,15 @@ class Lsm6dsxChip:
         return raw, settling
 
     def _gyro_sensitivity(self) -> float:
+        # CTRL2_G[3:0]: b0 FS_4000 and b1 FS_125 override FS_G (b3:2), as on the chip
         nib = self._regs[0x11] & 0x0F
         if nib & 0x1:
             nib = 0x1
         elif nib & 0x2:
             nib = 0x2
-        return R.GYRO_FS_BY_NIBBLE[nib & 0xD][1]
+        else:
+            nib &= 0xC
+        return R.GYRO_FS_BY_NIBBLE[nib][1]
 
     @staticmethod
     def _temp_raw(temp_c: np.ndarray) -> np.ndarray:
