@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from gatewayd.commands import CommandLayer, GatewayStatus, firmware_version, load_saved_parameters
 from gatewayd.config.schema import Config, SensorSettings
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.outputs import REGISTRY, build_outputs
@@ -349,6 +350,8 @@ class Daemon:
         self._sensor_task: asyncio.Task[None] | None = None
         self._retry_in = 0.0
         self._fault_since = 0.0
+        self._started_wall = time.monotonic()
+        self.commands = CommandLayer(self, base=config)  # the Gateway handle outputs get
 
     # --- lifecycle ---------------------------------------------------------------------------------
 
@@ -362,6 +365,12 @@ class Daemon:
                 loop.add_signal_handler(sig, handler)
                 signals.append(sig)
         check_state_dir(self.config.gateway.state_dir)
+        self.commands._loop = loop
+        self.config, self.commands.overrides, problem = load_saved_parameters(self.config)
+        if problem:
+            log.error("saved parameters ignored, running on the config file: %s", problem)
+        elif self.commands.overrides:
+            log.info("saved parameters applied: %s", ", ".join(sorted(self.commands.overrides)))
         log.info("gatewayd starting: %s, sensor %s %s at 0x%02X on %s, %g Hz, config %s",
                  self.config.gateway.id, self.config.sensor.id, self.config.sensor.chip,
                  self.config.sensor.address, self.config.sensor.bus.kind, self.config.sensor.odr_hz,
@@ -432,6 +441,7 @@ class Daemon:
 
     def _start_outputs(self, specs: list[tuple[str, Output, float]]) -> None:
         for name, output, rate in specs:
+            output.bind(self.commands)
             runner = OutputRunner(name, output, rate)
             runner.configure(self.config.sensor.odr_hz, self.config.sensor.fifo_watermark)
             runner.run()
@@ -648,7 +658,7 @@ class Daemon:
 
             self.notifier.reloading()
             try:
-                new = load_config(self.config_path)
+                new = self.commands.rebase(load_config(self.config_path))
             except ConfigError as exc:
                 self.stats.reloads_refused += 1
                 problems = "; ".join(str(p) for p in exc.problems) or str(exc)
@@ -698,6 +708,16 @@ class Daemon:
         self._start_outputs(build_outputs(new.outputs, only=changed))
 
     # --- status and watchdog -----------------------------------------------------------------------
+
+    def status_snapshot(self) -> GatewayStatus:
+        """What the command layer reports to every output (status registers, objects, keys)."""
+        return GatewayStatus(
+            gateway_id=self.config.gateway.id, sensor_id=self.config.sensor.id, chip=self.config.sensor.chip,
+            firmware_version=firmware_version(), uptime_s=time.monotonic() - self._started_wall,
+            samples=self.stats.samples, faults=self.stats.faults, fault=self.fault,
+            ready=self.ready.is_set(), last_result=self.last_result,
+            outputs={r.name: r.health_text() for r in self.runners},
+        )
 
     def healthy(self) -> bool:
         """Fresh samples and no fault: what the watchdog vouches for."""

@@ -268,7 +268,8 @@ def test_fifo_watermark_fits_half_the_fifo_per_chip(tmp_path: Path) -> None:
     assert str(p) == (f"{path}: sensor.fifo_watermark = 150: expected at most 97 on ism330dhcx (150 samples "
                       "take 319 FIFO words; the limit is 208, half the 416-word FIFO)")
     # IIS2ICLX: 1.125 words per sample, so the same 150 samples (169 words) fit.
-    assert loads_config("[sensor]\nodr_hz = 833\nfifo_watermark = 150\n", "x.toml").sensor.fifo_watermark == 150
+    cfg = loads_config("[sensor]\nodr_hz = 833\nfifo_watermark = 150\n", "x.toml")
+    assert cfg.sensor.fifo_watermark == 150
 
 
 def test_lowpass_below_nyquist(tmp_path: Path) -> None:

@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from gatewayd.estimators.result import TiltResult
+
+if TYPE_CHECKING:
+    from gatewayd.commands import Gateway
 
 
 @dataclass(slots=True)
@@ -31,6 +35,11 @@ class Output(abc.ABC):
 
     def __init__(self) -> None:
         self._health = OutputHealth()
+        self.gateway: Gateway | None = None
+
+    def bind(self, gateway: Gateway) -> None:
+        """Called by the daemon before `start`: the handle for status and validated commands."""
+        self.gateway = gateway
 
     @abc.abstractmethod
     async def start(self) -> None:

@@ -153,7 +153,8 @@ class Lsm6dsxDriver(SensorDriver):
         if wtm > limit:
             raise ValueError(f"sensor.fifo_watermark = {s.fifo_watermark}: at most "
                              f"{int(limit / words_per_sample)} on {chip} ({s.fifo_watermark} samples take "
-                             f"{wtm} FIFO words; the limit is {limit}, half the {R.FIFO_DEPTH_WORDS}-word FIFO)")
+                             f"{wtm} FIFO words; the limit is {limit}, half the "
+                             f"{R.FIFO_DEPTH_WORDS}-word FIFO)")
         bdr_g = odr if cls.HAS_GYRO else 0
         return ChipConfig(
             ctrl1_xl=(odr << 4) | (fs << 2) | (lpf2 << 1),
