@@ -80,6 +80,9 @@ class TiltResult:
     mode: str = "static"  # "static" | "dynamic"
     quaternion: tuple[float, float, float, float] | None = None  # w, x, y, z (dynamic mode)
     gyro_bias_dps: tuple[float, float, float] | None = None
+    # CiA 410 slope axes after the slope stage (source angle, inversion, offset, differential offset)
+    slope_long_deg: float = math.nan
+    slope_lat_deg: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
         out: dict[str, object] = {}
@@ -118,6 +121,8 @@ class TiltBatch:
     mode: str = "static"
     quaternion: np.ndarray | None = None  # (N, 4)
     gyro_bias_dps: np.ndarray | None = None  # (N, 3)
+    slope_long_deg: np.ndarray | None = None  # (N,), set by the slope stage of the pipeline
+    slope_lat_deg: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -152,6 +157,8 @@ class TiltBatch:
             quaternion=None if self.quaternion is None else tuple(float(v) for v in self.quaternion[i]),
             gyro_bias_dps=None if self.gyro_bias_dps is None
             else tuple(float(v) for v in self.gyro_bias_dps[i]),
+            slope_long_deg=math.nan if self.slope_long_deg is None else float(self.slope_long_deg[i]),
+            slope_lat_deg=math.nan if self.slope_lat_deg is None else float(self.slope_lat_deg[i]),
         )
 
     def latest(self) -> TiltResult:
