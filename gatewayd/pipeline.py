@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 
 from gatewayd.calibration.stage import CalibrationStage
-from gatewayd.config.schema import Config, EstimatorSettings
+from gatewayd.config.schema import Config, EstimatorSettings, SlopeSettings
 from gatewayd.estimators.result import ANGLE_FIELDS, ResultFlag, TiltBatch
 from gatewayd.estimators.static import StaticTilt
 from gatewayd.sensors.base import SampleBatch, SensorInfo
@@ -55,8 +55,19 @@ def make_estimator(settings: EstimatorSettings, info: SensorInfo) -> Estimator:
     raise ValueError(f"estimator.mode = {settings.mode!r}: expected \"static\" or \"dynamic\"")
 
 
+def slope_axes(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, np.ndarray]:
+    """CiA 410 slope arithmetic per axis: sign * source angle + offset + differential offset."""
+    dual = settings.source == "dual_plane"
+    sources = (tb.theta_deg, tb.psi_deg) if dual else (tb.pitch_deg, tb.roll_deg)
+    out = []
+    for src, axis in zip(sources, (settings.longitudinal, settings.lateral), strict=True):
+        sign = -1.0 if axis.invert else 1.0
+        out.append(sign * src + (axis.offset_deg + axis.differential_offset_deg))
+    return out[0], out[1]
+
+
 class Pipeline:
-    """calibration -> estimator, with the calibration stage's flags on every result row."""
+    """calibration -> estimator -> slope axes, with the calibration stage's flags on every result row."""
 
     def __init__(self, config: Config, info: SensorInfo, *, mode: str | None = None,
                  calibration: CalibrationStage | None = None) -> None:
@@ -76,9 +87,9 @@ class Pipeline:
     def update(self, batch: SampleBatch) -> TiltBatch:
         result = self.estimator.update(self.calibration.update(batch))
         extra = int(self.calibration.flags)
-        if extra and len(result):
-            result = dataclasses.replace(result, flags=result.flags | extra)
-        return result
+        long_deg, lat_deg = slope_axes(result, self.config.slope)
+        return dataclasses.replace(result, flags=result.flags | extra if extra else result.flags,
+                                   slope_long_deg=long_deg, slope_lat_deg=lat_deg)
 
     def reset(self) -> None:
         """After a sensor re-open: the estimator settles again."""

@@ -149,3 +149,25 @@ def test_real_driver_on_emulator_matches_pose() -> None:
     n = len(pitch)
     assert abs(pitch.mean() - 10.0) <= 5 * err.mean() / math.sqrt(n)
     assert abs(roll.mean() + 20.0) <= 5 * err.mean() / math.sqrt(n)
+
+
+def test_slope_axes_follow_the_cia410_arithmetic() -> None:
+    # theta = asin(X), psi = asin(Y) (AN5551 eq. 4-5); pitch = asin(X), roll = atan2(Y, Z) (eq. 8).
+    # X = 0.5 -> theta = pitch = 30 deg; Y = sin(20 deg) with Z = cos(20 deg) cos(30 deg) -> psi = 20 deg.
+    from gatewayd.config.schema import SlopeAxisSettings, SlopeSettings
+    from gatewayd.estimators.result import TiltBatch
+    from gatewayd.pipeline import slope_axes
+
+    one = lambda v: np.array([float(v)])  # noqa: E731
+    tb = TiltBatch(t=one(0), up=np.zeros((1, 3)), pitch_deg=one(30), roll_deg=one(22.8),
+                   inclination_deg=one(0), theta_deg=one(30), psi_deg=one(20), phi_deg=one(0),
+                   tilt_asin_deg=one(0),
+                   tilt_acos_deg=one(0), tilt_atan_deg=one(0), error_deg=one(0),
+                   flags=np.zeros(1, dtype=np.int64), temperature_c=25.0, first_count=0)
+    long_deg, lat_deg = slope_axes(tb, SlopeSettings())
+    assert (long_deg[0], lat_deg[0]) == (30.0, 20.0)
+    s = SlopeSettings(source="pitch_roll",
+                      longitudinal=SlopeAxisSettings(invert=True, offset_deg=5.0),
+                      lateral=SlopeAxisSettings(offset_deg=-2.0, differential_offset_deg=0.5))
+    long_deg, lat_deg = slope_axes(tb, s)
+    assert long_deg[0] == -30.0 + 5.0 and lat_deg[0] == pytest.approx(22.8 - 2.0 + 0.5)

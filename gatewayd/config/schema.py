@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from gatewayd.config.fields import section, setting
+from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
 from gatewayd.sensors import registers as regs
 
 ALL_ODRS = tuple(sorted({*regs.supported_odrs(regs.IIS2ICLX), *regs.supported_odrs(regs.ISM330DHCX)}))
@@ -102,7 +103,37 @@ class EstimatorSettings:
     lowpass_hz: float = setting(0.0, doc="First-order low-pass on the accelerometer before the angles; "
                                 "0 = off.", unit="Hz", min=0.0, max=1000.0)
     rest_tolerance_g: float = setting(0.05, doc="|a| further than this from 1 g flags NOT_AT_REST "
-                                      "(static mode; 3-axis sensors only).", unit="g", min=0.001, max=1.0)
+                                      "(static mode; on a 2-axis sensor only |(x, y)| > 1 g + this is "
+                                      "visible).", unit="g", min=0.001, max=1.0)
+    dynamic: DynamicTiltSettings = section(DynamicTiltSettings, "Dynamic tilt (mode = \"dynamic\").")
+
+
+@dataclass(frozen=True, slots=True)
+class SlopeAxisSettings:
+    """One CiA 410 slope axis: output = sign * source angle + offset + differential offset.
+
+    ``invert`` is the operating parameter's inversion bit (6011h/6021h bit 0); ``offset_deg`` is the
+    slope offset (6013h/6023h) that a preset (6012h/6022h) computes as preset - current angle;
+    ``differential_offset_deg`` (6014h/6024h) is the user's own additional shift.
+    """
+
+    invert: bool = setting(False, doc="Invert the sign of the source angle (CiA 410 operating parameter "
+                           "bit 0).")
+    offset_deg: float = setting(0.0, doc="Slope offset; a preset or zero-set writes it.", unit="deg",
+                                min=-360.0, max=360.0)
+    differential_offset_deg: float = setting(0.0, doc="Differential offset added after the offset.",
+                                             unit="deg", min=-360.0, max=360.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SlopeSettings:
+    """The two slope axes every output reports (CiA 410 longitudinal and lateral, J1939, Modbus, zenoh)."""
+
+    source: str = setting("dual_plane", doc="Which AN5551 angles feed the axes: `dual_plane` = theta "
+                          "(eq. 4) and psi (eq. 5); `pitch_roll` = pitch and roll (eq. 8).",
+                          choices=("dual_plane", "pitch_roll"))
+    longitudinal: SlopeAxisSettings = section(SlopeAxisSettings, "Longitudinal slope (theta or pitch).")
+    lateral: SlopeAxisSettings = section(SlopeAxisSettings, "Lateral slope (psi or roll).")
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,5 +172,6 @@ class Config:
     gateway: GatewaySettings = section(GatewaySettings, "Gateway identity and state.")
     sensor: SensorSettings = section(SensorSettings, "The sensor.")
     estimator: EstimatorSettings = section(EstimatorSettings, "Angle estimation.")
+    slope: SlopeSettings = section(SlopeSettings, "Slope axes (CiA 410 arithmetic) shared by every output.")
     outputs: OutputsSettings = section(OutputsSettings, "Outputs.")
     daemon: DaemonSettings = section(DaemonSettings, "Supervision.")
