@@ -229,3 +229,33 @@ def test_unit_file_verifies(tmp_path: Path) -> None:
     # The same check rejects a broken unit, so passing above means something.
     res = verify(local.replace("Type=notify", "Type=notfiy"), tmp_path)
     assert res.returncode != 0 and "notfiy" in res.stdout + res.stderr
+
+
+def exposure(unit_text: str, tmp_path: Path, threshold: int) -> tuple[int, float]:
+    """(return code at --threshold, the overall exposure systemd-analyze prints)."""
+    unit = tmp_path / "gatewayd.service"
+    unit.write_text(unit_text)
+    res = subprocess.run(["systemd-analyze", "security", "--offline=true", f"--threshold={threshold}",
+                          str(unit)], capture_output=True, text=True, timeout=30)
+    line = [x for x in res.stdout.splitlines() if "Overall exposure level" in x]
+    assert line, res.stdout + res.stderr
+    return res.returncode, float(line[0].split(":")[1].split()[0])
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_unit_hardening_exposure_is_2_or_better(tmp_path: Path) -> None:
+    # Issue 8: `systemd-analyze security --offline=true` must rate the unit at 2.0 or better. The
+    # threshold is given in tenths, so 20 means 2.0: rc 0 only if the exposure is at most 2.0.
+    text = UNIT.read_text().replace("/opt/gatewayd/venv/bin/gatewayd", gatewayd_script())
+    rc, level = exposure(text, tmp_path, 20)
+    assert rc == 0 and level <= 2.0, level
+    for line in ("CapabilityBoundingSet=", "DevicePolicy=closed", "DeviceAllow=char-i2c rw",
+                 "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_CAN AF_NETLINK",
+                 "SystemCallFilter=@system-service", "ProtectSystem=strict", "PrivateTmp=yes",
+                 "NoNewPrivileges=yes"):
+        assert line in text.splitlines(), line
+    # The gate can fail: the same service without its hardening block is rated far worse.
+    bare = "\n".join(x for x in text.splitlines()
+                     if x.startswith(("[", "Type=", "ExecStart=", "Description=")))
+    rc, level = exposure(bare + "\n", tmp_path, 20)
+    assert rc != 0 and level > 5.0, level
