@@ -632,6 +632,20 @@ def _id_rule(key: str) -> Callable[[Config], str | None]:
     return check
 
 
+def _zenoh_rule(key: str) -> Callable[[Config], str | None]:
+    """[outputs.zenoh]: key templates, endpoints, a client's router (in gatewayd.outputs.zenoh_settings)."""
+    from gatewayd.outputs import zenoh_settings as zs
+
+    def check(c: Config) -> str | None:
+        z = c.outputs.zenoh
+        if key.endswith((".key_prefix", ".alive_key")):
+            return zs.key_template_problem(get_value(c, key))
+        if key.endswith((".listen", ".connect")):
+            return zs.endpoints_problem(get_value(c, key))
+        return zs.client_problem(z)
+    return check
+
+
 RULES: tuple[Rule, ...] = (
     Rule("sensor.odr_hz", ("sensor.chip",), "Must be a rate the chip has: IIS2ICLX 12.5-833 Hz, "
          "ISM330DHCX 12.5-6667 Hz.", _odr_rule),
@@ -656,6 +670,12 @@ RULES: tuple[Rule, ...] = (
          "half the FIFO (IIS2ICLX at most 184 samples, ISM330DHCX 97).", _watermark_rule),
     Rule("gateway.id", (), "Letters, digits, '-' and '_' only.", _id_rule("gateway.id")),
     Rule("sensor.id", (), "Letters, digits, '-' and '_' only.", _id_rule("sensor.id")),
+    *(Rule(f"outputs.zenoh.{k}", (), "A literal zenoh key expression; placeholders {gateway_id} and "
+           "{sensor_id} only.", _zenoh_rule(f"outputs.zenoh.{k}")) for k in ("key_prefix", "alive_key")),
+    *(Rule(f"outputs.zenoh.{k}", (), 'zenoh locators such as "tcp/127.0.0.1:7447".',
+           _zenoh_rule(f"outputs.zenoh.{k}")) for k in ("listen", "connect")),
+    Rule("outputs.zenoh.connect", ("outputs.zenoh.mode",), 'At least one endpoint (the router) when mode = '
+         '"client".', _zenoh_rule("outputs.zenoh.mode")),
 )
 
 

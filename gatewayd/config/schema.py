@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 from gatewayd.config.fields import section, setting
 from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
+from gatewayd.outputs.zenoh_settings import ZenohSettings
 from gatewayd.sensors import registers as regs
 
 ALL_ODRS = tuple(sorted({*regs.supported_odrs(regs.IIS2ICLX), *regs.supported_odrs(regs.ISM330DHCX)}))
@@ -151,6 +152,7 @@ class OutputsSettings:
     """Where results go. Each protocol has its own table."""
 
     jsonlines: JsonLinesSettings = section(JsonLinesSettings, "JSON-lines output.")
+    zenoh: ZenohSettings = section(ZenohSettings, "zenoh publishing, queryables and liveliness.")
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,554 @@
+"""The zenoh output: tilt samples, status and calibration keys, queryables, a liveliness token.
+
+zenoh has no asyncio API and calls back on its own threads, so the parts are kept apart:
+
+- the **event loop** (``publish``): tilt puts only, on a publisher with congestion control DROP
+  (and best effort, express by default), which never waits for the network; with no route (the
+  router gone) a put returns at once. So zenoh trouble never stalls the sensor loop or the other
+  outputs.
+- a **connector thread** opens the session and declares everything; if that fails (a client whose
+  router is not up yet, a listen port in use) it retries every ``reconnect_s`` while ``publish``
+  counts the results it could not send. Once open, zenoh itself reconnects a client to its router.
+- a **sender thread** for the reliable puts (status, calibration: congestion control BLOCK may wait).
+- a **query thread**: zenoh's callbacks only enqueue the query; this thread answers it, running
+  status snapshots and commands on the loop through `Gateway.call_threadsafe`. A zenoh thread
+  never waits for the loop, and the loop never waits for a zenoh callback (no lock-order deadlock).
+
+Commands (``.../cmd/<name>``, arguments as a JSON object payload or selector parameters) go through
+`Gateway.command`, which type- and range-checks them; when ``commands = false`` (the default) every
+state-changing command gets an error reply. Replies are JSON; errors come back as ``reply_err``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from gatewayd.config.load import config_to_dict
+from gatewayd.estimators.result import ANGLE_FIELDS, TiltResult
+from gatewayd.outputs import zenoh_codec as codec
+from gatewayd.outputs.base import Output
+from gatewayd.outputs.zenoh_settings import ZenohSettings, expand_key
+
+log = logging.getLogger("gatewayd.outputs.zenoh")
+
+WATCH_S = 0.25  # wall s between checks of the status snapshot for changes (calibration state, faults)
+OPEN_WAIT_S = 2.0  # wall s start() waits for the first open attempt (later attempts go on in the background)
+QUERY_TIMEOUT_S = 5.0  # wall s a query may wait for the loop (a command, a status snapshot)
+DRAIN_S = 1.0  # wall s stop() waits for queries being answered (a reply goes out before we close)
+DEADBAND_FIELDS = (*ANGLE_FIELDS, "slope_long_deg", "slope_lat_deg")
+
+_PRIORITY = {
+    "real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW, "data_high": zenoh.Priority.DATA_HIGH,
+    "data": zenoh.Priority.DATA, "data_low": zenoh.Priority.DATA_LOW,
+    "background": zenoh.Priority.BACKGROUND,
+}
+
+
+class ZenohConfigError(ValueError):
+    """The zenoh session config cannot be built (config_file unreadable or invalid, a bad key)."""
+
+
+def session_config(s: ZenohSettings) -> zenoh.Config:
+    """The zenoh config: ``config_file`` (if any), then this table's keys on top (always explicit).
+
+    Multicast scouting and gossip are written either way, so zenoh's defaults (multicast on, listen
+    on all interfaces) never apply by accident.
+    """
+    try:
+        c = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
+    except Exception as exc:  # zenoh.ZError: unreadable or invalid JSON5
+        raise ZenohConfigError(f"outputs.zenoh.config_file = {s.config_file!r}: {exc}") from None
+    items = (
+        ("mode", json.dumps(s.mode)),
+        ("listen/endpoints", json.dumps(list(s.listen))),
+        ("connect/endpoints", json.dumps(list(s.connect))),
+        ("scouting/multicast/enabled", json.dumps(s.multicast_scouting)),
+        ("scouting/gossip/enabled", json.dumps(s.gossip)),
+        ("timestamping/enabled", json.dumps(s.timestamps)),
+    )
+    for key, value in items:
+        try:
+            c.insert_json5(key, value)
+        except Exception as exc:
+            raise ZenohConfigError(f"outputs.zenoh: zenoh refused {key} = {value}: {exc}") from None
+    return c
+
+
+class _Live:
+    """Everything declared on one open session (swapped in and out as a whole)."""
+
+    def __init__(self, session: zenoh.Session, tilt: zenoh.Publisher, status: zenoh.Publisher,
+                 calibration: zenoh.Publisher, handles: list[Any]) -> None:
+        self.session = session
+        self.tilt = tilt
+        self.status = status
+        self.calibration = calibration
+        self.handles = handles  # token, queryables: undeclared before the session closes
+
+
+class ZenohOutput(Output):
+    """Publishes results on ``<prefix>/tilt``; see the module docstring for threads and keys."""
+
+    name = "zenoh"
+
+    def __init__(self, settings: ZenohSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.prefix = ""
+        self.alive_key = ""
+        self._live: _Live | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopping = threading.Event()
+        self._opened = threading.Event()  # the first open attempt finished (either way)
+        self._threads: list[threading.Thread] = []
+        self._queries: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._sends: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=64)
+        self._inflight = 0
+        self._inflight_lock = threading.Lock()
+        self._status_task: asyncio.Task[None] | None = None
+        self._wake = asyncio.Event()
+        self._last_sent: TiltResult | None = None
+        self._last_seen: tuple[bool, int] | None = None
+        self._open_error = ""
+        # counters for the status key and tests
+        self.tilt_published = 0
+        self.tilt_skipped = 0  # not sent: no session yet
+        self.deadband_held = 0  # not sent: inside the deadband
+        self.status_published = 0
+        self.queries = 0
+        self.commands_run = 0
+        self.commands_refused = 0
+
+    # --- keys --------------------------------------------------------------------------------------
+
+    def key(self, leaf: str) -> str:
+        return f"{self.prefix}/{leaf}"
+
+    def _ids(self) -> tuple[str, str]:
+        if self.gateway is None:
+            from gatewayd.config.schema import Config
+
+            cfg = Config()
+        else:
+            cfg = self.gateway.config()
+        return cfg.gateway.id, cfg.sensor.id
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        gid, sid = self._ids()
+        self.prefix = expand_key(self.settings.key_prefix, gid, sid)
+        self.alive_key = expand_key(self.settings.alive_key, gid, sid)
+        config = session_config(self.settings)  # a bad config file raises here: reported, retried
+        self._stopping.clear()
+        self._threads = [
+            threading.Thread(target=self._connector, args=(config,), name="zenoh-connect", daemon=True),
+            threading.Thread(target=self._sender, name="zenoh-send", daemon=True),
+            threading.Thread(target=self._query_worker, name="zenoh-query", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        # wait (without blocking the loop) for the first attempt, so a normal start is complete
+        deadline = time.monotonic() + OPEN_WAIT_S
+        while not self._opened.is_set() and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+        self._status_task = asyncio.create_task(self._status_main(), name="zenoh-status")
+
+    async def stop(self) -> None:
+        if self._status_task is not None:
+            self._status_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._status_task
+            self._status_task = None
+        self._stopping.set()
+        # in a daemon thread: queries being answered may need the loop, and a hung close must not
+        # hold up the exit (the runner gives stop() 2 s)
+        await _in_daemon_thread(self._teardown)
+
+    def _teardown(self) -> None:
+        deadline = time.monotonic() + DRAIN_S
+        while time.monotonic() < deadline:
+            with self._inflight_lock:
+                if self._inflight == 0 and self._queries.empty():
+                    break
+            time.sleep(0.005)
+        self._queries.put(None)
+        with contextlib.suppress(queue.Full):
+            self._sends.put_nowait(("", b""))
+        live, self._live = self._live, None
+        if live is not None:
+            _close_live(live)
+
+    # --- connector ---------------------------------------------------------------------------------
+
+    def _connector(self, config: zenoh.Config) -> None:
+        attempt = 0
+        while not self._stopping.is_set():
+            attempt += 1
+            try:
+                live = self._open(config)
+            except Exception as exc:
+                msg = f"zenoh session ({self.settings.mode}) did not open: {exc}"
+                if attempt == 1:
+                    log.error("%s; retrying every %g s", msg, self.settings.reconnect_s)
+                self._open_error = msg
+                self._set_error(msg)
+                self._opened.set()
+                self._stopping.wait(self.settings.reconnect_s)
+                continue
+            if self._stopping.is_set():
+                _close_live(live)
+                return
+            self._live = live
+            self._open_error = ""
+            self._health.ok = True
+            if attempt > 1:
+                log.info("zenoh session open after %d attempts", attempt)
+            log.info("zenoh %s session %s: publishing %s/tilt, alive %s (listen %s, connect %s)",
+                     self.settings.mode, live.session.info.zid(), self.prefix, self.alive_key,
+                     list(self.settings.listen) or "none", list(self.settings.connect) or "none")
+            self._opened.set()
+            if self._loop is not None:
+                with contextlib.suppress(RuntimeError):
+                    self._loop.call_soon_threadsafe(self._wake.set)  # first status at once
+            return
+
+    def _open(self, config: zenoh.Config) -> _Live:
+        s = self.settings
+        session = zenoh.open(config)
+        try:
+            json_enc = zenoh.Encoding(codec.JSON_ENCODING)
+            binary = s.encoding == "binary"
+            tilt_enc = zenoh.Encoding(codec.BINARY_ENCODING if binary else codec.JSON_ENCODING)
+            cc = zenoh.CongestionControl
+            tilt = session.declare_publisher(
+                self.key("tilt"), encoding=tilt_enc, priority=_PRIORITY[s.tilt_priority],
+                express=s.tilt_express, congestion_control=cc.DROP if s.tilt_drop else cc.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE if s.tilt_reliable else zenoh.Reliability.BEST_EFFORT)
+            status = session.declare_publisher(
+                self.key("status"), encoding=json_enc, priority=zenoh.Priority.DATA,
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            calibration = session.declare_publisher(
+                self.key("calibration"), encoding=json_enc, priority=zenoh.Priority.DATA,
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            enqueue = self._queries.put
+            handles: list[Any] = [
+                session.declare_queryable(self.key("status"), enqueue, complete=True),
+                session.declare_queryable(self.key("config"), enqueue, complete=True),
+                session.declare_queryable(self.key("calibration"), enqueue, complete=True),
+                session.declare_queryable(self.key("cmd/**"), enqueue),
+                session.liveliness().declare_token(self.alive_key),
+            ]
+        except BaseException:
+            with contextlib.suppress(Exception):
+                session.close()
+            raise
+        return _Live(session, tilt, status, calibration, handles)
+
+    # --- tilt (event loop) -------------------------------------------------------------------------
+
+    async def publish(self, result: TiltResult) -> None:
+        seen = (result.valid, int(result.flags))
+        if seen != self._last_seen:
+            self._last_seen = seen
+            self._wake.set()  # validity or flags changed: status goes out now, not at the next tick
+        live = self._live
+        if live is None:
+            self.tilt_skipped += 1
+            self._set_error(self._open_error or "zenoh session not open yet")
+            return
+        if not self._due(result):
+            self.deadband_held += 1
+            return
+        try:
+            live.tilt.put(codec.encode_tilt(result, self.settings.encoding))
+        except Exception as exc:  # zenoh.ZError (session closing), an encoding bug: counted, never raised
+            self._set_error(f"tilt put failed: {exc}")
+            return
+        self._last_sent = result
+        self.tilt_published += 1
+
+    def _due(self, r: TiltResult) -> bool:
+        """Deadband: publish on a change beyond the threshold, a validity/flag change, or a heartbeat."""
+        band = self.settings.deadband_deg
+        last = self._last_sent
+        if band <= 0 or last is None or r.valid != last.valid or r.flags != last.flags:
+            return True
+        if not (0 <= r.t - last.t < self.settings.heartbeat_s):  # heartbeat, or time went back (reset)
+            return True
+        for f in DEADBAND_FIELDS:
+            a, b = getattr(r, f), getattr(last, f)
+            if math.isnan(a) != math.isnan(b) or abs(a - b) > band:
+                return True
+        return False
+
+    # --- status and calibration (event loop -> sender thread) -------------------------------------
+
+    def status_dict(self) -> dict[str, Any]:
+        """The status key's payload (and the status queryable's reply). Call on the loop."""
+        assert self.gateway is not None
+        st = self.gateway.status()
+        r = st.last_result
+        live = self._live
+        routers = peers = 0
+        if live is not None:
+            with contextlib.suppress(Exception):
+                routers = len(list(live.session.info.routers_zid()))
+                peers = len(list(live.session.info.peers_zid()))
+        h = self.health()
+        return {
+            "gateway_id": st.gateway_id, "sensor_id": st.sensor_id, "chip": st.chip,
+            "firmware_version": st.firmware_version, "uptime_s": round(st.uptime_s, 3),
+            "ready": st.ready, "valid": bool(r is not None and r.valid),
+            "flags": int(r.flags) if r is not None else 0,
+            "flag_names": [n for n in (r.as_dict()["flag_names"] if r is not None else [])],
+            "t": r.t if r is not None else None,
+            "fault": st.fault, "faults": st.faults, "samples": st.samples,
+            "calibration": st.calibration, "outputs": st.outputs, "saved_parameters": st.saved_parameters,
+            "zenoh": {"mode": self.settings.mode, "session_open": live is not None, "routers": routers,
+                      "peers": peers, "tilt_published": self.tilt_published,
+                      "tilt_skipped": self.tilt_skipped, "deadband_held": self.deadband_held,
+                      "errors": h.errors, "last_error": h.last_error, "queries": self.queries,
+                      "commands_run": self.commands_run, "commands_refused": self.commands_refused,
+                      "commands_enabled": self.settings.commands},
+        }
+
+    @staticmethod
+    def _status_signature(d: dict[str, Any]) -> tuple[Any, ...]:
+        cal = d["calibration"] or {}
+        return (d["ready"], d["valid"], d["flags"], d["fault"], d["faults"], d["saved_parameters"],
+                cal.get("state"), cal.get("quality"), cal.get("valid"), d["zenoh"]["session_open"],
+                d["zenoh"]["routers"])
+
+    async def _status_main(self) -> None:
+        last_sig: tuple[Any, ...] | None = None
+        last_cal: Any = None
+        last_pub = -math.inf
+        while True:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), WATCH_S)
+            self._wake.clear()
+            if self._live is None or self.gateway is None:
+                continue
+            try:
+                d = self.status_dict()
+            except Exception as exc:  # a bug in a status provider: counted, the loop goes on
+                self._set_error(f"status snapshot failed: {exc!r}")
+                continue
+            sig = self._status_signature(d)
+            now = time.monotonic()
+            if sig != last_sig or now - last_pub >= self.settings.status_interval_s:
+                self._send("status", codec.dumps(d))
+                last_sig, last_pub = sig, now
+                self.status_published += 1
+            if d["calibration"] != last_cal:
+                self._send("calibration", codec.dumps(d["calibration"]))
+                last_cal = d["calibration"]
+            if self.settings.mode == "client" and not d["zenoh"]["routers"]:
+                self._set_error("client session has no router: publications go nowhere until it is back")
+            elif not self._open_error and self._health.last_error.startswith("client session has no router"):
+                log.info("zenoh: router connected again")
+                self._health.ok = True
+
+    def _send(self, which: str, payload: bytes) -> None:
+        try:
+            self._sends.put_nowait((which, payload))
+        except queue.Full:  # the sender is stuck on a congested link: the newest status wins next time
+            self._set_error(f"{which} not sent: the reliable sender is blocked")
+
+    def _sender(self) -> None:
+        while True:
+            which, payload = self._sends.get()
+            if self._stopping.is_set() or not which:
+                return
+            live = self._live
+            if live is None:
+                continue
+            try:
+                (live.status if which == "status" else live.calibration).put(payload)
+            except Exception as exc:
+                self._set_error(f"{which} put failed: {exc}")
+
+    # --- queries (query thread) ------------------------------------------------------------------------
+
+    def _query_worker(self) -> None:
+        while True:
+            q = self._queries.get()
+            if q is None:
+                return
+            with self._inflight_lock:
+                self._inflight += 1
+            try:
+                self._answer(q)
+            except Exception as exc:  # a reply to a vanished querier, a bug: logged, the worker goes on
+                log.debug("zenoh query %s: %r", q.key_expr, exc)
+            finally:
+                with self._inflight_lock:
+                    self._inflight -= 1
+                with contextlib.suppress(Exception):
+                    q.drop()  # final: the querier's get() completes now
+
+    def _answer(self, q: zenoh.Query) -> None:
+        self.queries += 1
+        key = str(q.key_expr)
+        if self._stopping.is_set() or self.gateway is None:
+            _reply_err(q, "FAILED", "gateway is stopping")
+            return
+        leaf = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
+        if leaf == "status":
+            self._reply_on_loop(q, self._status_coro())
+        elif leaf == "config":
+            self._reply_on_loop(q, self._config_coro())
+        elif leaf == "calibration":
+            self._reply_on_loop(q, self._calibration_coro())
+        elif leaf.startswith("cmd/"):
+            self._command(q, leaf[4:])
+        else:
+            _reply_err(q, "UNKNOWN", f"no such key {key!r}")
+
+    def _reply_on_loop(self, q: zenoh.Query, coro: Any) -> None:
+        assert self.gateway is not None
+        try:
+            payload = self.gateway.call_threadsafe(coro, QUERY_TIMEOUT_S)
+        except Exception as exc:
+            _reply_err(q, "FAILED", f"{exc!r}")
+            return
+        q.reply(q.key_expr, payload, encoding=zenoh.Encoding(codec.JSON_ENCODING))
+
+    async def _status_coro(self) -> bytes:
+        return codec.dumps(self.status_dict())
+
+    async def _config_coro(self) -> bytes:
+        assert self.gateway is not None
+        return codec.dumps(config_to_dict(self.gateway.config()))
+
+    async def _calibration_coro(self) -> bytes:
+        assert self.gateway is not None
+        return codec.dumps(self.gateway.status().calibration)
+
+    def _command(self, q: zenoh.Query, name: str) -> None:
+        from gatewayd.commands import COMMANDS, CommandError
+
+        gw = self.gateway
+        assert gw is not None
+        spec = COMMANDS.get(name)
+        if spec is None or "/" in name or "*" in name:
+            self.commands_refused += 1
+            known = ", ".join(sorted(COMMANDS)) or "none"
+            _reply_err(q, "UNKNOWN", f"unknown command {name!r}; known: {known}")
+            return
+        if spec.writes and not self.settings.commands:
+            self.commands_refused += 1
+            _reply_err(q, "DENIED", f"command {name}: zenoh commands are disabled "
+                       "(outputs.zenoh.commands = false)")
+            return
+        try:
+            args = _query_args(q, spec)
+        except ValueError as exc:
+            self.commands_refused += 1
+            _reply_err(q, "INVALID_VALUE", f"command {name}: {exc}")
+            return
+        try:
+            result = gw.call_threadsafe(gw.command(name, args, source=f"zenoh {q.key_expr}"), QUERY_TIMEOUT_S)
+        except CommandError as exc:
+            self.commands_refused += 1
+            _reply_err(q, exc.kind.name, str(exc), exc.problems)
+            return
+        except Exception as exc:  # TimeoutError (loop busy), a handler bug
+            self.commands_refused += 1
+            _reply_err(q, "FAILED", f"command {name}: {exc!r}")
+            return
+        self.commands_run += 1
+        body = {"ok": True, "command": name, "args": args, "result": dict(result or {})}
+        q.reply(q.key_expr, codec.dumps(body), encoding=zenoh.Encoding(codec.JSON_ENCODING))
+
+    # --- health ------------------------------------------------------------------------------------
+
+    def _set_error(self, message: str) -> None:
+        h = self._health
+        if h.ok:  # once per episode; later errors are counted in health
+            log.warning("zenoh: %s", message)
+        h.ok = False
+        h.errors += 1
+        h.last_error = message
+
+
+def _query_args(q: zenoh.Query, spec: Any) -> dict[str, Any]:
+    """A JSON object payload, else selector parameters (strings converted by the argument's type)."""
+    payload = q.payload
+    raw = payload.to_bytes() if payload is not None else b""
+    if raw.strip():
+        try:
+            args = json.loads(raw)
+        except ValueError as exc:
+            raise ValueError(f"payload is not JSON: {exc}") from None
+        if not isinstance(args, dict):
+            raise ValueError(f"payload must be a JSON object of arguments, got {type(args).__name__}")
+        return args
+    out: dict[str, Any] = {}
+    types = {a.name: a.type for a in spec.args}
+    for k, v in dict(q.parameters).items():
+        tp = types.get(k)
+        if tp is bool:
+            if v.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"argument {k} = {v!r}: expected true or false")
+            out[k] = v.lower() in ("true", "1")
+        elif tp in (int, float):
+            try:
+                out[k] = tp(v)
+            except ValueError:
+                raise ValueError(f"argument {k} = {v!r}: expected {tp.__name__}") from None
+        else:
+            out[k] = v  # str, or unknown: bind_args names it
+    return out
+
+
+def _reply_err(q: zenoh.Query, kind: str, message: str, problems: tuple[str, ...] = ()) -> None:
+    body = {"ok": False, "error": kind, "message": message, "problems": list(problems)}
+    q.reply_err(codec.dumps(body), encoding=zenoh.Encoding(codec.JSON_ENCODING))
+
+
+def _close_live(live: _Live) -> None:
+    for h in live.handles:
+        with contextlib.suppress(Exception):
+            h.undeclare()
+    for p in (live.tilt, live.status, live.calibration):
+        with contextlib.suppress(Exception):
+            p.undeclare()
+    with contextlib.suppress(Exception):
+        live.session.close()
+
+
+async def _in_daemon_thread(fn: Callable[[], None]) -> None:
+    """Run ``fn`` on a daemon thread and await it (not an executor: exit must not wait for a hung close)."""
+    loop = asyncio.get_running_loop()
+    done: asyncio.Future[None] = loop.create_future()
+
+    def settle() -> None:
+        if not done.done():
+            done.set_result(None)
+
+    def work() -> None:
+        try:
+            fn()
+        except Exception as exc:
+            log.debug("zenoh teardown: %r", exc)
+        finally:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle)
+
+    threading.Thread(target=work, name="zenoh-teardown", daemon=True).start()
+    await done
