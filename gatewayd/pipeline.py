@@ -10,6 +10,7 @@ import dataclasses
 import importlib
 import importlib.util
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import Protocol
 
@@ -22,6 +23,7 @@ from gatewayd.estimators.static import StaticTilt
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 
 DYNAMIC_MODULE = "gatewayd.estimators.dynamic"
+RECENT_BATCHES = 64  # FIFO batches of source angles kept for zero-set / preset (>= 0.5 s at any watermark)
 
 
 class Estimator(Protocol):
@@ -55,6 +57,13 @@ def make_estimator(settings: EstimatorSettings, info: SensorInfo) -> Estimator:
     raise ValueError(f"estimator.mode = {settings.mode!r}: expected \"static\" or \"dynamic\"")
 
 
+def source_angles(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, np.ndarray]:
+    """The AN5551 angles ``[slope] source`` feeds into the longitudinal and lateral axes."""
+    if settings.source == "dual_plane":
+        return tb.theta_deg, tb.psi_deg
+    return tb.pitch_deg, tb.roll_deg
+
+
 def slope_axes(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, np.ndarray]:
     """CiA 410 slope arithmetic per axis: sign * source angle + offset + differential offset."""
     dual = settings.source == "dual_plane"
@@ -77,8 +86,10 @@ class Pipeline:
         self.config = config
         self.info = info
         self.settings = settings
-        self.calibration = calibration or CalibrationStage(info=info)
+        self.calibration = calibration or CalibrationStage.from_config(config, info)
         self.estimator = make_estimator(settings, info)
+        # recent source angles of valid results, for zero-set / preset (mean over a short window)
+        self._recent: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=RECENT_BATCHES)
 
     @property
     def mode(self) -> str:
@@ -86,10 +97,35 @@ class Pipeline:
 
     def update(self, batch: SampleBatch) -> TiltBatch:
         result = self.estimator.update(self.calibration.update(batch))
+        seed = self.calibration.gyro_seed
+        if seed is not None:  # the stage subtracts its bias: the EKF starts from the residual it leaves
+            self.calibration.gyro_seed = None
+            set_bias = getattr(self.estimator, "set_gyro_bias", None)
+            if set_bias is not None:
+                set_bias(*seed)
         extra = int(self.calibration.flags)
         long_deg, lat_deg = slope_axes(result, self.config.slope)
+        src_long, src_lat = source_angles(result, self.config.slope)
+        ok = np.asarray(result.valid, dtype=bool)
+        if ok.any():
+            self._recent.append((np.asarray(result.t, dtype=float)[ok], np.asarray(src_long)[ok],
+                                 np.asarray(src_lat)[ok]))
         return dataclasses.replace(result, flags=result.flags | extra if extra else result.flags,
                                    slope_long_deg=long_deg, slope_lat_deg=lat_deg)
+
+    def recent_source(self, axis: str, window_s: float) -> float | None:
+        """Circular mean of the source angle of ``axis`` ("longitudinal"/"lateral") over the last
+        ``window_s`` seconds of valid results; None when there are none."""
+        items = list(self._recent)
+        if not items:
+            return None
+        t = np.concatenate([i[0] for i in items])
+        v = np.concatenate([i[1 if axis == "longitudinal" else 2] for i in items])
+        sel = t >= t[-1] - window_s
+        v = np.radians(v[sel & np.isfinite(v)])
+        if v.size == 0:
+            return None
+        return float(np.degrees(np.arctan2(np.sin(v).mean(), np.cos(v).mean())))
 
     def reset(self) -> None:
         """After a sensor re-open: the estimator settles again."""

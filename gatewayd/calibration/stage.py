@@ -1,25 +1,42 @@
 """`CalibrationStage`: the calibration step between the driver and the estimator, Fusion-shaped.
 
-It applies one correction per sample, x_cal = M (x_raw - bias) on the accelerometer (the MotionAC2 /
-MotionDI form: bias in g, M the sensitivity and cross-axis matrix, identity by default) and
-g_cal = g_raw - gyro_bias on the gyro. How the parameters are found (tumble, runtime, temperature) is
-the calibration issue's; this stage only holds them, applies them and flags their state.
+Per sample: x_cal = R M(T) (x_raw - b(T)) on the accelerometer (the MotionAC2 / MotionDI form: b the
+zero-g bias, M the sensitivity and cross-axis matrix, both following the die temperature T through
+the stored coefficients, AN5551 eq. 12; R the mounting) and g_cal = R (g_raw - b_g(T)) on the gyro,
+b_g the at-rest estimate or the learnt bias-against-temperature model. The stage also runs the
+procedures that find the parameters from the same stream: runtime calibration (2-axis circle or
+3-axis ellipsoid, started by the `calibration_start` command) and the gyro bias at rest.
 
-On a 2-axis sensor only the upper-left 2x2 of M and the x, y biases apply, and z stays NaN: a NaN z
-times M[0, 2] = 0 would otherwise turn every corrected x into NaN.
+Its parameters come from the calibration store (`from_config`); a store that cannot be used leaves
+the identity correction and CALIBRATION_INVALID on every result until a new calibration or a reset.
+On a 2-axis sensor only the upper-left 2x2 of M and the x, y biases apply, and z stays NaN.
+Thread use: `update` runs on the daemon's sensor thread, the command methods on the event loop; a
+lock keeps them apart.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import threading
+import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.config.fields import setting
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.sensors.base import SampleBatch, SensorInfo
+
+if TYPE_CHECKING:
+    from gatewayd.calibration.runtime2d import FitResult
+    from gatewayd.calibration.store import CalibrationRecord, SensorIdentity
+    from gatewayd.config.schema import Config
+
+log = logging.getLogger("gatewayd.calibration")
 
 _IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -29,18 +46,30 @@ MATRIX_DIAGONAL_RANGE = (0.5, 2.0)
 MATRIX_OFF_DIAGONAL_MAX = 0.5
 ACCEL_BIAS_MAX_G = 0.5
 GYRO_BIAS_MAX_DPS = 100.0
+GYRO_NOISE_DENSITY_MDPS = 5.0  # ISM330DHCX typical, mdps/√Hz (sets the at-rest uncertainty)
+QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
 
 
 @dataclass(frozen=True, slots=True)
 class CalibrationSettings:
     """The correction parameters (identity by default)."""
 
-    accel_bias_g: tuple[float, float, float] = setting((0.0, 0.0, 0.0), doc="Accelerometer bias "
-                                                       "subtracted before M.", unit="g")
+    accel_bias_g: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Accelerometer bias subtracted before M.", unit="g"
+    )
     accel_matrix: tuple[tuple[float, float, float], ...] = setting(
-        _IDENTITY, doc="Accelerometer sensitivity / cross-axis matrix M (3x3, rows), x_cal = M (x - b).")
-    gyro_bias_dps: tuple[float, float, float] = setting((0.0, 0.0, 0.0), doc="Gyro zero-rate bias "
-                                                        "subtracted.", unit="dps")
+        _IDENTITY, doc="Accelerometer sensitivity / cross-axis matrix M (3x3, rows), x_cal = M (x - b)."
+    )
+    gyro_bias_dps: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Gyro zero-rate bias subtracted.", unit="dps"
+    )
+    accel_reference_temp_c: float = setting(25.0, doc="Temperature the bias and M refer to.", unit="degC")
+    accel_bias_tempco_g_per_c: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Bias slope (AN5551 eq. 11).", unit="g/degC"
+    )
+    accel_sensitivity_tempco_per_c: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Sensitivity slope per axis.", unit="1/degC"
+    )
 
 
 def validate(settings: CalibrationSettings, source: str = "calibration") -> None:
@@ -49,44 +78,298 @@ def validate(settings: CalibrationSettings, source: str = "calibration") -> None
     m = np.asarray(settings.accel_matrix, dtype=float)
     gb = np.asarray(settings.gyro_bias_dps, dtype=float)
     if b.shape != (3,) or not np.all(np.isfinite(b)) or np.any(np.abs(b) > ACCEL_BIAS_MAX_G):
-        raise ValueError(f"{source}: accel_bias_g = {settings.accel_bias_g!r}: need 3 finite values "
-                         f"within +-{ACCEL_BIAS_MAX_G} g")
+        raise ValueError(
+            f"{source}: accel_bias_g = {settings.accel_bias_g!r}: need 3 finite values "
+            f"within +-{ACCEL_BIAS_MAX_G} g"
+        )
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
         raise ValueError(f"{source}: accel_matrix = {settings.accel_matrix!r}: need a finite 3x3 matrix")
     lo, hi = MATRIX_DIAGONAL_RANGE
     d = np.diag(m)
     off = m - np.diag(d)
     if np.any(d < lo) or np.any(d > hi) or np.any(np.abs(off) > MATRIX_OFF_DIAGONAL_MAX):
-        raise ValueError(f"{source}: accel_matrix = {settings.accel_matrix!r}: diagonal must lie in "
-                         f"[{lo}, {hi}] and off-diagonal within +-{MATRIX_OFF_DIAGONAL_MAX}")
+        raise ValueError(
+            f"{source}: accel_matrix = {settings.accel_matrix!r}: diagonal must lie in "
+            f"[{lo}, {hi}] and off-diagonal within +-{MATRIX_OFF_DIAGONAL_MAX}"
+        )
     if gb.shape != (3,) or not np.all(np.isfinite(gb)) or np.any(np.abs(gb) > GYRO_BIAS_MAX_DPS):
-        raise ValueError(f"{source}: gyro_bias_dps = {settings.gyro_bias_dps!r}: need 3 finite values "
-                         f"within +-{GYRO_BIAS_MAX_DPS} dps")
+        raise ValueError(
+            f"{source}: gyro_bias_dps = {settings.gyro_bias_dps!r}: need 3 finite values "
+            f"within +-{GYRO_BIAS_MAX_DPS} dps"
+        )
+
+
+def settings_from_record(rec: CalibrationRecord) -> CalibrationSettings:
+    a = rec.accel
+    g = rec.gyro
+    return CalibrationSettings(
+        accel_bias_g=a.bias_g,
+        accel_matrix=a.matrix,
+        gyro_bias_dps=g.bias_dps if g else (0.0, 0.0, 0.0),
+        accel_reference_temp_c=a.reference_temp_c,
+        accel_bias_tempco_g_per_c=a.bias_tempco_g_per_c,
+        accel_sensitivity_tempco_per_c=a.sensitivity_tempco_per_c,
+    )
+
+
+def identity_of(info: SensorInfo) -> SensorIdentity:
+    from gatewayd.calibration.store import SensorIdentity
+
+    return SensorIdentity(info.chip, info.bus, int(info.address))
 
 
 class CalibrationStage:
-    """Applies the correction to every batch; `flags` are ORed into the estimator's results."""
+    """Applies the correction to every batch and runs the calibration procedures on the raw stream.
 
-    def __init__(self, settings: CalibrationSettings | None = None, info: SensorInfo | None = None) -> None:
+    ``flags`` are ORed into the estimator's results; `status()` is GatewayStatus.calibration.
+    """
+
+    def __init__(
+        self,
+        settings: CalibrationSettings | None = None,
+        info: SensorInfo | None = None,
+        *,
+        config: CalibrationConfig | None = None,
+        state_dir: str | None = None,
+    ) -> None:
         self.info = info
-        self.calibrating = False  # hook: a calibration procedure is collecting samples
-        self.invalid_reason = ""  # hook: the stored calibration failed its checks
+        self.config = config or CalibrationConfig()
+        self.state_dir = state_dir
+        self.calibrating = False  # a calibration procedure is collecting samples
+        self.invalid_reason = ""  # the stored calibration failed its checks
+        self.record: CalibrationRecord | None = None
+        self.state = "uncalibrated"
+        self.last_fit: FitResult | None = None
+        self.last_message = ""
+        self._lock = threading.RLock()
+        self._runtime: Any = None  # Runtime2D | Ellipsoid3D while collecting
+        self._runtime_t0: float | None = None
+        self._runtime_t: float = 0.0
+        self._windower: Any = None
+        self._gyro: Any = None
+        self._gyro_windower: Any = None
+        self._gyro_last_save = time.monotonic()
+        self.gyro_seed: tuple[tuple[float, float, float], float] | None = (
+            None  # for DynamicTilt.set_gyro_bias
+        )
+        self._mount = np.eye(3)
+        self._mount_identity = True
+        self._temp_comp = self.config.temperature_compensation
+        self._setup_mounting()
+        self._setup_gyro()
         self.set_settings(settings or CalibrationSettings())
+
+    # --- construction from the config and the store -------------------------------------------------
+
+    @classmethod
+    def from_config(cls, config: Config, info: SensorInfo) -> CalibrationStage:
+        """The stage the daemon runs: the [calibration] section and the record under gateway.state_dir."""
+        cal = getattr(config, "calibration", None) or CalibrationConfig()
+        stage = cls(info=info, config=cal, state_dir=config.gateway.state_dir)
+        stage.load_store()
+        return stage
+
+    def _setup_mounting(self) -> None:
+        from gatewayd.calibration.mounting import is_identity, mounting_matrix
+
+        m = self.config.mounting
+        axes = self.info.accel_axes if self.info else 3
+        self._mount = mounting_matrix(m, axes)
+        self._mount_identity = is_identity(m)
+
+    def _setup_gyro(self) -> None:
+        if self.info is None or not self.info.has_gyro or not self.config.gyro.enabled:
+            return
+        from gatewayd.calibration.gyro import GyroBias
+        from gatewayd.calibration.windows import Windower
+
+        bw = self.info.bandwidth_hz
+        noise = GYRO_NOISE_DENSITY_MDPS * 1e-3 * math.sqrt(1.6 * bw)
+        self._gyro = GyroBias(self.config.gyro, noise_dps=noise)
+        self._gyro_windower = Windower(round(self.config.gyro.window_s * self.info.odr_hz))
+
+    def load_store(self) -> None:
+        """Apply the stored record; a record that cannot be used is logged and marks results invalid."""
+        if self.state_dir is None or self.info is None:
+            return
+        from gatewayd.calibration import store
+
+        if not self.config.enabled:
+            self.state = "disabled"
+            return
+        try:
+            rec = store.load(self.state_dir, identity_of(self.info))
+        except store.StoreError as exc:
+            log.error("calibration refused, results flagged CALIBRATION_INVALID: %s", exc)
+            self.set_settings(CalibrationSettings())
+            self.mark_invalid(str(exc))
+            self.state = "invalid"
+            return
+        if rec is None:
+            return
+        self.apply_record(rec, save=False)
+        log.info(
+            "calibration loaded from %s: %s, quality %s, %s",
+            store.store_path(self.state_dir),
+            rec.method,
+            rec.quality,
+            rec.created,
+        )
+
+    def apply_record(self, rec: CalibrationRecord, *, save: bool = True) -> None:
+        """Install a record (and write it to the store when ``save``)."""
+        from gatewayd.calibration import store
+
+        store.check(rec)
+        with self._lock:
+            self.set_settings(settings_from_record(rec), source="calibration record")
+            self.record = rec
+            self.state = "calibrated"
+            if self._gyro is not None and rec.gyro is not None:
+                g = rec.gyro
+                self._gyro.set_prior(
+                    np.asarray(g.bias_dps),
+                    g.reference_temp_c,
+                    np.asarray(g.tempco_dps_per_c),
+                    g.sigma_dps,
+                    g.table,
+                )
+                self.gyro_seed = ((0.0, 0.0, 0.0), float(g.sigma_dps))
+        if save and self.state_dir is not None:
+            path = store.save(self.state_dir, rec)
+            log.info("calibration saved to %s: %s, quality %s", path, rec.method, rec.quality)
 
     def set_settings(self, settings: CalibrationSettings, source: str = "calibration") -> None:
         """Validate and install new parameters (raises ValueError naming the bad key)."""
         validate(settings, source)
-        self.settings = settings
-        self._bias = np.asarray(settings.accel_bias_g, dtype=float)
-        self._mt = np.asarray(settings.accel_matrix, dtype=float).T  # rows @ M.T = (M @ x) per row
-        self._gbias = np.asarray(settings.gyro_bias_dps, dtype=float)
-        self._identity = (not self._bias.any() and np.array_equal(self._mt, np.eye(3))
-                          and not self._gbias.any())
-        self.invalid_reason = ""
+        with self._lock:
+            self.settings = settings
+            self._bias = np.asarray(settings.accel_bias_g, dtype=float)
+            self._m = np.asarray(settings.accel_matrix, dtype=float)
+            self._gbias = np.asarray(settings.gyro_bias_dps, dtype=float)
+            self._t0 = float(settings.accel_reference_temp_c)
+            self._kb = np.asarray(settings.accel_bias_tempco_g_per_c, dtype=float)
+            self._ks = np.asarray(settings.accel_sensitivity_tempco_per_c, dtype=float)
+            self._has_tc = bool(self._kb.any() or self._ks.any())
+            self._identity = (
+                not self._bias.any()
+                and np.array_equal(self._m, np.eye(3))
+                and not self._gbias.any()
+                and not self._has_tc
+            )
+            self.invalid_reason = ""
 
     def mark_invalid(self, reason: str) -> None:
-        """Hook for the calibration store: results carry CALIBRATION_INVALID until new settings arrive."""
+        """Results carry CALIBRATION_INVALID until new settings arrive."""
         self.invalid_reason = reason or "calibration invalid"
+
+    # --- commands ----------------------------------------------------------------------------------
+
+    def start_runtime(self, method: str = "runtime") -> dict[str, Any]:
+        """Begin collecting for a runtime calibration (2-axis circle or 3-axis ellipsoid)."""
+        if self.info is None:
+            raise RuntimeError("no sensor information: the stage was built without a sensor")
+        from gatewayd.calibration.ellipsoid import Ellipsoid3D
+        from gatewayd.calibration.runtime2d import Runtime2D
+        from gatewayd.calibration.windows import Windower, accel_noise_sigma_g
+
+        rs = self.config.runtime
+        n_win = max(2, round(rs.window_s * self.info.odr_hz))
+        noise = accel_noise_sigma_g(self.info.chip, self.info.bandwidth_hz) / math.sqrt(n_win)
+        with self._lock:
+            if self.info.accel_axes == 2:
+                ref = self.settings.accel_reference_temp_c
+                self._runtime = Runtime2D(
+                    sector_deg=rs.sector_deg,
+                    frame=rs.frame,
+                    noise_g=noise,
+                    learn_temperature=rs.learn_temperature,
+                    temperature_bin_c=rs.temperature_bin_c,
+                    temperature_span_c=rs.temperature_span_c,
+                    reference_temp_c=ref,
+                )
+            else:
+                self._runtime = Ellipsoid3D(sector_deg=rs.sector_deg, frame=rs.frame, noise_g=noise)
+            self._windower = Windower(n_win)
+            self._runtime_t0 = None
+            self._runtime_t = 0.0
+            self.calibrating = True
+            self.state = "collecting"
+            self.last_fit = None
+            self.last_message = f"runtime calibration started ({method})"
+        log.info("runtime calibration started: %s-axis, up to %g s", self.info.accel_axes, rs.collection_s)
+        return self.status()
+
+    def stop_runtime(self) -> dict[str, Any]:
+        """End collecting: apply and store the result if it is good enough, else discard it."""
+        with self._lock:
+            if self._runtime is None:
+                return {**self.status(), "applied": False, "message": "no calibration running"}
+            applied = self._finish("stopped")
+        return {**self.status(), "applied": applied}
+
+    def reset(self) -> dict[str, Any]:
+        """Forget the calibration (identity correction), delete the stored record."""
+        from gatewayd.calibration import store
+
+        with self._lock:
+            self._runtime = None
+            self.calibrating = False
+            self.set_settings(CalibrationSettings())
+            self.record = None
+            self.last_fit = None
+            self.state = "uncalibrated"
+            self.last_message = "calibration reset"
+            if self._gyro is not None:
+                self._setup_gyro()
+            removed = store.remove(self.state_dir) if self.state_dir is not None else False
+        log.info("calibration reset%s", " (stored record deleted)" if removed else "")
+        return {**self.status(), "removed": removed}
+
+    def _finish(self, why: str) -> bool:
+        """Fit, then apply and save when at least config.min_apply_quality; returns whether applied."""
+        from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, GyroCalibration
+
+        rt = self._runtime
+        self._runtime = None
+        self.calibrating = False
+        fit = rt.fit()
+        self.last_fit = fit
+        need = QUALITY_ORDER[self.config.min_apply_quality]
+        if QUALITY_ORDER[fit.quality] < need:
+            self.state = (
+                "calibrated"
+                if self.record is not None
+                else ("invalid" if self.invalid_reason else "uncalibrated")
+            )
+            self.last_message = (
+                f"runtime calibration {why}: quality {fit.quality} ({fit.reason}), not applied"
+            )
+            log.warning("%s", self.last_message)
+            return False
+        assert self.info is not None
+        t0 = fit.temperature_c if math.isfinite(fit.temperature_c) else 25.0
+        prev_gyro = self.record.gyro if self.record is not None else None
+        rec = CalibrationRecord(
+            sensor=identity_of(self.info),
+            method="runtime2d" if self.info.accel_axes == 2 else "ellipsoid",
+            quality=fit.quality,
+            residual_mg=fit.residual_mg,
+            accel=AccelCalibration(
+                bias_g=_t3(fit.bias_g),
+                matrix=_t33(fit.matrix),
+                reference_temp_c=t0,
+                bias_tempco_g_per_c=_t3(fit.bias_tempco_g_per_c),
+                sensitivity_tempco_per_c=_t3(fit.sensitivity_tempco_per_c),
+            ),
+            gyro=self._gyro_record() or prev_gyro or (GyroCalibration() if self.info.has_gyro else None),
+            notes={"points": fit.points, "coverage": fit.coverage_deg},
+        )
+        self.apply_record(rec, save=True)
+        self.last_message = f"runtime calibration {why}: quality {fit.quality}, applied"
+        return True
+
+    # --- the stream ---------------------------------------------------------------------------------
 
     @property
     def flags(self) -> ResultFlag:
@@ -99,20 +382,174 @@ class CalibrationStage:
 
     @property
     def internal_states(self) -> dict[str, object]:
-        return {"identity": self._identity, "calibrating": self.calibrating,
-                "invalid_reason": self.invalid_reason}
+        return {
+            "identity": self._identity,
+            "calibrating": self.calibrating,
+            "invalid_reason": self.invalid_reason,
+            "state": self.state,
+        }
+
+    def status(self) -> dict[str, Any]:
+        """GatewayStatus.calibration: state, quality, valid, method, and the procedure's progress."""
+        rec = self.record
+        fit = self.last_fit
+        quality = rec.quality if rec is not None else "UNKNOWN"
+        out: dict[str, Any] = {
+            "state": self.state,
+            "quality": quality,
+            "valid": not self.invalid_reason,
+            "method": rec.method if rec is not None else "none",
+            "created": rec.created if rec is not None else "",
+            "residual_mg": rec.residual_mg if rec is not None else math.nan,
+            "reason": self.invalid_reason,
+            "message": self.last_message,
+            "temperature_compensation": self._has_tc and self._temp_comp,
+        }
+        rt = self._runtime
+        if rt is not None:
+            cur = rt.last
+            out["progress"] = {
+                "elapsed_s": round(self._runtime_t, 3),
+                "points": rt.points,
+                "quality": cur.quality if cur else "UNKNOWN",
+                "coverage": cur.coverage_deg if cur else 0.0,
+                "reason": cur.reason if cur else "",
+            }
+        elif fit is not None:
+            out["last_run"] = {
+                "quality": fit.quality,
+                "reason": fit.reason,
+                "points": fit.points,
+                "coverage": fit.coverage_deg,
+                "residual_mg": fit.residual_mg,
+            }
+        if self._gyro is not None:
+            b = self._gyro.bias_at(self._gyro.temperature_c)
+            out["gyro_bias_dps"] = None if b is None else [round(float(v), 5) for v in b]
+            out["gyro_at_rest"] = self._gyro.at_rest
+        return out
 
     def update(self, batch: SampleBatch) -> SampleBatch:
         """The corrected batch (the same object when the correction is the identity)."""
-        if self._identity or len(batch) == 0:
+        if len(batch) == 0:
             return batch
+        with self._lock:
+            if self._runtime is not None:
+                self._feed_runtime(batch)
+            gbias = self._feed_gyro(batch) if self._gyro is not None else None
+            if self._identity and self._mount_identity and gbias is None:
+                return batch
+            return self._correct(batch, gbias)
+
+    def _correct(self, batch: SampleBatch, gbias: np.ndarray | None) -> SampleBatch:
         a = np.asarray(batch.accel_g, dtype=float)
+        bias, m = self._bias, self._m
+        temp = batch.temperature_c
+        if self._has_tc and self._temp_comp and math.isfinite(temp):
+            dt = temp - self._t0
+            bias = bias + self._kb * dt
+            m = m / (1.0 + self._ks * dt)[:, None]
+        mt = (self._mount @ m).T
         if batch.accel_axes == 2:
             out = np.full_like(a, math.nan)
-            out[:, :2] = (a[:, :2] - self._bias[:2]) @ self._mt[:2, :2]
+            out[:, :2] = (a[:, :2] - bias[:2]) @ mt[:2, :2]
         else:
-            out = (a - self._bias) @ self._mt
+            out = (a - bias) @ mt
         gyro = batch.gyro_dps
-        if gyro is not None and self._gbias.any():
-            gyro = np.asarray(gyro, dtype=float) - self._gbias
+        if gyro is not None:
+            gb = self._gbias if gbias is None else gbias
+            if gb.any() or not self._mount_identity:
+                gyro = (np.asarray(gyro, dtype=float) - gb) @ self._mount.T
         return dataclasses.replace(batch, accel_g=out, gyro_dps=gyro)
+
+    def _feed_runtime(self, batch: SampleBatch) -> None:
+        assert self.info is not None
+        from gatewayd.calibration.windows import accel_noise_sigma_g
+
+        rs = self.config.runtime
+        if self._runtime_t0 is None:
+            self._runtime_t0 = float(batch.t[0])
+        self._runtime_t = float(batch.t[-1]) - self._runtime_t0
+        thr = (
+            rs.noise_scale * accel_noise_sigma_g(self.info.chip, self.info.bandwidth_hz)
+            + rs.motion_tolerance_g
+        )
+        new = False
+        for w in self._windower.feed(batch.t, np.asarray(batch.accel_g, float), None, batch.temperature_c):
+            std = w.accel_std[: self.info.accel_axes]
+            if np.all(std < thr):
+                self._runtime.add(w.accel_mean, w.temperature_c)
+                new = True
+        if new and self._runtime.points % 4 == 0:
+            self._runtime.fit()
+        cur = self._runtime.last
+        done_good = cur is not None and cur.quality == "GOOD" and self._runtime_t >= rs.min_collection_s
+        if done_good or self._runtime_t >= rs.collection_s:
+            self._finish("finished" if done_good else "timed out")
+
+    def _feed_gyro(self, batch: SampleBatch) -> np.ndarray | None:
+        if batch.gyro_dps is None:
+            return None
+        g = self._gyro
+        had = g.weight_s > 0
+        for w in self._gyro_windower.feed(
+            batch.t, np.asarray(batch.accel_g, float), np.asarray(batch.gyro_dps, float), batch.temperature_c
+        ):
+            g.update(w, w.n / self.info.odr_hz if self.info else 0.5)
+        if not had and g.weight_s > 0 and g.rest_time_s >= 2.0:
+            self.gyro_seed = ((0.0, 0.0, 0.0), max(g.sigma_dps, 0.002))
+        elif not had:
+            pass
+        si = self.config.gyro.save_interval_s
+        if (
+            si > 0
+            and self.record is not None
+            and self.state_dir
+            and g.weight_s > 0
+            and time.monotonic() - self._gyro_last_save > si
+        ):
+            self._gyro_last_save = time.monotonic()
+            self._save_gyro()
+        return g.bias_at(batch.temperature_c)
+
+    def _gyro_record(self) -> Any:
+        from gatewayd.calibration.store import GyroCalibration
+
+        g = self._gyro
+        if g is None or g.weight_s <= 0:
+            return None
+        model = g.model()
+        if model is not None:
+            b0, t0, k = model
+        else:
+            t0 = g.temperature_c if math.isfinite(g.temperature_c) else 25.0
+            b0, k = g.bias, np.zeros(3)
+        return GyroCalibration(
+            bias_dps=_t3(b0),
+            reference_temp_c=float(t0),
+            tempco_dps_per_c=_t3(k),
+            sigma_dps=float(max(g.sigma_dps, 1e-4)),
+            table=g.table_rows(),
+        )
+
+    def _save_gyro(self) -> None:
+        from gatewayd.calibration import store
+
+        gr = self._gyro_record()
+        if gr is None or self.record is None or self.state_dir is None:
+            return
+        self.record = dataclasses.replace(self.record, gyro=gr)
+        try:
+            store.save(self.state_dir, self.record)
+        except OSError as exc:
+            log.warning("cannot save the learnt gyro bias to %s: %s", self.state_dir, exc)
+
+
+def _t3(v: Any) -> tuple[float, float, float]:
+    a = np.asarray(v, dtype=float).reshape(3)
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def _t33(m: Any) -> tuple[tuple[float, float, float], ...]:
+    a = np.asarray(m, dtype=float).reshape(3, 3)
+    return tuple(_t3(r) for r in a)

@@ -646,6 +646,22 @@ def _zenoh_rule(key: str) -> Callable[[Config], str | None]:
     return check
 
 
+def _mounting_rule(c: Config) -> str | None:
+    from gatewayd.calibration.mounting import mounting_matrix
+
+    try:
+        mounting_matrix(c.calibration.mounting, 2 if c.sensor.chip == regs.IIS2ICLX else 3)
+    except ValueError as exc:
+        return str(exc).partition(": ")[2]
+    return None
+
+
+def _modbus_rtu_rule(c: Config) -> str | None:
+    from gatewayd.outputs.modbus.settings import rtu_port_problem
+
+    return rtu_port_problem(c.outputs.modbus)
+
+
 RULES: tuple[Rule, ...] = (
     Rule("sensor.odr_hz", ("sensor.chip",), "Must be a rate the chip has: IIS2ICLX 12.5-833 Hz, "
          "ISM330DHCX 12.5-6667 Hz.", _odr_rule),
@@ -676,6 +692,11 @@ RULES: tuple[Rule, ...] = (
            _zenoh_rule(f"outputs.zenoh.{k}")) for k in ("listen", "connect")),
     Rule("outputs.zenoh.connect", ("outputs.zenoh.mode",), 'At least one endpoint (the router) when mode = '
          '"client".', _zenoh_rule("outputs.zenoh.mode")),
+    Rule("calibration.mounting.x", ("calibration.mounting.y", "calibration.mounting.z", "sensor.chip"),
+         "With y and z: a right-handed axis remap; on a 2-axis chip only x/y remaps and yaw alignment.",
+         _mounting_rule),
+    Rule("outputs.modbus.rtu.port", ("outputs.modbus.rtu.enabled", "outputs.modbus.enabled"), "Required when "
+         "outputs.modbus.rtu.enabled = true.", _modbus_rtu_rule),
 )
 
 

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.config.fields import section, setting
 from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
+from gatewayd.outputs.modbus.settings import ModbusSettings
 from gatewayd.outputs.zenoh_settings import ZenohSettings
 from gatewayd.sensors import registers as regs
 
@@ -153,6 +155,7 @@ class OutputsSettings:
 
     jsonlines: JsonLinesSettings = section(JsonLinesSettings, "JSON-lines output.")
     zenoh: ZenohSettings = section(ZenohSettings, "zenoh publishing, queryables and liveliness.")
+    modbus: ModbusSettings = section(ModbusSettings, "Modbus TCP/RTU server for PLCs (map: docs/modbus.md).")
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,5 +178,6 @@ class Config:
     sensor: SensorSettings = section(SensorSettings, "The sensor.")
     estimator: EstimatorSettings = section(EstimatorSettings, "Angle estimation.")
     slope: SlopeSettings = section(SlopeSettings, "Slope axes (CiA 410 arithmetic) shared by every output.")
+    calibration: CalibrationConfig = section(CalibrationConfig, "Calibration and mounting.")
     outputs: OutputsSettings = section(OutputsSettings, "Outputs.")
     daemon: DaemonSettings = section(DaemonSettings, "Supervision.")

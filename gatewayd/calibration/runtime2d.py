@@ -1,0 +1,229 @@
+"""Runtime accelerometer calibration, 2-axis (IIS2ICLX in its sensing plane): MotionAC2's job, done better.
+
+While the device turns in its sensing plane (a tracker, a boom), gravity traces a circle that the
+sensor's errors turn into an ellipse: r = A u + b, |u| = 1, with A = diag(1 + s) (I + X) (sensitivity
+and cross-axis) and b the zero-g offset. Still (or slow) window means are points on that ellipse; a
+least-squares conic through them gives b and P = (A A^T)^-1, and M with M^T M = P is the correction
+x_cal = M (x_raw - b). Gravity alone cannot see a rotation of the frame (A Q fits as well as A): the
+``triangular`` frame takes M upper-triangular (y defines the frame and x sees a share of y, the
+MotionAC2 cross-axis form), ``symmetric`` the smallest correction; what remains is a mounting angle.
+
+Quality: UNKNOWN until enough points over a quarter circle; POOR under a half circle, with a large
+residual or with implausible numbers; OK from a half circle; GOOD from 300 degrees with a residual
+near the noise. Only OK or better is applied.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
+MIN_POINTS = 8
+MAX_POINTS_PER_SECTOR = 16
+
+
+@dataclass(frozen=True, slots=True)
+class FitResult:
+    """One fit: correction, quality and diagnostics (Fusion-style internal states)."""
+
+    bias_g: np.ndarray  # (3,)
+    matrix: np.ndarray  # (3, 3)
+    quality: str
+    residual_mg: float
+    points: int
+    coverage_deg: float
+    reason: str = ""
+    temperature_c: float = math.nan
+    bias_tempco_g_per_c: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    sensitivity_tempco_per_c: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def usable(self) -> bool:
+        return QUALITY_ORDER[self.quality] >= QUALITY_ORDER["OK"]
+
+
+def correction_from_shape(p: np.ndarray, frame: str) -> np.ndarray:
+    """M with M^T M = P: upper-triangular (Cholesky) or the symmetric square root."""
+    p = 0.5 * (p + p.T)
+    if frame == "symmetric":
+        w, v = np.linalg.eigh(p)
+        return (v * np.sqrt(w)) @ v.T
+    lower = np.linalg.cholesky(p)  # P = L L^T, M = L^T (upper)
+    return lower.T
+
+
+def fit_ellipse(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and shape P ((x-c)^T P (x-c) = 1) of the least-squares conic through (N, 2) points."""
+    x, y = points[:, 0], points[:, 1]
+    design = np.column_stack([x * x, x * y, y * y, x, y])
+    theta, *_ = np.linalg.lstsq(design, np.ones_like(x), rcond=None)
+    a, b, c, d, e = theta
+    q = np.array([[a, b / 2], [b / 2, c]])
+    if np.any(np.linalg.eigvalsh(q) <= 0):
+        raise np.linalg.LinAlgError("the points do not lie on an ellipse")
+    centre = -0.5 * np.linalg.solve(q, np.array([d, e]))
+    k = 1.0 + centre @ q @ centre
+    if k <= 0:
+        raise np.linalg.LinAlgError("degenerate conic")
+    return centre, q / k
+
+
+def coverage_deg(angles_rad: np.ndarray, sector_deg: float) -> float:
+    """Degrees of the circle covered, counted in sectors."""
+    n = max(1, round(360.0 / sector_deg))
+    idx = np.floor((np.mod(angles_rad, 2 * np.pi)) / (2 * np.pi) * n).astype(int)
+    return len(set(idx.tolist())) * 360.0 / n
+
+
+class Runtime2D:
+    """Collects still points in the plane (per angle sector and temperature bin) and fits them."""
+
+    def __init__(
+        self,
+        *,
+        sector_deg: float = 15.0,
+        frame: str = "triangular",
+        noise_g: float = 1e-4,
+        learn_temperature: bool = True,
+        temperature_bin_c: float = 10.0,
+        temperature_span_c: float = 20.0,
+        reference_temp_c: float = 25.0,
+    ) -> None:
+        self.sector_deg = sector_deg
+        self.frame = frame
+        self.noise_g = noise_g  # per-point (window mean) noise, g: sets the GOOD residual
+        self.learn_temperature = learn_temperature
+        self.temperature_bin_c = temperature_bin_c
+        self.temperature_span_c = temperature_span_c
+        self.reference_temp_c = reference_temp_c
+        self._bins: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
+        self.last: FitResult | None = None
+
+    @property
+    def points(self) -> int:
+        return sum(len(v) for v in self._bins.values())
+
+    def add(self, xy: np.ndarray, temperature_c: float = math.nan) -> None:
+        """One still point (window mean, g)."""
+        x, y = float(xy[0]), float(xy[1])
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return
+        sector = math.floor(math.degrees(math.atan2(x, y)) % 360.0 / self.sector_deg)
+        tbin = math.floor(temperature_c / self.temperature_bin_c) if math.isfinite(temperature_c) else 0
+        pts = self._bins.setdefault((sector, tbin), [])
+        pts.append((x, y, temperature_c))
+        if len(pts) > MAX_POINTS_PER_SECTOR:  # keep the newest: a sector held still for hours cannot
+            del pts[0]  # outweigh the rest of the circle
+
+    def _arrays(self) -> np.ndarray:
+        rows = [p for v in self._bins.values() for p in v]
+        return np.asarray(rows, dtype=float).reshape(-1, 3)
+
+    def fit(self) -> FitResult:
+        data = self._arrays()
+        self.last = res = self._fit(data)
+        if res.usable and self.learn_temperature:
+            self.last = res = self._with_temperature(data, res)
+        return res
+
+    def _fit(self, data: np.ndarray) -> FitResult:
+        pts = data[:, :2]
+        temps = data[:, 2]
+        t_mean = float(np.nanmean(temps)) if np.isfinite(temps).any() else math.nan
+        n = pts.shape[0]
+        cov = coverage_deg(np.arctan2(pts[:, 0], pts[:, 1]), self.sector_deg) if n else 0.0
+        eye = np.eye(3)
+        if n < MIN_POINTS or cov < 90.0:
+            return FitResult(
+                np.zeros(3),
+                eye,
+                "UNKNOWN",
+                math.nan,
+                n,
+                cov,
+                f"{n} points over {cov:.0f} deg: need {MIN_POINTS} over at least 90 deg",
+                temperature_c=t_mean,
+            )
+        try:
+            centre, shape = fit_ellipse(pts)
+            m2 = correction_from_shape(shape, self.frame)
+        except np.linalg.LinAlgError as exc:
+            return FitResult(
+                np.zeros(3), eye, "POOR", math.nan, n, cov, f"fit failed: {exc}", temperature_c=t_mean
+            )
+        radius = np.linalg.norm((pts - centre) @ m2.T, axis=1)
+        resid_mg = float(np.sqrt(np.mean((radius - 1.0) ** 2)) * 1e3)
+        bias = np.array([centre[0], centre[1], 0.0])
+        m = np.eye(3)
+        m[:2, :2] = m2
+        quality, reason = self._grade(bias, m2, resid_mg, cov)
+        return FitResult(bias, m, quality, resid_mg, n, cov, reason, temperature_c=t_mean)
+
+    def _grade(self, bias: np.ndarray, m2: np.ndarray, resid_mg: float, cov: float) -> tuple[str, str]:
+        # plausibility: the chip's offset is ~8 mg typical, sensitivity and cross-axis a few percent
+        # (AN5551 Table 2); 10x that is a wrong fit (a moving device, a tilted plane), not a sensor
+        if (
+            np.any(np.abs(bias[:2]) > 0.1)
+            or np.any(np.abs(np.diag(m2) - 1.0) > 0.2)
+            or abs(m2[0, 1]) > 0.2
+            or abs(m2[1, 0]) > 0.2
+        ):
+            return "POOR", "implausible result (offset > 100 mg or scale/cross-axis > 20 %)"
+        good_resid = 3.0 * self.noise_g * 1e3 + 0.2  # 3 sigma of a window mean + 0.2 mg for nonlinearity
+        if resid_mg > 5.0 * good_resid:
+            return "POOR", f"residual {resid_mg:.3f} mg: points off the ellipse (motion, vibration?)"
+        if cov < 180.0:
+            return "POOR", f"only {cov:.0f} deg of the circle seen: need 180 deg for OK"
+        if cov >= 300.0 and resid_mg <= good_resid:
+            return "GOOD", ""
+        return "OK", "" if cov >= 300.0 else f"{cov:.0f} deg seen: 300 deg for GOOD"
+
+    def _with_temperature(self, data: np.ndarray, base: FitResult) -> FitResult:
+        """Per temperature bin fits, then a linear fit of offset and scale against temperature."""
+        temps = data[:, 2]
+        if not np.isfinite(temps).all():
+            return base
+        bins = np.floor(temps / self.temperature_bin_c).astype(int)
+        rows = []
+        for b in sorted(set(bins.tolist())):
+            sel = bins == b
+            r = self._fit(data[sel])
+            if r.usable:
+                rows.append((r.temperature_c, r.bias_g[:2], np.diag(r.matrix)[:2], int(sel.sum())))
+        if len(rows) < 2 or rows[-1][0] - rows[0][0] < self.temperature_span_c:
+            return base
+        from gatewayd.calibration.temperature import linear_fit
+
+        t = np.array([r[0] for r in rows])
+        w = np.array([r[3] for r in rows], dtype=float)
+        t0 = self.reference_temp_c
+        b_fit = [linear_fit(t - t0, np.array([r[1][i] for r in rows]), w) for i in range(2)]
+        # M(T) = M / (1 + ks (T - T0)): the inverse scale grows with the sensitivity
+        s_fit = [linear_fit(t - t0, 1.0 / np.array([r[2][i] for r in rows]), w) for i in range(2)]
+        bias = np.array([b_fit[0][0], b_fit[1][0], 0.0])
+        kb = np.array([b_fit[0][1], b_fit[1][1], 0.0])
+        ks = np.array([s_fit[0][1] / s_fit[0][0], s_fit[1][1] / s_fit[1][0], 0.0])
+        # the matrix at T0: the all-points shape, rescaled to T0 per row
+        m = base.matrix.copy()
+        tm = base.temperature_c
+        for i in range(2):
+            m[i, :] *= 1.0 + ks[i] * (tm - t0)
+        return FitResult(
+            bias,
+            m,
+            base.quality,
+            base.residual_mg,
+            base.points,
+            base.coverage_deg,
+            base.reason,
+            temperature_c=t0,
+            bias_tempco_g_per_c=kb,
+            sensitivity_tempco_per_c=ks,
+        )
+
+    def clear(self) -> None:
+        self._bins.clear()
+        self.last = None

@@ -1,0 +1,253 @@
+"""The calibration store: one versioned JSON record per gateway, keyed by sensor identity.
+
+``state_dir/calibration.json`` holds what the procedures found (accelerometer bias, matrix and
+temperature coefficients; gyro bias and its temperature model), for which sensor (chip, bus,
+address), how (method, quality, residual) and a SHA-256 checksum of the content. It is written
+atomically (temp file, fsync, rename, `gatewayd.persist`), so a power cut leaves the old record or
+the new one. On load, a truncated file, a hand edit (checksum), an unknown version, a record for
+another sensor or an implausible value raises `StoreError` naming the file and what is wrong: the
+daemon logs it, marks the calibration invalid on every output and keeps running.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gatewayd.persist import atomic_write_text
+
+STORE_FILE = "calibration.json"
+FORMAT = "gatewayd-calibration"
+VERSION = 1
+
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[Vec3, Vec3, Vec3]
+_I3: Mat3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+_Z3: Vec3 = (0.0, 0.0, 0.0)
+
+
+class StoreError(Exception):
+    """A calibration file that cannot be used; the message names the file and the problem."""
+
+
+@dataclass(frozen=True, slots=True)
+class SensorIdentity:
+    """Which physical sensor a calibration belongs to."""
+
+    chip: str
+    bus: str
+    address: int
+
+    def __str__(self) -> str:
+        return f"{self.chip} at 0x{self.address:02X} on {self.bus}"
+
+
+@dataclass(frozen=True, slots=True)
+class AccelCalibration:
+    """x_cal = M(T) (x_raw - b(T)), b(T) = b + kb (T - T0), M(T) = M / (1 + ks (T - T0)) per row."""
+
+    bias_g: Vec3 = _Z3
+    matrix: Mat3 = _I3
+    reference_temp_c: float = 25.0
+    bias_tempco_g_per_c: Vec3 = _Z3
+    sensitivity_tempco_per_c: Vec3 = _Z3
+
+
+@dataclass(frozen=True, slots=True)
+class GyroCalibration:
+    """Zero-rate bias b(T) = b + k (T - T0); ``table``: learnt (T, bx, by, bz, weight_s) bins (MotionGT)."""
+
+    bias_dps: Vec3 = _Z3
+    reference_temp_c: float = 25.0
+    tempco_dps_per_c: Vec3 = _Z3
+    sigma_dps: float = 1.0  # 1-sigma uncertainty of bias_dps (seeds the dynamic estimator)
+    table: tuple[tuple[float, float, float, float, float], ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationRecord:
+    sensor: SensorIdentity
+    method: str = "none"  # tumble4, tumble6, runtime2d, ellipsoid, import, ...
+    quality: str = "UNKNOWN"
+    residual_mg: float = math.nan
+    created: str = ""
+    accel: AccelCalibration = field(default_factory=AccelCalibration)
+    gyro: GyroCalibration | None = None
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d = {"format": FORMAT, "version": VERSION, **d}
+        return _jsonable(d)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str = STORE_FILE) -> CalibrationRecord:
+        try:
+            s = d["sensor"]
+            sensor = SensorIdentity(str(s["chip"]), str(s["bus"]), int(s["address"]))
+            a = d.get("accel") or {}
+            accel = AccelCalibration(
+                bias_g=_vec(a.get("bias_g", _Z3)),
+                matrix=_mat(a.get("matrix", _I3)),
+                reference_temp_c=float(a.get("reference_temp_c", 25.0)),
+                bias_tempco_g_per_c=_vec(a.get("bias_tempco_g_per_c", _Z3)),
+                sensitivity_tempco_per_c=_vec(a.get("sensitivity_tempco_per_c", _Z3)),
+            )
+            g = d.get("gyro")
+            gyro = None
+            if g is not None:
+                gyro = GyroCalibration(
+                    bias_dps=_vec(g.get("bias_dps", _Z3)),
+                    reference_temp_c=float(g.get("reference_temp_c", 25.0)),
+                    tempco_dps_per_c=_vec(g.get("tempco_dps_per_c", _Z3)),
+                    sigma_dps=float(g.get("sigma_dps", 1.0)),
+                    table=tuple(tuple(float(v) for v in row) for row in g.get("table", ())),
+                )  # type: ignore[misc]
+                if any(len(row) != 5 for row in gyro.table):
+                    raise ValueError("gyro.table rows need 5 values (T, bx, by, bz, weight_s)")
+            rec = cls(
+                sensor=sensor,
+                method=str(d.get("method", "none")),
+                quality=str(d.get("quality", "UNKNOWN")),
+                residual_mg=float(d.get("residual_mg", math.nan))
+                if d.get("residual_mg") is not None
+                else math.nan,
+                created=str(d.get("created", "")),
+                accel=accel,
+                gyro=gyro,
+                notes=dict(d.get("notes") or {}),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StoreError(f"{where}: malformed calibration record: {exc!r}") from None
+        return rec
+
+
+def _vec(v: Any) -> Vec3:
+    t = tuple(float(x) for x in v)
+    if len(t) != 3:
+        raise ValueError(f"expected 3 values, got {list(v)!r}")
+    return t  # type: ignore[return-value]
+
+
+def _mat(v: Any) -> Mat3:
+    rows = tuple(_vec(r) for r in v)
+    if len(rows) != 3:
+        raise ValueError(f"expected a 3x3 matrix, got {v!r}")
+    return rows  # type: ignore[return-value]
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if hasattr(x, "item"):  # numpy scalars
+        return x.item()
+    return x
+
+
+def _canonical(d: Mapping[str, Any]) -> str:
+    return json.dumps({k: v for k, v in d.items() if k != "checksum"}, sort_keys=True, separators=(",", ":"))
+
+
+def checksum(d: Mapping[str, Any]) -> str:
+    return "sha256:" + hashlib.sha256(_canonical(d).encode("utf-8")).hexdigest()
+
+
+def dumps(record: CalibrationRecord) -> str:
+    d = record.to_dict()
+    if not d.get("created"):
+        d["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    d["checksum"] = checksum(d)
+    return json.dumps(d, indent=2, sort_keys=True) + "\n"
+
+
+def loads(text: str, where: str = STORE_FILE, expect: SensorIdentity | None = None) -> CalibrationRecord:
+    """Parse and check a record (format, version, checksum, identity, plausibility)."""
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise StoreError(f"{where}: not valid JSON (truncated or corrupt?): {exc}") from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        fmt = d.get("format") if isinstance(d, dict) else None
+        raise StoreError(f"{where}: not a gatewayd calibration file (format = {fmt!r}, expected {FORMAT!r})")
+    if d.get("version") != VERSION:
+        raise StoreError(f"{where}: version = {d.get('version')!r}: this gatewayd reads version {VERSION}")
+    stored = d.get("checksum")
+    if stored != checksum(d):
+        raise StoreError(
+            f"{where}: checksum = {stored!r} does not match the content (edited by hand or "
+            "damaged); re-run the calibration or `gatewayd calibrate import` a good file"
+        )
+    rec = CalibrationRecord.from_dict(d, where)
+    if expect is not None and rec.sensor != expect:
+        raise StoreError(
+            f"{where}: calibration is for {rec.sensor}, but the sensor is {expect}; "
+            "re-calibrate (or `gatewayd calibrate reset`)"
+        )
+    check(rec, where)
+    return rec
+
+
+def check(rec: CalibrationRecord, where: str = STORE_FILE) -> None:
+    """Plausibility of the numbers (same limits as the stage applies)."""
+    from gatewayd.calibration.stage import CalibrationSettings, validate
+
+    try:
+        validate(
+            CalibrationSettings(
+                accel_bias_g=rec.accel.bias_g,
+                accel_matrix=rec.accel.matrix,
+                gyro_bias_dps=rec.gyro.bias_dps if rec.gyro else _Z3,
+            ),
+            where,
+        )
+    except ValueError as exc:
+        raise StoreError(str(exc)) from None
+    tc = rec.accel.bias_tempco_g_per_c + rec.accel.sensitivity_tempco_per_c
+    if any(not math.isfinite(v) or abs(v) > 0.01 for v in tc):
+        raise StoreError(
+            f"{where}: accel temperature coefficients {tc!r}: need finite values within "
+            "+-0.01 per degC (10 mg/degC, 1 %/degC)"
+        )
+
+
+def store_path(state_dir: str | os.PathLike[str]) -> Path:
+    return Path(state_dir) / STORE_FILE
+
+
+def save(state_dir: str | os.PathLike[str], record: CalibrationRecord) -> Path:
+    path = store_path(state_dir)
+    atomic_write_text(path, dumps(record))
+    return path
+
+
+def load(state_dir: str | os.PathLike[str], expect: SensorIdentity | None = None) -> CalibrationRecord | None:
+    """The stored record, None when there is none; StoreError when there is one that cannot be used."""
+    path = store_path(state_dir)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise StoreError(f"{path}: cannot read: {exc}") from None
+    return loads(text, str(path), expect)
+
+
+def remove(state_dir: str | os.PathLike[str]) -> bool:
+    path = store_path(state_dir)
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        return False
+    return True
