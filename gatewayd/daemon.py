@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from gatewayd.calibration.commands import calibration_status  # also registers the calibration commands
 from gatewayd.commands import CommandLayer, GatewayStatus, firmware_version, load_saved_parameters
 from gatewayd.config.schema import Config, SensorSettings
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
@@ -717,6 +718,7 @@ class Daemon:
             samples=self.stats.samples, faults=self.stats.faults, fault=self.fault,
             ready=self.ready.is_set(), last_result=self.last_result,
             outputs={r.name: r.health_text() for r in self.runners},
+            calibration=calibration_status(self.pipeline),
         )
 
     def healthy(self) -> bool:
