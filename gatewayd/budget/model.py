@@ -272,7 +272,7 @@ def _analytic(src: _Source, ctx: _Ctx, e: float, phi: np.ndarray) -> tuple[np.nd
         return an5551.asin_error_deg(u, e), "asin(|X|) - asin(|X| - sigma) (Fig. 4, finite at 90 deg)"
     if src.kind == "offset" or src.kind == "vre":
         if f == "atan":  # the worst direction is perpendicular to gravity: a rotation by atan(b)
-            return np.full_like(phi, math.degrees(math.atan(e))), "atan(b): b perpendicular to gravity"
+            return np.full_like(phi, math.degrees(math.atan(abs(e)))), "atan(b): b perpendicular to gravity"
         pairs = [(e + zero, zero), (-e + zero, zero)]
         how = "asin(X + b) - phi, b on X"
     elif src.kind == "gain":
