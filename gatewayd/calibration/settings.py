@@ -47,9 +47,9 @@ class RuntimeCalibrationSettings:
         max=100.0,
     )
     motion_tolerance_g: float = setting(
-        0.002,
+        0.005,
         doc="Allowed per-window spread from slow motion (a "
-        "tracker turning at a few deg/s moves gravity ~1 mg per 0.5 s "
+        "turn at 1 deg/s spreads a 0.5 s window by 2.5 mg RMS; "
         "window per 0.1 deg/s).",
         unit="g",
         min=0.0,

@@ -1,0 +1,155 @@
+"""2-axis (IIS2ICLX) calibration accuracy on the emulator: the issue's acceptance numbers.
+
+Device: AN5551 Table 2 typical errors pinned (calibration_rig.PINNED_2AXIS). Errors are static: a
+fixture steps the sensor round the circle and each pose is a 1 s mean (AN5551 eq. 10 takes the
+97 µg per-sample noise to 13 µg), so the numbers measure the calibration, not the noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from calibration_rig import PINNED_2AXIS, concat, rig, tumble, wrap180
+
+from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
+from gatewayd.calibration.stage import CalibrationStage, settings_from_record
+from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, SensorIdentity
+from gatewayd.calibration.tumble import TumbleError
+from gatewayd.emulator import motion as m
+from gatewayd.emulator.errors import ErrorModel
+
+RATE_DPS = 1.0  # slow enough that a 0.5 s window moves gravity by 0.5 deg (std ~2.5 mg < still limit)
+MODEL = ErrorModel.ideal("iis2iclx", **PINNED_2AXIS)
+
+
+STEP_DEG, MOVE_S, DWELL_S = 5.0, 0.5, 1.5
+
+
+def circle_errors(stage: CalibrationStage | None, temperature: object = 25.0, model: ErrorModel = MODEL,
+                  period_deg: float = 360.0) -> np.ndarray:
+    """Static tilt error (deg) of atan2(X, Y) (AN5551 eq. 3) at every 5 deg of a full turn.
+
+    The fixture steps the angle (0.5 s move, 1.5 s dwell) and each pose is the mean of the middle
+    1.0 s of its dwell (52 samples: 13 µg, 0.0008 deg of noise; 5 sigma over 72 poses 0.004 deg). A
+    continuous turn would add the chip's filter latency (~35 ms, 0.035 deg at 1 deg/s), which is not
+    a calibration error.
+    """
+    angles = np.arange(0.0, period_deg, STEP_DEG)
+    times, rots = [], []
+    for i, ang in enumerate(angles):
+        t0 = i * (MOVE_S + DWELL_S)
+        times += [t0 + MOVE_S, t0 + MOVE_S + DWELL_S]
+        rots += [ang, ang]
+    scn = m.PoseTrajectory.from_keyframes([0.0, *times], m.plane_matrix([0.0, *rots])).with_temperature(temperature)
+    r = rig(scn, model, seed=11, temperature_batch_hz=12.5)
+    batches = r.read(times[-1] + 0.5)
+    if stage is not None:
+        batches = [stage.update(b) for b in batches]
+    t, a, _ = concat(batches)
+    errs = []
+    for i, ang in enumerate(angles):
+        start = i * (MOVE_S + DWELL_S) + MOVE_S
+        sel = (t >= start + 0.25) & (t < start + 1.25)
+        x, y = a[sel, 0].mean(), a[sel, 1].mean()
+        errs.append(wrap180(math.degrees(math.atan2(x, y)) - ang))
+    return np.asarray(errs)
+
+
+def predicted_max_error_deg() -> float:
+    """AN5551 section 4: the eq. 3 angle of the reading these errors make, G (I + X) u + b, worst over
+    the circle (the note's Fig. 8 bias, Fig. 14 sensitivity and 4.4 cross-axis cases, combined)."""
+    th = np.radians(np.arange(0.0, 360.0, 0.05))
+    u = np.stack([np.sin(th), np.cos(th)])
+    x = np.array([[1.0, 0.01], [0.0, 1.0]]) @ u
+    r = np.diag([1.02, 0.98]) @ x + np.array([[0.008], [-0.008]])
+    return float(np.max(np.abs(wrap180(np.degrees(np.arctan2(r[0], r[1]) - th)))))
+
+
+def stage_for(record_accel: AccelCalibration) -> CalibrationStage:
+    rec = CalibrationRecord(SensorIdentity("iis2iclx", "emulator", 0x6A), "test", "GOOD", accel=record_accel)
+    return CalibrationStage(settings_from_record(rec))
+
+
+def test_uncalibrated_error_matches_the_note() -> None:
+    pred = predicted_max_error_deg()  # 2.12 deg for these errors
+    err = np.max(np.abs(circle_errors(None)))
+    assert err == pytest.approx(pred, rel=0.10)  # acceptance: within 10 % of the prediction
+    assert pred == pytest.approx(2.12, abs=0.01)  # pins the model itself
+
+
+def test_four_point_tumble_max_error_within_0_02_deg() -> None:
+    tb, r = tumble(MODEL)
+    r.close()
+    fit, residuals = tb.fit()
+    assert fit.quality == "GOOD"
+    # 4 positions, 6 unknowns: residuals are noise (19 µg per 4 s mean) and nonlinearity (none here)
+    assert max(residuals.values()) < 0.1
+    np.testing.assert_allclose(fit.bias_g[:2], (0.008, -0.008), atol=2e-5)  # 5 sigma of a 4-mean of 4 s
+    stage = stage_for(AccelCalibration(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix))))
+    err = np.max(np.abs(circle_errors(stage)))
+    assert err <= 0.02  # acceptance bound
+
+
+def test_tumble_refuses_a_step_in_the_wrong_pose() -> None:
+    with pytest.raises(TumbleError, match="180: the sensor reads 17[89].[0-9] deg away.*looks like 0"):
+        tumble(MODEL, names=["0", "90", "180"], dwell_s=1.0, wrong={"180": "0"})
+
+
+def runtime_stage(frame: str = "triangular", **kw: object) -> CalibrationStage:
+    cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(frame=frame, min_collection_s=1e4, **kw))
+    r = rig(m.FixedPose(), MODEL)
+    stage = CalibrationStage(info=r.info, config=cfg)
+    r.close()
+    return stage
+
+
+def test_runtime_calibration_from_a_slow_turn_max_error_within_0_05_deg() -> None:
+    stage = runtime_stage()
+    stage.start_runtime()
+    scn = m.PlaneRotation(rate_dps=RATE_DPS)
+    r = rig(scn, MODEL, seed=5)
+    for b in r.read(360.0):
+        stage.update(b)
+    out = stage.stop_runtime()
+    assert out["applied"] and out["quality"] == "GOOD", out
+    err = np.max(np.abs(circle_errors(stage)))
+    assert err <= 0.05  # acceptance bound (measured ~0.01)
+
+
+def test_runtime_with_too_little_diversity_is_not_applied() -> None:
+    stage = runtime_stage()
+    stage.start_runtime()
+    scn = m.PoseTrajectory.from_keyframes([0, 60, 120], m.plane_matrix([0.0, 40.0, 0.0]))  # +-20 deg only
+    r = rig(scn, MODEL, seed=6)
+    for b in r.read(120.0):
+        stage.update(b)
+    out = stage.stop_runtime()
+    assert not out["applied"]
+    assert out["last_run"]["quality"] in ("UNKNOWN", "POOR")
+    assert stage.record is None and stage.settings.accel_bias_g == (0.0, 0.0, 0.0)
+
+
+def test_temperature_compensation_over_the_full_range() -> None:
+    """Tumble at 25 degC, then AN5551's 2-point bias slope (eq. 11) from a fixed pose at -40 and 105
+    degC; error over a turn in a -40..105 degC sweep."""
+    tb, r = tumble(MODEL)
+    r.close()
+    fit, _ = tb.fit()
+    from gatewayd.calibration.temperature import TemperatureCalibration
+
+    tc = TemperatureCalibration(reference_temp_c=25.0)
+    for temp in (-40.0, 105.0):
+        rr = rig(m.FixedPose(0.0, 90.0).with_temperature(temp), MODEL, seed=9, temperature_batch_hz=12.5)
+        _, a, _ = concat(rr.read(10.0))
+        tc.add(temp, a.mean(axis=0))
+    kb, _ = tc.fit()
+    np.testing.assert_allclose(kb[:2], (2e-5, -2e-5), atol=1e-6)  # 0.02 mg/degC; 10 s means: 7 µg / 145 degC
+    sweep = m.TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
+    base = dict(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix)))
+    uncomp = np.max(np.abs(circle_errors(stage_for(AccelCalibration(**base)), sweep)))
+    comp = np.max(np.abs(circle_errors(stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep)))
+    assert uncomp > 0.08  # 1.6 mg at 105 degC on each axis with opposite signs: ~0.13 deg uncompensated
+    assert comp <= 0.05  # acceptance bound
+    assert math.isfinite(comp)
