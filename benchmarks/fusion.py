@@ -54,14 +54,22 @@ class Case:
     gyro_dps: np.ndarray
     up_ref: np.ndarray
     mask: np.ndarray
+    batches: list[SampleBatch] | None = None  # as the driver read them (emulator cases)
+    info: SensorInfo | None = None
 
 
 # ----------------------------------------------------------------------------- filters
-def run_ours(c: Case) -> np.ndarray:
-    info = SensorInfo(chip="ism330dhcx", bus="benchmark", address=0x6B, accel_axes=3, has_gyro=True,
-                      odr_hz=c.fs, accel_full_scale_g=16.0, accel_sensitivity_g_per_lsb=0.488e-3,
+def broad_info(fs: float) -> SensorInfo:
+    """BROAD's IMU as a SensorInfo (full scales beyond anything in the data: no saturation flags)."""
+    return SensorInfo(chip="ism330dhcx", bus="benchmark", address=0x6B, accel_axes=3, has_gyro=True,
+                      odr_hz=fs, accel_full_scale_g=16.0, accel_sensitivity_g_per_lsb=0.488e-3,
                       gyro_full_scale_dps=4000.0, gyro_sensitivity_dps_per_lsb=0.14)
-    f = DynamicTilt(DynamicTiltSettings(), info)
+
+
+def run_ours(c: Case) -> np.ndarray:
+    f = DynamicTilt(DynamicTiltSettings(), c.info or broad_info(c.fs))
+    if c.batches is not None:  # the driver's own batches, FIFO timestamps and flags included
+        return np.concatenate([f.update(b).up for b in c.batches])
     # FIFO-sized batches, as the daemon feeds it (the result does not depend on the chunking)
     ups = []
     step = 64
@@ -151,55 +159,15 @@ def broad_cases(prefixes: list[str]) -> list[Case]:
 
 
 def emulator_cases(duration_s: float = 120.0, odr_hz: float = 416.0) -> list[Case]:
-    """ISM330DHCX physics + seeded typical error model; truth from the scenario."""
-    try:
-        from gatewayd.emulator import motion
-        from gatewayd.emulator.errors import ErrorModel
-        from gatewayd.emulator.physics import SensorPhysics
-    except ImportError as exc:  # pragma: no cover - emulator not landed
-        print(f"emulator scenarios skipped: {exc}")
-        return []
+    """Emulator scenarios: physics -> ISM330DHCX chip model -> real driver (benchmarks/emulated.py)."""
+    from benchmarks.emulated import run_scenario, scenarios
 
-    @dataclass(frozen=True)
-    class Shocks(motion.PoseScenario):
-        """Fixed tilted pose hit by 10 g shocks (one 10 ms sine period, push and stop) every 0.7 s."""
-
-        pitch_deg: float = 12.0
-        roll_deg: float = -20.0
-        peak_g: float = 10.0
-
-        def rotation(self, t: np.ndarray) -> np.ndarray:
-            return np.broadcast_to(motion.pose_matrix(self.pitch_deg, self.roll_deg), (t.shape[0], 3, 3))
-
-        def angular_rate_dps(self, t: np.ndarray) -> np.ndarray:
-            return np.zeros((t.shape[0], 3))
-
-        def linear_accel_world_g(self, t: np.ndarray) -> np.ndarray:
-            ph = np.mod(t, 0.7)
-            pulse = np.where(ph < 0.01, np.sin(2.0 * np.pi * ph / 0.01), 0.0)  # push, stop
-            d = np.array([0.6, 0.3, 0.74])
-            return self.peak_g * pulse[:, None] * (d / np.linalg.norm(d))[None, :]
-
-    scenarios = {
-        "vehicle (braking, cornering, bumps)": motion.Vehicle(grade_deg=3.0),
-        "vibration 50 Hz 0.25 g": motion.Vibration(pitch_deg=10.0, roll_deg=5.0),
-        "shocks 10 g": Shocks(),
-        "solar tracker + wind bumps": motion.SolarTrackerDay(time_scale=720.0, start_h=6.0, wind_deg=1.5),
-    }
     out = []
-    t = np.arange(int(duration_s * odr_hz)) / odr_hz
-    for i, (name, scn) in enumerate(scenarios.items()):
-        # accelerometer as after calibration (noise only), gyro as a typical device off the reel (bias,
-        # scale, noise): accelerometer offsets would floor every filter alike at ~2 deg and are the
-        # calibration stage's job, not the fusion's
-        typ = ErrorModel.typical("ism330dhcx", seed=7 + i)
-        model = ErrorModel.ideal("ism330dhcx").replace(
-            **{f"gyro_{k}": getattr(typ.gyro, k) for k in ("bias_dps", "sensitivity_error", "cross_axis")})
-        phys = SensorPhysics(scn, model, seed=7 + i)
-        s = phys.sample(t, odr_hz)
-        truth = phys.truth(t)
-        mask = t >= 10.0
-        out.append(Case(name, "emulator", odr_hz, t, s.accel_g, s.gyro_dps, truth.up, mask))
+    for i, (name, scn) in enumerate(scenarios().items()):
+        r = run_scenario(name, scn, duration_s, seed=7 + i, odr_hz=odr_hz)
+        mask = r.t - r.t[0] >= 10.0  # after a 10 s start-up
+        out.append(Case(name, "emulator", r.info.odr_hz, r.t, r.accel_g, r.gyro_dps, r.up_true, mask,
+                        batches=r.batches, info=r.info))
     return out
 
 

@@ -148,8 +148,6 @@ def test_timestamp_gap_is_bridged_and_long_gap_restarts():
     assert e[cut2.start + 5:].max() < 0.5
 
 
-@pytest.mark.xfail(strict=True, reason="open defect: after a clipped 600 dps spin the tilt re-levels slowly "
-                   "(~6 deg after 4.5 s) and the bias is then pulled to -3.9 dps at rest; see docs/fusion.md")
 def test_gyro_saturation_is_flagged_and_recovered():
     fs = 250.0
     n = int(20 * ODR)
@@ -169,11 +167,17 @@ def test_gyro_saturation_is_flagged_and_recovered():
     assert sat[int(5.0 * ODR) + 2:int(5.5 * ODR) - 2].all() and not sat[:int(5 * ODR)].any()
     assert bool(outs[-1].valid[-1])
     e = err_deg(cat(outs, "up"), up)
-    # The gyro missed 175 deg of the turn; the inflated covariance lets the (now quiet) accelerometer
-    # re-level: within 10 s of rest the error must be back under 1 deg (without the inflation the
-    # 3.5 s low-pass and a tiny Kalman gain would leave tens of degrees).
-    assert e[int(15.5 * ODR):].max() < 1.0
-    assert e[int(5.6 * ODR)] > 20.0  # the saturation really hurt (the test is not vacuous)
+    # not vacuous: the clipped gyro misses (600 - 250) dps * 0.5 s = 175 deg of the turn
+    missed = np.radians(np.cumsum(gyro[:, 0]) / ODR)[int(5.6 * ODR)] - ang[int(5.6 * ODR)]
+    assert abs(np.degrees(missed)) > 170.0
+    # The missed angle enters the covariance at the first clean Kalman block (1/30 s after the clip),
+    # the accelerometer is quiet at rest, so the direct path re-levels at once: within 0.2 s of the
+    # clip the error is the at-rest noise level (1.6 mg ~ 0.1 deg per sample, averaged); 0.5 deg
+    # catches a slow re-level (the old defect: ~6 deg after 4.5 s).
+    assert e[int(5.7 * ODR):].max() < 0.5, e[int(5.7 * ODR):].max()
+    # the missed rotation must not be taken for gyro bias (the old defect: -3.9 dps at the next rest);
+    # the rest update averages ~14 s of 0.07 dps noise: a few mdps, 0.02 dps bound
+    assert np.abs(f.gyro_bias_dps).max() < 0.02, f.gyro_bias_dps
 
 
 def test_vibration_scenario_from_emulator_physics():

@@ -659,6 +659,42 @@ class Vibration(PoseScenario):
         return self.amplitude_g * np.sin(2.0 * np.pi * self.freq_hz * t)[:, None] * d[None, :]
 
 
+@dataclass(frozen=True)
+class Shocks(PoseScenario):
+    """A fixed pose hit by repeated shocks (taps, impacts): one sine period of ``duration_s`` every ``period_s``.
+
+    Each shock is a push and a stop (``peak_g · sin(2 pi (t - t0) / duration)``), so its velocity change
+    is zero and the sensor does not drift away; ``direction`` is a world-frame vector (normalised).
+    The attitude never changes: any tilt a filter reports beyond noise is shock leakage. AN5551
+    section 5's shock case; 10 g over 10 ms is a hammer tap on a steel frame.
+    """
+
+    pitch_deg: float = 12.0
+    roll_deg: float = -20.0
+    peak_g: float = 10.0
+    duration_s: float = 0.01
+    period_s: float = 0.7
+    direction: tuple[float, float, float] = (0.6, 0.3, 0.74)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.duration_s <= self.period_s:
+            raise ValueError(f"Shocks: need 0 < duration_s ({self.duration_s}) <= period_s ({self.period_s})")
+        if not np.linalg.norm(self.direction) > 0:
+            raise ValueError(f"Shocks.direction must be non-zero, got {self.direction}")
+
+    def rotation(self, t: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(pose_matrix(self.pitch_deg, self.roll_deg), (t.shape[0], 3, 3))
+
+    def angular_rate_dps(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((t.shape[0], 3))
+
+    def linear_accel_world_g(self, t: np.ndarray) -> np.ndarray:
+        ph = np.mod(times(t), self.period_s)
+        pulse = np.where(ph < self.duration_s, np.sin(2.0 * np.pi * ph / self.duration_s), 0.0)
+        d = np.asarray(self.direction, float)
+        return self.peak_g * pulse[:, None] * (d / np.linalg.norm(d))[None, :]
+
+
 _UPRIGHT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # world z -> sensor +y
 
 

@@ -130,11 +130,13 @@ class DynamicTilt:
         self._n_rej = self._n_corr = self._n_shock = self._n_sat = self._n_gap = self._n_restart = 0
         self._pending_tilt_var = 0.0  # extra tilt variance (gaps) for the next prediction
         self._was_sat = False
+        self._fast_ok = False
         self._pending_sat_rad = 0.0  # worst-case angle missed while the gyro saturated (adds coherently)
 
     def _reset_block(self) -> None:
-        # sums over the current Kalman block: dt, gyro (rad/s), |g|^2, acc, (|a|-1)^2, |w|^2 dt
-        self._blk = [0.0] * 10
+        # sums over the current Kalman block: dt, gyro (rad/s), |g|^2, acc, (|a|-1)^2, |w|^2 dt,
+        # earth-frame accel (the direct measurement), count of shock samples
+        self._blk = [0.0] * 15
         self._blk_n = 0
 
     def _rxy(self) -> tuple[float, ...]:
@@ -230,7 +232,7 @@ class DynamicTilt:
         b0, b1, b2, a1, a2 = self._lp
         c0, c1, c2, d1, d2 = self._lpf
         blk = self._blk
-        s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2 = blk
+        s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2, s_ex, s_ey, s_ez, s_sh, s_dm = blk
         bn = self._blk_n
         k = self._k
         max_gap = s.max_gap_s
@@ -270,6 +272,7 @@ class DynamicTilt:
             if sat_l[i]:
                 extra |= int(ResultFlag.SATURATED)
                 self._n_sat += 1
+                s_sh += 1.0  # the frame of this block's mean accelerometer is unknown: no direct path
                 # The true rate is beyond full scale by an unknown amount: up to half of full scale.
                 self._pending_sat_rad += 0.5 * self._gyro_sat * D2R * d
             # --- gyro strapdown: q <- q (x) exp((w - b) dt / 2)
@@ -287,16 +290,19 @@ class DynamicTilt:
                               qw * hy - qx * hz + qy * c + qz * hx,
                               qw * hz + qx * hy - qy * hx + qz * c)
             # --- accelerometer into the earth frame, then the 2nd-order low-pass there
+            tx = 2.0 * (qy * az - qz * ay)
+            ty = 2.0 * (qz * ax - qx * az)
+            tz = 2.0 * (qx * ay - qy * ax)
+            ex = ax + qw * tx + qy * tz - qz * ty
+            ey = ay + qw * ty + qz * tx - qx * tz
+            ez = az + qw * tz + qx * ty - qy * tx
+            s_ex += ex
+            s_ey += ey
+            s_ez += ez
             if shock_l[i]:
                 self._n_shock += 1
+                s_sh += 1.0
                 ex, ey, ez = fx, fy, fz
-            else:
-                tx = 2.0 * (qy * az - qz * ay)
-                ty = 2.0 * (qz * ax - qx * az)
-                tz = 2.0 * (qx * ay - qy * ax)
-                ex = ax + qw * tx + qy * tz - qz * ty
-                ey = ay + qw * ty + qz * tx - qx * tz
-                ez = az + qw * tz + qx * ty - qy * tx
             if was_sat and not sat_l[i]:
                 # The frame turned by an unknown angle while the gyro was clipped: the low-pass memory
                 # is in a stale frame. Restart it from this sample so the (inflated) Kalman step
@@ -335,10 +341,14 @@ class DynamicTilt:
             s_ay += ay
             s_az += az
             s_da2 += da2_l[i]
+            if da2_l[i] > s_dm:
+                s_dm = da2_l[i]
             s_w2 += gn2_l[i] * d
             bn += 1
             if bn >= k:
-                self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2]
+                self._was_sat = was_sat
+                self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2, s_ex, s_ey, s_ez,
+                             s_sh, s_dm]
                 self._blk_n = bn
                 self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
                             yx, yy, yz, fx, fy, fz)
@@ -348,6 +358,7 @@ class DynamicTilt:
                 z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z = self._lpz
                 yx, yy, yz, fx, fy, fz = self._lpy
                 s_dt = s_gx = s_gy = s_gz = s_g2 = s_ax = s_ay = s_az = s_da2 = s_w2 = 0.0
+                s_ex = s_ey = s_ez = s_sh = s_dm = 0.0
                 bn = 0
                 fl = self._flags_now
                 err = self._err_deg
@@ -355,13 +366,14 @@ class DynamicTilt:
 
         self._store(qw, qx, qy, qz, z1x, z1y, z1z, z2x, z2y, z2z, f1x, f1y, f1z, f2x, f2y, f2z,
                             yx, yy, yz, fx, fy, fz)
-        self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2]
+        self._blk = [s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2, s_ex, s_ey, s_ez,
+                     s_sh, s_dm]
         self._blk_n = bn
         self._was_sat = was_sat
         self._t_prev = float(t[-1])
         self._count += n
         out = np.asarray(rec, dtype=float).reshape(n, 9)
-        return _make_batch(t, out, first, batch.temperature_c)
+        return _make_batch(t, out, first, batch.temperature_c, acc)
 
     def _store(self, qw: float, qx: float, qy: float, qz: float, *lp: float) -> None:
         self._q = [qw, qx, qy, qz]
@@ -384,7 +396,7 @@ class DynamicTilt:
     def _kalman_step(self, dax: float, day: float, daz: float) -> None:
         s = self.settings
         P = self._P
-        s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2 = self._blk
+        s_dt, s_gx, s_gy, s_gz, s_g2, s_ax, s_ay, s_az, s_da2, s_w2, s_ex, s_ey, s_ez, s_sh, s_dm = self._blk
         n = self._blk_n
         # -- prediction of the covariance: d(tilt)/dt = -R_xy db
         r0 = self._rxy0
@@ -398,9 +410,15 @@ class DynamicTilt:
             for j in range(3):
                 P[i][2 + j] = P[2 + j][i] = P[i][2 + j] + GB[i][j]
         qt = (s.gyro_noise_dps * D2R) ** 2 * s_dt + s.gyro_scale_error ** 2 * s_w2 * 1.0 \
-            + self._pending_tilt_var + self._pending_sat_rad ** 2
-        disrupted = self._pending_sat_rad > 0.0 or self._pending_tilt_var > 0.0
-        self._pending_tilt_var = self._pending_sat_rad = 0.0
+            + self._pending_tilt_var
+        # While the gyro is still clipped the missed angle keeps growing and the frame is unknown: no
+        # accelerometer update; the whole missed angle (coherent sum) enters at the first clean block.
+        sat_now = self._was_sat
+        disrupted = self._pending_tilt_var > 0.0 or (self._pending_sat_rad > 0.0 and not sat_now)
+        if not sat_now:
+            qt += self._pending_sat_rad ** 2
+            self._pending_sat_rad = 0.0
+        self._pending_tilt_var = 0.0
         P[0][0] = A[0][0] + qt
         P[1][1] = A[1][1] + qt
         P[0][1] = P[1][0] = 0.5 * (A[0][1] + A[1][0])
@@ -475,20 +493,56 @@ class DynamicTilt:
             for i in range(2):
                 for j in range(2, 5):
                     P[i][j] = P[j][i] = 0.0
+        # -- direct measurement: the block-mean accelerometer (earth frame, ~1/(2 f_update) lag), trusted
+        #    only while it agrees with the estimate (no horizontal external acceleration: quiet poses,
+        #    slow rotation, vertical vibration) and the block held no shock; rejected blocks leave the
+        #    estimate to the gyro and the slow low-pass path
+        use_fast = False
+        g0 = g1 = rf = 0.0
+        if (s.accel_fast_noise_deg > 0.0 and s_sh == 0.0 and not sat_now
+                and s_dm < s.accel_fast_shock_g ** 2):
+            fx, fy, fz = s_ex * inv, s_ey * inv, s_ez * inv
+            hf = math.hypot(fx, fy)
+            sf = math.atan2(hf, fz) / hf if hf > 1e-12 else 1.0
+            g0 = fy * sf
+            g1 = -fx * sf
+            # in fast motion (hand-held, machines) small linear accelerations correlate with the motion:
+            # the direct path's trust falls with the rotation rate
+            rf = (s.accel_fast_noise_deg * D2R) ** 2 * (1.0 + s_g2 * inv * (R2D / s.accel_fast_rate_dps) ** 2)
+            sig = math.sqrt(0.5 * (P[0][0] + P[1][1]) + rf)
+            use_fast = math.hypot(g0, g1) < max(s.accel_fast_gate_deg * D2R, 3.0 * sig)
+        self._fast_ok = use_fast
         S = 0.5 * (P[0][0] + P[1][1]) + r
         chi2 = (m0 * m0 + m1 * m1) / (2.0 * S)
         gate2 = s.innovation_gate ** 2
         if chi2 > gate2:
             r += (chi2 / gate2 - 1.0) * S
             self._n_rej += 1
-        self._n_corr += 1
-        _scalar_update(P, dx, 0, m0 - dx[0], r)
-        _scalar_update(P, dx, 1, m1 - dx[1], r)
+        if not use_fast and not disrupted:
+            # Disturbed now and the slow path disagrees by more than the slow gate (or 3 predicted sigmas):
+            # a sustained external acceleration (braking, a corner) has leaked into the low-pass; trust
+            # it less in proportion
+            lg = max(s.accel_slow_gate_deg * D2R, 3.0 * math.sqrt(0.5 * (P[0][0] + P[1][1])))
+            ang2 = m0 * m0 + m1 * m1
+            if ang2 > lg * lg:
+                r *= ang2 / (lg * lg)
+                self._n_rej += 1
+        if not sat_now:
+            self._n_corr += 1
+            _scalar_update(P, dx, 0, m0 - dx[0], r)
+            _scalar_update(P, dx, 1, m1 - dx[1], r)
+        if use_fast:
+            _scalar_update(P, dx, 0, g0 - dx[0], rf)
+            _scalar_update(P, dx, 1, g1 - dx[1], rf)
 
         # -- apply the correction: q <- dq(dtheta) (x) q; LP states rotate with the frame; bias
         ex, ey = dx[0], dx[1]
         qw, qx, qy, qz = self._q
-        cw, cx, cy = 1.0, 0.5 * ex, 0.5 * ey
+        # exact rotation (not the small-angle form): after a gap or gyro saturation the correction can be
+        # tens of degrees, and the low-pass states below rotate by exactly the same rotation
+        en = math.hypot(ex, ey)
+        sh = math.sin(0.5 * en) / en if en > 1e-12 else 0.5
+        cw, cx, cy = math.cos(0.5 * en), sh * ex, sh * ey
         nw, nx, ny, nz = (cw * qw - cx * qx - cy * qy,
                           cw * qx + cx * qw + cy * qz,
                           cw * qy - cx * qz + cy * qw,
@@ -502,9 +556,14 @@ class DynamicTilt:
         b[2] += dx[4]
         self._rxy0 = self._rxy()
         tilt_var = max(P[0][0] + P[1][1], 0.0)
-        self._err_deg = math.sqrt(tilt_var) * R2D
+        sigma_deg = math.sqrt(tilt_var) * R2D
+        # error_deg: the covariance alone is optimistic (the low-pass noise model is white-equivalent,
+        # unmodelled gyro scale/misalignment errors grow with rate, the accelerometer's residual
+        # calibration error is not in the state), so add a floor and a rate term (docs/fusion.md)
+        self._err_deg = math.sqrt(sigma_deg * sigma_deg + s.error_floor_deg ** 2
+                                  + s.error_rate_gain * s.error_rate_gain * self._w2)
         fl = int(ResultFlag.DYNAMIC)
-        if self._err_deg > s.settle_error_deg:
+        if sigma_deg > s.settle_error_deg:
             fl |= int(ResultFlag.SETTLING)
         if ext_rms > s.ext_accel_threshold_g:
             fl |= int(ResultFlag.EXTERNAL_ACCEL)
@@ -564,14 +623,16 @@ def _angles(up: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-def _make_batch(t: np.ndarray, out: np.ndarray, first: int, temperature_c: float) -> TiltBatch:
+def _make_batch(t: np.ndarray, out: np.ndarray, first: int, temperature_c: float,
+                accel_g: np.ndarray) -> TiltBatch:
     q = out[:, 0:4]
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
     up = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)
     return TiltBatch(t=t.copy(), up=up, error_deg=out[:, 7].copy(), flags=out[:, 8].astype(np.int64),
                      temperature_c=temperature_c, first_count=first, mode="dynamic", quaternion=q,
-                     gyro_bias_dps=out[:, 4:7] * R2D, **_angles(up))
+                     gyro_bias_dps=out[:, 4:7] * R2D, gravity_g=up, linear_accel_g=accel_g - up,
+                     **_angles(up))
 
 
 def _empty_batch(first: int, temperature_c: float) -> TiltBatch:
@@ -579,10 +640,6 @@ def _empty_batch(first: int, temperature_c: float) -> TiltBatch:
     return TiltBatch(t=e, up=np.zeros((0, 3)), error_deg=e, flags=np.zeros(0, dtype=np.int64),
                      temperature_c=temperature_c, first_count=first, mode="dynamic",
                      quaternion=np.zeros((0, 4)), gyro_bias_dps=np.zeros((0, 3)),
+                     gravity_g=np.zeros((0, 3)), linear_accel_g=np.zeros((0, 3)),
                      **{k: e for k in ("pitch_deg", "roll_deg", "inclination_deg", "theta_deg", "psi_deg",
                                        "phi_deg", "tilt_asin_deg", "tilt_acos_deg", "tilt_atan_deg")})
-
-
-def gravity_and_linear_accel(batch: SampleBatch, tilt: TiltBatch) -> tuple[np.ndarray, np.ndarray]:
-    """Gravity (= up, in g) and linear acceleration (accel - gravity, in g) in the sensor frame."""
-    return tilt.up.copy(), np.asarray(batch.accel_g, dtype=float) - tilt.up

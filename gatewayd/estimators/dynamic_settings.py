@@ -44,6 +44,27 @@ class DynamicTiltSettings:
     accel_rest_noise_deg: float = setting(
         0.05, unit="deg", min=0.001, max=30.0,
         doc="The same while the sensor is at rest: the accelerometer is then the best tilt reference.")
+    accel_fast_noise_deg: float = setting(
+        0.1, unit="deg", min=0.0, max=30.0,
+        doc="Accelerometer trust of the direct path: 1-sigma tilt noise of the block-mean accelerometer "
+            "(one block per Kalman step) while it agrees with the estimate. It makes quiet poses, slow "
+            "rotation and vertical vibration as exact as the accelerometer; 0 = slow low-pass path only.")
+    accel_fast_gate_deg: float = setting(
+        1.5, unit="deg", min=0.01, max=90.0,
+        doc="The direct path is used only while its innovation is below this (or 3 predicted sigmas, "
+            "whichever is larger): horizontal external acceleration beyond it is rejected.")
+    accel_fast_rate_dps: float = setting(
+        4.0, unit="dps", min=0.01, max=5000.0,
+        doc="Rotation rate at which the direct path's noise variance doubles (it grows with rate^2): "
+            "fast motion brings linear acceleration that correlates with the motion.")
+    accel_fast_shock_g: float = setting(
+        1.0, unit="g", min=0.01, max=64.0,
+        doc="A Kalman block in which any sample's |a| differs from 1 g by more than this (a tap, a "
+            "pothole) is not used by the direct path.")
+    accel_slow_gate_deg: float = setting(
+        1.5, unit="deg", min=0.01, max=1000.0,
+        doc="While the direct path rejects (external acceleration), a slow low-pass measurement that "
+            "disagrees with the estimate by more than this gets its noise scaled by (angle/gate)^2.")
     accel_disturbed_gain: float = setting(
         0.0, unit="deg/(m/s^2)", min=0.0, max=1000.0,
         doc="Accelerometer trust under external acceleration (MotionDI FrTime): the tilt noise grows "
@@ -84,6 +105,14 @@ class DynamicTiltSettings:
     init_tilt_deg: float = setting(
         5.0, unit="deg", min=0.01, max=90.0,
         doc="1-sigma tilt uncertainty at start-up (initialised from the accelerometer) and after a long gap.")
+    error_floor_deg: float = setting(
+        0.2, unit="deg", min=0.0, max=10.0,
+        doc="Part of the reported error_deg that no filter removes: the accelerometer's residual "
+            "calibration and mounting error (added in quadrature to the covariance's tilt sigma).")
+    error_rate_gain: float = setting(
+        0.0025, unit="deg/dps", min=0.0, max=1.0,
+        doc="Part of error_deg that grows with the smoothed rotation rate (unmodelled gyro scale and "
+            "misalignment errors, low-pass lag), in quadrature.")
     settle_error_deg: float = setting(
         2.0, unit="deg", min=0.01, max=90.0,
         doc="SETTLING is flagged until the estimated tilt error falls below this.")

@@ -83,6 +83,9 @@ class TiltResult:
     # CiA 410 slope axes after the slope stage (source angle, inversion, offset, differential offset)
     slope_long_deg: float = math.nan
     slope_lat_deg: float = math.nan
+    # dynamic mode: the accelerometer reading split into gravity (= up, 1 g) and linear acceleration, g
+    gravity_g: tuple[float, float, float] | None = None
+    linear_accel_g: tuple[float, float, float] | None = None
 
     def as_dict(self) -> dict[str, object]:
         out: dict[str, object] = {}
@@ -123,6 +126,8 @@ class TiltBatch:
     gyro_bias_dps: np.ndarray | None = None  # (N, 3)
     slope_long_deg: np.ndarray | None = None  # (N,), set by the slope stage of the pipeline
     slope_lat_deg: np.ndarray | None = None
+    gravity_g: np.ndarray | None = None  # (N, 3), dynamic mode
+    linear_accel_g: np.ndarray | None = None  # (N, 3), dynamic mode
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -159,6 +164,9 @@ class TiltBatch:
             else tuple(float(v) for v in self.gyro_bias_dps[i]),
             slope_long_deg=math.nan if self.slope_long_deg is None else float(self.slope_long_deg[i]),
             slope_lat_deg=math.nan if self.slope_lat_deg is None else float(self.slope_lat_deg[i]),
+            gravity_g=None if self.gravity_g is None else tuple(float(v) for v in self.gravity_g[i]),
+            linear_accel_g=None if self.linear_accel_g is None
+            else tuple(float(v) for v in self.linear_accel_g[i]),
         )
 
     def latest(self) -> TiltResult:
