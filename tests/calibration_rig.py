@@ -21,9 +21,11 @@ from gatewayd.sensors.open import make_driver
 # The issue's IIS2ICLX: AN5551 Table 2 typical errors pinned with opposite signs, 1 % cross-axis
 # (x sees 1 % of y, as in test_emulator_physics), 0.02 mg/degC offset drift.
 PINNED_2AXIS: dict[str, Any] = dict(
-    accel_bias_mg=(8.0, -8.0, 0.0), accel_sensitivity_error=(0.02, -0.02, 0.0),
+    accel_bias_mg=(8.0, -8.0, 0.0),
+    accel_sensitivity_error=(0.02, -0.02, 0.0),
     accel_cross_axis=((0.0, 0.01, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
-    accel_bias_tempco_mg_per_c=(0.02, -0.02, 0.0))
+    accel_bias_tempco_mg_per_c=(0.02, -0.02, 0.0),
+)
 
 
 @dataclass
@@ -49,7 +51,9 @@ class Rig:
 def rig(scenario: Any, model: ErrorModel, seed: int = 3, **sensor: Any) -> Rig:
     settings = SensorSettings(chip=model.chip, emulator=EmulatorSettings(), **sensor)
     clock = ManualClock()
-    phys = SensorPhysics(scenario, model, seed=seed, lookahead_s=0.0 if isinstance(scenario, Fixture) else 0.5)
+    phys = SensorPhysics(
+        scenario, model, seed=seed, lookahead_s=0.0 if isinstance(scenario, Fixture) else 0.5
+    )
     bus = make_emulated_bus(settings, clock, phys)
     drv = make_driver(settings, bus, clock)
     info = drv.open()
@@ -63,8 +67,13 @@ def concat(batches: list[SampleBatch]) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return t, a, g
 
 
-def tumble(model: ErrorModel, names: list[str] | None = None, dwell_s: float = 4.0, seed: int = 7,
-           wrong: dict[str, str] | None = None) -> tuple[Tumble, Rig]:
+def tumble(
+    model: ErrorModel,
+    names: list[str] | None = None,
+    dwell_s: float = 4.0,
+    seed: int = 7,
+    wrong: dict[str, str] | None = None,
+) -> tuple[Tumble, Rig]:
     """Run the multi-position procedure on a fixture: move, settle 3 s, average ``dwell_s``."""
     axes = 2 if model.chip == "iis2iclx" else 3
     fx = Fixture(pose_rotation("0" if axes == 2 else "z_up", axes))

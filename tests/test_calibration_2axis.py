@@ -27,8 +27,12 @@ MODEL = ErrorModel.ideal("iis2iclx", **PINNED_2AXIS)
 STEP_DEG, MOVE_S, DWELL_S = 5.0, 0.5, 1.5
 
 
-def circle_errors(stage: CalibrationStage | None, temperature: object = 25.0, model: ErrorModel = MODEL,
-                  period_deg: float = 360.0) -> np.ndarray:
+def circle_errors(
+    stage: CalibrationStage | None,
+    temperature: object = 25.0,
+    model: ErrorModel = MODEL,
+    period_deg: float = 360.0,
+) -> np.ndarray:
     """Static tilt error (deg) of atan2(X, Y) (AN5551 eq. 3) at every 5 deg of a full turn.
 
     The fixture steps the angle (0.5 s move, 1.5 s dwell) and each pose is the mean of the middle
@@ -42,7 +46,9 @@ def circle_errors(stage: CalibrationStage | None, temperature: object = 25.0, mo
         t0 = i * (MOVE_S + DWELL_S)
         times += [t0 + MOVE_S, t0 + MOVE_S + DWELL_S]
         rots += [ang, ang]
-    scn = m.PoseTrajectory.from_keyframes([0.0, *times], m.plane_matrix([0.0, *rots])).with_temperature(temperature)
+    scn = m.PoseTrajectory.from_keyframes([0.0, *times], m.plane_matrix([0.0, *rots])).with_temperature(
+        temperature
+    )
     r = rig(scn, model, seed=11, temperature_batch_hz=12.5)
     batches = r.read(times[-1] + 0.5)
     if stage is not None:
@@ -93,7 +99,7 @@ def test_four_point_tumble_max_error_within_0_02_deg() -> None:
 
 
 def test_tumble_refuses_a_step_in_the_wrong_pose() -> None:
-    with pytest.raises(TumbleError, match="180: the sensor reads 17[89].[0-9] deg away.*looks like 0"):
+    with pytest.raises(TumbleError, match=r"180: the sensor reads 17[89].[0-9] deg away.*looks like 0"):
         tumble(MODEL, names=["0", "90", "180"], dwell_s=1.0, wrong={"180": "0"})
 
 
@@ -149,7 +155,9 @@ def test_temperature_compensation_over_the_full_range() -> None:
     sweep = m.TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
     base = dict(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix)))
     uncomp = np.max(np.abs(circle_errors(stage_for(AccelCalibration(**base)), sweep)))
-    comp = np.max(np.abs(circle_errors(stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep)))
+    comp = np.max(
+        np.abs(circle_errors(stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep))
+    )
     assert uncomp > 0.08  # 1.6 mg at 105 degC on each axis with opposite signs: ~0.13 deg uncompensated
     assert comp <= 0.05  # acceptance bound
     assert math.isfinite(comp)

@@ -94,7 +94,7 @@ class Ellipsoid3D:
                 f"{n_pose} distinct poses: need {MIN_POSES}",
             )
             return self.last
-        pts = np.asarray([np.mean(p, axis=0) for p in self._poses])
+        pts = np.asarray([a for p in self._poses for a in p])  # every point: a pose mean would cut corners
         try:
             centre, shape = fit_ellipsoid(pts)
             m = correction_from_shape(shape, self.frame)

@@ -1,0 +1,139 @@
+"""3-axis (ISM330DHCX) calibration on the emulator: 6-position tumble, ellipsoid, gyro bias at rest."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from calibration_rig import concat, rig, tumble
+
+from gatewayd.calibration.ellipsoid import Ellipsoid3D
+from gatewayd.calibration.gyro import GyroBias
+from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
+from gatewayd.calibration.windows import Windower
+from gatewayd.emulator import motion as m
+from gatewayd.emulator.errors import ErrorModel
+
+# Datasheet-typical device (a seeded draw: bias ~10 mg, sensitivity ~1 %, cross-axis, nonlinearity);
+# the pinned gyro bias makes the at-rest check exact.
+MODEL = ErrorModel.typical(
+    "ism330dhcx",
+    seed=4,
+    gyro_bias_dps=(0.35, -0.2, 0.12),
+    gyro_bias_tempco_dps_per_c=0.0,
+    gyro_bias_rw_dps_per_rt_s=0.0,
+)
+
+
+def random_pose_errors(stage: CalibrationStage | None, n: int = 24, seed: int = 2) -> np.ndarray:
+    """Tilt error (deg: angle between measured and true up) at ``n`` random orientations, 1 s means."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    rots = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        1,
+    )
+    times, keys = [0.0], [rots[0]]
+    for i in range(n):
+        times += [2.0 * i + 0.5, 2.0 * i + 2.0]
+        keys += [rots[i], rots[i]]
+    scn = m.PoseTrajectory.from_keyframes(times, np.asarray(keys))
+    r = rig(scn, MODEL, seed=13)
+    batches = r.read(2.0 * n + 0.5)
+    if stage is not None:
+        batches = [stage.update(b) for b in batches]
+    t, a, _ = concat(batches)
+    errs = []
+    for i in range(n):
+        sel = (t >= 2.0 * i + 0.75) & (t < 2.0 * i + 1.75)
+        up = a[sel].mean(axis=0)
+        true_up = rots[i][:, 2]
+        errs.append(math.degrees(math.acos(min(1.0, float(up @ true_up) / float(np.linalg.norm(up))))))
+    return np.asarray(errs)
+
+
+def test_six_position_max_tilt_error_over_random_orientations() -> None:
+    tb, r = tumble(MODEL, dwell_s=4.0)
+    r.close()
+    fit, residuals = tb.fit()
+    assert fit.quality in ("GOOD", "OK")
+    stage = CalibrationStage(
+        CalibrationSettings(accel_bias_g=tuple(fit.bias_g), accel_matrix=tuple(map(tuple, fit.matrix)))
+    )
+    before = random_pose_errors(None)
+    after = random_pose_errors(stage)
+    assert before.max() > 0.3  # ~10 mg offsets and 1 % scale errors: several tenths of a degree raw
+    # acceptance bound 0.05 deg; what is left: 1 s means of 387 µg noise (0.003 deg) and the cubic
+    # nonlinearity (0.1 % FS typical: 0.25 mg at 1 g, 0.014 deg) a linear model cannot remove
+    assert after.max() <= 0.05
+
+
+def test_ellipsoid_from_many_still_poses_and_refusal_with_few() -> None:
+    rng = np.random.default_rng(5)
+    tb = Ellipsoid3D(noise_g=387e-6 / math.sqrt(26))
+    a_true = np.diag([1.01, 0.99, 1.005]) @ np.array([[1, 0.01, 0.005], [0.0, 1, -0.008], [0, 0, 1]])
+    b = np.array([0.01, -0.008, 0.012])
+    for _ in range(5):  # five poses: UNKNOWN
+        u = rng.normal(size=3)
+        tb.add(a_true @ (u / np.linalg.norm(u)) + b)
+    assert tb.fit().quality == "UNKNOWN"
+    for _ in range(40):
+        u = rng.normal(size=3)
+        tb.add(a_true @ (u / np.linalg.norm(u)) + b + rng.normal(0, 76e-6, 3))
+    fit = tb.fit()
+    assert fit.quality == "GOOD", fit.reason
+    np.testing.assert_allclose(fit.bias_g, b, atol=1e-4)  # 76 µg point noise over ~20 poses: ~3 sigma
+    # triangular frame: M = A^-1 exactly when A is upper-triangular (the convention it assumes)
+    np.testing.assert_allclose(fit.matrix, np.linalg.inv(a_true), atol=3e-4)
+    # all poses on one great circle: the third axis is unseen, POOR at best
+    tb2 = Ellipsoid3D()
+    for ang in np.radians(np.arange(0, 360, 20)):
+        tb2.add(a_true @ np.array([math.cos(ang), math.sin(ang), 0.0]) + b)
+    assert tb2.fit().quality in ("UNKNOWN", "POOR")
+
+
+def test_gyro_bias_at_rest_within_0_01_dps_after_10_s() -> None:
+    r = rig(m.FixedPose(10.0, -5.0), MODEL, seed=17, gyro_full_scale_dps=250.0)
+    gb = GyroBias(noise_dps=5e-3 * math.sqrt(1.6 * 26))
+    win = Windower(26)
+    for b in r.read(10.0):
+        for w in win.feed(b.t, b.accel_g, b.gyro_dps, b.temperature_c):
+            gb.update(w, w.n / 52.0)
+    assert gb.rest_time_s >= 9.0
+    bias = gb.bias_at(25.0)
+    assert bias is not None
+    # acceptance 0.01 dps; white noise of 32 mdps per sample over 520 samples: 1.4 mdps (1 sigma),
+    # plus the gyro sensitivity/cross-axis of a still device (no rate: nothing)
+    np.testing.assert_allclose(bias, (0.35, -0.2, 0.12), atol=0.01)
+    # moving: not still, the estimate is held
+    r2 = rig(m.SlowSweep((0.0, 0.0), 20.0, 4.0), MODEL, seed=18, gyro_full_scale_dps=250.0)
+    for b in r2.read(4.0):
+        for w in win.feed(b.t, b.accel_g, b.gyro_dps, b.temperature_c):
+            gb.update(w, w.n / 52.0)
+    assert not gb.at_rest
+    np.testing.assert_allclose(gb.bias_at(25.0), bias, atol=1e-12)
+
+
+def test_gyro_bias_against_temperature_is_learnt() -> None:
+    model = MODEL.replace(gyro_bias_tempco_dps_per_c=(0.004, -0.002, 0.001))
+    scn = m.FixedPose().with_temperature(m.TemperatureRamp(15.0, 45.0, 120.0))
+    r = rig(scn, model, seed=19, gyro_full_scale_dps=250.0, temperature_batch_hz=12.5)
+    gb = GyroBias(noise_dps=5e-3 * math.sqrt(1.6 * 26))
+    win = Windower(26)
+    for b in r.read(120.0):
+        for w in win.feed(b.t, b.accel_g, b.gyro_dps, b.temperature_c):
+            gb.update(w, w.n / 52.0)
+    b0, t0, k = gb.model()
+    # slope standard error ~ 1.4 mdps / sqrt(12) per bin / 30 degC: ~1e-5 dps/degC; bound 10x
+    np.testing.assert_allclose(k, (0.004, -0.002, 0.001), atol=2e-4)
+    np.testing.assert_allclose(
+        b0 + k * (40.0 - t0),
+        np.array((0.35, -0.2, 0.12)) + np.array((0.004, -0.002, 0.001)) * 15.0,
+        atol=0.01,
+    )
