@@ -18,7 +18,7 @@ import numpy as np
 
 from gatewayd.calibration.stage import CalibrationStage
 from gatewayd.config.schema import Config, EstimatorSettings, SlopeSettings
-from gatewayd.estimators.result import ANGLE_FIELDS, ResultFlag, TiltBatch
+from gatewayd.estimators.result import ANGLE_FIELDS, INVALIDATING, ResultFlag, TiltBatch
 from gatewayd.estimators.static import StaticTilt
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 
@@ -106,7 +106,7 @@ class Pipeline:
         extra = int(self.calibration.flags)
         long_deg, lat_deg = slope_axes(result, self.config.slope)
         src_long, src_lat = source_angles(result, self.config.slope)
-        ok = np.asarray(result.valid, dtype=bool)
+        ok = (np.asarray(result.flags) | extra) & int(INVALIDATING) == 0  # what outputs will call valid
         if ok.any():
             self._recent.append((np.asarray(result.t, dtype=float)[ok], np.asarray(src_long)[ok],
                                  np.asarray(src_lat)[ok]))

@@ -63,6 +63,7 @@ def test_six_position_max_tilt_error_over_random_orientations() -> None:
     r.close()
     fit, residuals = tb.fit()
     assert fit.quality in ("GOOD", "OK")
+    assert max(residuals.values()) < 0.1  # mg: 4 s means (54 µg) plus the nonlinearity a line leaves
     stage = CalibrationStage(
         CalibrationSettings(accel_bias_g=tuple(fit.bias_g), accel_matrix=tuple(map(tuple, fit.matrix)))
     )
