@@ -74,3 +74,25 @@ def test_fast_translation_is_flagged_as_external_acceleration() -> None:
     # shaken at up to 5.5 g for most of the movement phase, quiet at rest
     assert ext[tr.mask].mean() > 0.5
     assert ext[: int(20 * tr.fs)].mean() < 0.05
+
+
+def test_error_deg_covers_the_real_error() -> None:
+    # error_deg is a radial 1-sigma-like estimate (covariance + calibration floor + rate term). For a
+    # 2-D Gaussian error, r <= sigma_radial holds 63 % of the time and r <= 2 sigma_radial 98 %. The
+    # BROAD error also holds the reference's own 0.3-0.4 deg and the IMU's misalignment, so the stated
+    # coverage is looser: per trial >= 45 % within error_deg, >= 93 % within 2 error_deg (measured on
+    # 02/08/10/15/24/28/32: 48-87 % and 95-99 %). Not useless either: median error_deg < 2.5 x the
+    # median real error (measured 1.1-1.8 x), which catches a constant large error report.
+    for prefix in ("08_", "15_", "32_"):
+        tr, f, err, _flags = run_trial(prefix)
+        path = broad.find_trial(prefix)
+        assert path is not None
+        f2 = DynamicTilt(DynamicTiltSettings(), f.info)
+        ed = np.concatenate([f2.update(SampleBatch(t=tr.t[i:i + 128], accel_g=tr.accel_g[i:i + 128],
+                                                   gyro_dps=tr.gyro_dps[i:i + 128])).error_deg
+                             for i in range(0, len(tr.t), 128)])
+        m = tr.mask & np.isfinite(err)
+        e, s = err[m], ed[m]
+        assert np.mean(e <= s) >= 0.45, (tr.name, np.mean(e <= s))
+        assert np.mean(e <= 2 * s) >= 0.93, (tr.name, np.mean(e <= 2 * s))
+        assert np.median(s) < 2.5 * np.median(e), (tr.name, np.median(s), np.median(e))
