@@ -58,7 +58,7 @@ def test_3axis_error_within_noise_bound(pitch: float, roll: float, sigma: float,
     d = np.arcsin(np.linalg.norm(noise, axis=1))
     tol = 1e-9
     assert np.all(np.abs(res.pitch_deg - pitch) <= np.degrees(d) + tol)
-    incl = math.degrees(math.acos(u[2]))
+    incl = math.degrees(math.atan2(math.hypot(u[0], u[1]), u[2]))  # acos(u_z) loses ~1e-8 rad near 0
     assert np.all(np.abs(res.inclination_deg - incl) <= np.degrees(d) + tol)
     # roll turns about X: a chord c off a circle of radius cos(pitch) is at most asin(c / cos(pitch))
     roll_bound = np.degrees(np.arcsin(np.minimum(1.0, d / math.cos(math.radians(pitch)))))

@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from gatewayd.sensors import registers as regs
+from gatewayd.sensors.datasheet import accel_noise_density_g
 
 ArrayLike = np.ndarray | float
 
@@ -34,15 +35,9 @@ def _clip1(x: ArrayLike) -> np.ndarray:
     """Clip to [-1, 1] (two ufuncs: np.clip's Python wrapper costs more than the work on small batches)."""
     return np.minimum(np.maximum(x, -1.0), 1.0)
 
-# Accelerometer noise density, g/sqrt(Hz). IIS2ICLX: 15 ug/sqrt(Hz), AN5551 section 4.1 and eq. 13.
-# ISM330DHCX: 60 ug/sqrt(Hz), the commonly quoted datasheet figure (shared/reference/sensors.md
-# section 6: "unverified", the datasheet table was not reachable). The emulator's error model
-# (gatewayd.emulator.errors.SPECS) carries the same figures with their sources; tests/test_an5551.py
-# checks that the two agree.
-NOISE_DENSITY_G_PER_SQRT_HZ: dict[str, float] = {
-    regs.IIS2ICLX: 15e-6,
-    regs.ISM330DHCX: 60e-6,
-}
+# Accelerometer noise density, g/sqrt(Hz), from gatewayd/data/sensors/<chip>.toml (IIS2ICLX 15 ug/sqrt(Hz),
+# AN5551 section 4.1 and eq. 13; ISM330DHCX 60 ug/sqrt(Hz), inferred: see that file for the source).
+NOISE_DENSITY_G_PER_SQRT_HZ: dict[str, float] = {chip: accel_noise_density_g(chip) for chip in regs.CHIPS}
 
 # Eq. 13: RMS noise ~ noise density * sqrt(1.6 * BW). 1.6 is close to pi/2, the equivalent noise
 # bandwidth of a single-pole roll-off relative to its -3 dB bandwidth.
