@@ -20,6 +20,7 @@ from gatewayd.outputs.base import Output, OutputHealth
 REGISTRY: dict[str, str] = {
     "jsonlines": "gatewayd.outputs.jsonlines:JsonLinesOutput",
     "zenoh": "gatewayd.outputs.zenoh_out:ZenohOutput",
+    "modbus": "gatewayd.outputs.modbus.server:ModbusOutput",
 }
 
 
