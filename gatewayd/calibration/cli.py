@@ -1,0 +1,235 @@
+"""`gatewayd calibrate ...`: show | reset | export FILE | import FILE | tumble.
+
+``tumble`` guides a person through the multi-position calibration (4 positions about Z on an
+IIS2ICLX, 6 on an ISM330DHCX): it says which position, waits for stillness, shows progress, refuses a
+step in the wrong pose, and ends with residuals and quality; a GOOD or OK result is stored. For a
+production fixture: ``--position NAME`` records one position per call (kept in
+state_dir/tumble-session.json until all are done), ``--script FILE`` runs a list of positions
+without prompts. On the emulator (``sensor.bus.kind = "emulator"``) the fixture is emulated too: the
+emulated part is moved to each position (``--emulate-pose NAME`` puts it elsewhere, to try a wrong
+step). The daemon reads the stored calibration at start (restart it, or SIGHUP-reload a change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SESSION_FILE = "tumble-session.json"
+STILL_STD_G = 0.002  # a step is taken once every axis' standard deviation over the dwell is below this
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="config file (default as for `run`)")
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    sub.add_parser("show", help="print the stored calibration")
+    sub.add_parser("reset", help="delete the stored calibration")
+    p = sub.add_parser("export", help="write the stored calibration to FILE (- = stdout)")
+    p.add_argument("file")
+    p = sub.add_parser("import", help="check FILE and store it as this sensor's calibration")
+    p.add_argument("file")
+    p = sub.add_parser("tumble", help="multi-position factory calibration")
+    p.add_argument("--position", metavar="NAME", help="record only this position (fixture mode)")
+    p.add_argument("--script", metavar="FILE", help="positions to record in order, one per line (- = stdin)")
+    p.add_argument("--dwell", type=float, default=4.0, help="seconds averaged per position (default 4)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for stillness per step")
+    p.add_argument("--emulate-pose", metavar="NAME", help="emulator only: put the part in this pose instead")
+    p.add_argument("--restart", action="store_true", help="forget a half-done fixture session first")
+
+
+def main(args: argparse.Namespace) -> int:
+    from gatewayd.calibration import store
+    from gatewayd.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, _load
+
+    cfg, _ = _load(args.config)
+    state = cfg.gateway.state_dir
+    try:
+        if args.action == "show":
+            path = store.store_path(state)
+            if not path.exists():
+                print(f"no calibration stored ({path})")
+                return EXIT_OK
+            rec = store.load(state)
+            print(store.dumps(rec) if rec else "", end="")
+            return EXIT_OK
+        if args.action == "reset":
+            print("calibration deleted" if store.remove(state) else "no calibration stored")
+            return EXIT_OK
+        if args.action == "export":
+            rec = store.load(state)
+            if rec is None:
+                print(f"no calibration stored ({store.store_path(state)})", file=sys.stderr)
+                return EXIT_FAILURE
+            text = store.dumps(rec)
+            if args.file == "-":
+                sys.stdout.write(text)
+            else:
+                Path(args.file).write_text(text, encoding="utf-8")
+            return EXIT_OK
+        if args.action == "import":
+            rec = store.loads(Path(args.file).read_text(encoding="utf-8"), args.file)
+            path = store.save(state, rec)
+            print(f"imported {args.file}: {rec.method}, quality {rec.quality}, for {rec.sensor} -> {path}")
+            return EXIT_OK
+        if args.action == "tumble":
+            return _tumble(cfg, args)
+    except store.StoreError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_FAILURE
+    except OSError as exc:
+        print(f"calibrate {args.action}: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    return EXIT_USAGE
+
+
+class _Sensor:
+    """The configured sensor (real or emulated), plus the emulated fixture when there is one."""
+
+    def __init__(self, cfg: Any) -> None:
+        from gatewayd.sensors.open import bus_name, default_clock, make_driver, open_bus
+
+        s = cfg.sensor
+        self.fixture = None
+        if s.bus.kind == "emulator":
+            from gatewayd.calibration.fixture import Fixture
+            from gatewayd.emulator import make_emulated_bus
+            from gatewayd.emulator.errors import ErrorModel
+            from gatewayd.emulator.physics import SensorPhysics
+            from gatewayd.sensors.clock import ManualClock
+
+            self.clock: Any = ManualClock()
+            self.fixture = Fixture(temperature_c=s.emulator.temperature_c)
+            model = ErrorModel.from_name(s.emulator.errors, s.chip, s.emulator.seed)
+            phys = SensorPhysics(self.fixture, model, seed=s.emulator.seed, lookahead_s=0.0)
+            bus = make_emulated_bus(s, self.clock, phys)
+        else:
+            self.clock = default_clock(s)
+            bus = open_bus(s, self.clock)
+        self.driver = make_driver(s, bus, self.clock)
+        self.info = self.driver.open()
+        self.name = bus_name(s)
+
+    def wait(self, seconds: float) -> None:
+        if self.fixture is not None:
+            self.clock.advance(seconds)
+        else:
+            time.sleep(seconds)
+
+    def still_mean(self, dwell_s: float, timeout_s: float) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """Mean of ``dwell_s`` of still samples (waiting up to ``timeout_s`` for stillness)."""
+        waited = 0.0
+        while True:
+            batches = []
+            t_end = waited + dwell_s
+            while waited < t_end:
+                self.wait(0.25)
+                waited += 0.25
+                b = self.driver.read_batch()
+                if len(b):
+                    batches.append(b)
+            a = np.concatenate([b.accel_g for b in batches])
+            k = self.info.accel_axes
+            std = a[:, :k].std(axis=0)
+            temps = [b.temperature_c for b in batches if math.isfinite(b.temperature_c)]
+            if np.all(std < STILL_STD_G):
+                return a.mean(axis=0), a.std(axis=0), a.shape[0], float(np.mean(temps)) if temps else math.nan
+            if waited >= timeout_s:
+                raise TimeoutError(
+                    f"not still within {timeout_s:g} s (std {np.round(std * 1e3, 2).tolist()} mg)"
+                )
+            print(f"  waiting for stillness (std {np.round(std * 1e3, 2).tolist()} mg) ...", flush=True)
+
+
+def _tumble(cfg: Any, args: argparse.Namespace) -> int:
+    from gatewayd.calibration import store
+    from gatewayd.calibration.fixture import pose_rotation
+    from gatewayd.calibration.stage import identity_of
+    from gatewayd.calibration.tumble import DESCRIPTIONS, Tumble, TumbleError, canonical
+    from gatewayd.calibration.windows import accel_noise_sigma_g
+    from gatewayd.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
+
+    sensor = _Sensor(cfg)
+    info = sensor.info
+    axes = info.accel_axes
+    session_path = Path(cfg.gateway.state_dir) / SESSION_FILE
+    n = max(1, round(args.dwell * info.odr_hz))
+    noise = accel_noise_sigma_g(info.chip, info.bandwidth_hz) / math.sqrt(n)
+    tb = Tumble(axes, noise_g=noise)
+    if (args.position or args.script) and session_path.exists() and not args.restart:
+        tb = Tumble.from_dict(json.loads(session_path.read_text()), noise_g=noise)
+    interactive = not args.position and not args.script
+    if args.position:
+        names = [args.position]
+    elif args.script:
+        text = sys.stdin.read() if args.script == "-" else Path(args.script).read_text()
+        names = [ln.split("#")[0].strip() for ln in text.splitlines() if ln.split("#")[0].strip()]
+    else:
+        names = tb.required
+    try:
+        names = [canonical(x, axes) for x in names]
+    except TumbleError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_USAGE
+    print(
+        f"{axes}-axis tumble on {info.chip} at 0x{info.address:02X} ({sensor.name}): "
+        f"{len(tb.required)} positions, {args.dwell:g} s each"
+    )
+    failed = False
+    for i, name in enumerate(names, 1):
+        print(f"[{i}/{len(names)}] position {name}: {DESCRIPTIONS[name]}")
+        if sensor.fixture is not None:
+            sensor.fixture.move_to(sensor.clock.now(), pose_rotation(args.emulate_pose or name, axes), 1.0)
+            sensor.wait(1.5)
+        elif interactive:
+            input("  place the sensor and press Enter ")
+        try:
+            mean, std, count, temp = sensor.still_mean(args.dwell, args.timeout)
+            tb.record(name, mean, std, count, temp)
+        except (TumbleError, TimeoutError) as exc:
+            print(f"  REFUSED: {exc}")
+            failed = True
+            if not interactive:
+                break
+            continue
+        print(
+            f"  recorded: {np.round(mean[:axes], 5).tolist()} g over {count} samples "
+            f"({len(tb.steps)}/{len(tb.required)} done)"
+        )
+    sensor.driver.close()
+    if tb.missing:
+        session_path.parent.mkdir(parents=True, exist_ok=True)
+        session_path.write_text(json.dumps(tb.to_dict()))
+        print(f"positions still to do: {', '.join(tb.missing)} (session kept in {session_path})")
+        return EXIT_FAILURE if failed else EXIT_OK
+    fit, residuals = tb.fit()
+    print("residuals (mg): " + ", ".join(f"{k} {v:.3f}" for k, v in residuals.items()))
+    print(f"quality {fit.quality}" + (f" ({fit.reason})" if fit.reason else ""))
+    session_path.unlink(missing_ok=True)
+    if not fit.usable:
+        print("not stored: quality below OK")
+        return EXIT_FAILURE
+    from gatewayd.calibration.stage import _t3, _t33
+    from gatewayd.calibration.store import AccelCalibration, CalibrationRecord
+
+    rec = CalibrationRecord(
+        identity_of(info),
+        f"tumble{len(tb.required)}",
+        fit.quality,
+        fit.residual_mg,
+        accel=AccelCalibration(
+            bias_g=_t3(fit.bias_g),
+            matrix=_t33(fit.matrix),
+            reference_temp_c=fit.temperature_c if math.isfinite(fit.temperature_c) else 25.0,
+        ),
+        notes={"residuals_mg": residuals},
+    )
+    path = store.save(cfg.gateway.state_dir, rec)
+    print(f"stored {path}: bias {np.round(fit.bias_g * 1e3, 3).tolist()} mg")
+    return EXIT_OK
