@@ -46,6 +46,8 @@ PLUGIN_COMMANDS: tuple[PluginCommand, ...] = (
     PluginCommand("budget", "accuracy budget (AN5551) for a configuration", "gatewayd.budget"),
     PluginCommand("modbus-map", "print the Modbus register map", "gatewayd.outputs.modbus.cli"),
     PluginCommand("status", "query a running gateway", "gatewayd.status"),
+    PluginCommand("zenoh", "subscribe to, query and command gateways over zenoh",
+                  "gatewayd.outputs.zenoh_cli"),
 )
 
 

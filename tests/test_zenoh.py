@@ -344,3 +344,34 @@ def test_config_rules_name_the_key() -> None:
     ok = loads_config('[outputs.zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:7447"]\nlisten = []\n'
                       'key_prefix = "plant/{gateway_id}/{sensor_id}/incl"\n', "z.toml")
     assert ok.outputs.zenoh.connect == ("tcp/127.0.0.1:7447",)
+
+
+def test_cli_sub_get_cmd_alive(tmp_path: Path) -> None:
+    """`gatewayd zenoh ...` as a separate process against a daemon (client session to the daemon's peer)."""
+    import subprocess
+    import sys
+
+    port = free_port()
+    proc = start_daemon(daemon_toml(tmp_path, zenoh={"listen": [f"tcp/127.0.0.1:{port}"]}),
+                        tmp_path / "daemon.log")
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "gatewayd", "zenoh", "--connect",
+                               f"tcp/127.0.0.1:{port}", "--timeout", "3", *args],
+                              capture_output=True, text=True, timeout=20)
+
+    try:
+        r = cli("sub", "gatewayd/*/*/tilt", "-n", "3")
+        lines = [json.loads(ln) for ln in r.stdout.splitlines()]
+        assert r.returncode == 0 and len(lines) == 3, r
+        assert all(ln["key"] == "gatewayd/gwA/tilt0/tilt" for ln in lines)
+        valid = [ln["value"] for ln in lines if ln["value"]["valid"]]
+        assert all(abs(d["pitch_deg"] - PITCH) < 6 * SIG_PITCH for d in valid)
+        r = cli("get", "gatewayd/gwA/tilt0/status")
+        assert r.returncode == 0 and json.loads(r.stdout)["value"]["gateway_id"] == "gwA", r
+        r = cli("cmd", "gatewayd/gwA/tilt0", "zero_set", "axis=both")  # commands are off by default
+        assert r.returncode == 1 and json.loads(r.stdout)["error"]["error"] == "DENIED", r
+        r = cli("alive")
+        assert r.returncode == 0 and json.loads(r.stdout) == {"alive": "gatewayd/gwA/alive"}, r
+    finally:
+        proc.kill()
