@@ -73,11 +73,12 @@ def test_gyro_bias_converges_at_rest_and_tilt_is_exact():
     flags = cat(outs, "flags")
     assert flags[-1] & ResultFlag.AT_REST and flags[-1] & ResultFlag.DYNAMIC
     assert not flags[-1] & ResultFlag.SETTLING
-    # Measured: 0.46 deg in the first seconds (1.2 dps of unlearnt bias through the 3.5 s low-pass),
-    # then a wander of 0.05-0.25 deg. The noise model alone predicts ~0.01 deg, so this wander is an
-    # open issue (docs/fusion.md); 0.6 deg still catches a wrong bias sign or frame (degrees at once).
+    # At rest the direct path (block-mean accelerometer, 0.1 deg trust) holds the tilt: 1.6 mg of noise
+    # is 0.09 deg per sample, averaged over many 14-sample blocks it is ~0.01 deg (measured max 0.013
+    # after 2 s; 0.21 deg in the first 2 s while 1.2 dps of bias is unlearnt). 0.05 deg catches the old
+    # 0.05-0.25 deg wander of the low-pass-only filter, and a wrong bias sign or frame (degrees).
     e = err_deg(cat(outs, "up"), up)
-    assert e[int(2 * ODR):].max() < 0.6
+    assert e[int(2 * ODR):].max() < 0.05
     assert np.allclose(cat(outs, "gyro_bias_dps")[-1], bias, atol=0.02)
 
 

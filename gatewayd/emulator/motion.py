@@ -661,7 +661,7 @@ class Vibration(PoseScenario):
 
 @dataclass(frozen=True)
 class Shocks(PoseScenario):
-    """A fixed pose hit by repeated shocks (taps, impacts): one sine period of ``duration_s`` every ``period_s``.
+    """A fixed pose hit by repeated shocks (taps, impacts): one sine period every ``period_s``.
 
     Each shock is a push and a stop (``peak_g · sin(2 pi (t - t0) / duration)``), so its velocity change
     is zero and the sensor does not drift away; ``direction`` is a world-frame vector (normalised).
