@@ -48,6 +48,9 @@ PLUGIN_COMMANDS: tuple[PluginCommand, ...] = (
     PluginCommand("status", "query a running gateway", "gatewayd.status"),
     PluginCommand("zenoh", "subscribe to, query and command gateways over zenoh",
                   "gatewayd.outputs.zenoh_cli"),
+    PluginCommand("canopen-docs", "write the CANopen EDS and object table (docs/gatewayd.eds, "
+                  "docs/canopen.md)", "gatewayd.outputs.canopen.cli"),
+    PluginCommand("j1939-dbc", "print the DBC of the J1939 messages", "gatewayd.outputs.j1939"),
 )
 
 

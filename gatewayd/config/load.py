@@ -662,6 +662,29 @@ def _modbus_rtu_rule(c: Config) -> str | None:
     return rtu_port_problem(c.outputs.modbus)
 
 
+def _tpdo_rule(n: int) -> Callable[[Config], str | None]:
+    def check(c: Config) -> str | None:
+        from gatewayd.outputs.canopen.node import check_tpdo_settings
+
+        return check_tpdo_settings(n, c.outputs.canopen.tpdos()[n])
+    return check
+
+
+def _j1939_range_rule(c: Config) -> str | None:
+    j = c.outputs.j1939
+    return None if j.address_min <= j.address_max else \
+        f"at most outputs.j1939.address_max = {j.address_max}"
+
+
+def _can_bitrate_rule(c: Config) -> str | None:
+    co, j = c.outputs.canopen, c.outputs.j1939
+    if not (co.enabled and j.enabled) or (co.interface, co.channel) != (j.interface, j.channel) \
+            or co.bitrate == j.bitrate:
+        return None
+    return (f"{co.bitrate} as outputs.canopen.bitrate: both use {co.interface} {co.channel!r}, "
+            "one bus has one bit rate")
+
+
 RULES: tuple[Rule, ...] = (
     Rule("sensor.odr_hz", ("sensor.chip",), "Must be a rate the chip has: IIS2ICLX 12.5-833 Hz, "
          "ISM330DHCX 12.5-6667 Hz.", _odr_rule),
@@ -685,6 +708,15 @@ RULES: tuple[Rule, ...] = (
     Rule("sensor.fifo_watermark", ("sensor.chip", "sensor.odr_hz"), "The FIFO words it takes must fit in "
          "half the FIFO (IIS2ICLX at most 184 samples, ISM330DHCX 97).", _watermark_rule),
     Rule("gateway.id", (), "Letters, digits, '-' and '_' only.", _id_rule("gateway.id")),
+    *(Rule(f"outputs.canopen.tpdo{n + 1}.mapping", (), "Existing PDO-mappable objects (docs/canopen.md), "
+           "at most 8 and 64 bits.", _tpdo_rule(n)) for n in range(4)),
+    Rule("outputs.j1939.address_min", ("outputs.j1939.address_max",), "At most outputs.j1939.address_max.",
+         _j1939_range_rule),
+    Rule("outputs.j1939.bitrate", ("outputs.j1939.interface", "outputs.j1939.channel",
+                                   "outputs.canopen.bitrate", "outputs.canopen.interface",
+                                   "outputs.canopen.channel"),
+         "The same as outputs.canopen.bitrate when both use the same interface and channel.",
+         _can_bitrate_rule),
     Rule("sensor.id", (), "Letters, digits, '-' and '_' only.", _id_rule("sensor.id")),
     *(Rule(f"outputs.zenoh.{k}", (), "A literal zenoh key expression; placeholders {gateway_id} and "
            "{sensor_id} only.", _zenoh_rule(f"outputs.zenoh.{k}")) for k in ("key_prefix", "alive_key")),

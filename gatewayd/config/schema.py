@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.config.fields import section, setting
 from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
+from gatewayd.outputs.canopen.settings import CanOpenSettings
+from gatewayd.outputs.j1939 import J1939Settings
 from gatewayd.outputs.modbus.settings import ModbusSettings
 from gatewayd.outputs.zenoh_settings import ZenohSettings
 from gatewayd.sensors import registers as regs
@@ -156,6 +158,8 @@ class OutputsSettings:
     jsonlines: JsonLinesSettings = section(JsonLinesSettings, "JSON-lines output.")
     zenoh: ZenohSettings = section(ZenohSettings, "zenoh publishing, queryables and liveliness.")
     modbus: ModbusSettings = section(ModbusSettings, "Modbus TCP/RTU server for PLCs (map: docs/modbus.md).")
+    canopen: CanOpenSettings = section(CanOpenSettings, "CANopen CiA 410 inclinometer (docs/canopen.md).")
+    j1939: J1939Settings = section(J1939Settings, "SAE J1939 slope sensor messages SSI2/SSI.")
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,6 +21,8 @@ REGISTRY: dict[str, str] = {
     "jsonlines": "gatewayd.outputs.jsonlines:JsonLinesOutput",
     "zenoh": "gatewayd.outputs.zenoh_out:ZenohOutput",
     "modbus": "gatewayd.outputs.modbus.server:ModbusOutput",
+    "canopen": "gatewayd.outputs.canopen.node:CanOpenOutput",
+    "j1939": "gatewayd.outputs.j1939:J1939Output",
 }
 
 

@@ -1,0 +1,324 @@
+"""The object dictionary of the gatewayd CiA 410 inclinometer, defined once.
+
+Everything else derives from `OBJECTS`: the canopen `ObjectDictionary` the node serves
+(`build_od`), the shipped EDS (`eds.py`, CiA 306), the object table in docs/canopen.md, the SDO
+validation (type, access, range) and the link of each object to its data:
+
+- ``key``: the object shows a config key (read from the running config, written through the
+  command layer's ``set_config`` so it is validated exactly like the file); ``scale`` converts
+  (raw = value * scale; ``RES`` = in units of 6000h resolution).
+- ``source``: a measured value the node writes into the data store for every result.
+- ``comm``: a communication parameter held by the running node (CiA 301 objects 1005h-1A03h).
+
+Device type 1000h = 0x0004019A: low word 0x019A = profile 410; high word 0x0004 = "two axes, up to
+32 bit", the coding of Baumer's GNAMG (the profile's own table was not available, see
+docs/canopen.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import canopen
+from canopen.objectdictionary import (
+    INTEGER16,
+    INTEGER32,
+    UNSIGNED8,
+    UNSIGNED16,
+    UNSIGNED32,
+    VISIBLE_STRING,
+    ODArray,
+    ODRecord,
+    ODVariable,
+)
+
+DEVICE_TYPE = 0x0004019A
+SAVE_SIGNATURE = 0x65766173  # "save", 's' in the least significant byte (CiA 301 1010h)
+LOAD_SIGNATURE = 0x64616F6C  # "load" (CiA 301 1011h)
+ERROR_HISTORY_LEN = 8  # 1003h entries kept (Baumer keeps 8)
+RES = "resolution"  # scale marker: the value is in units of 6000h
+
+TYPE_NAMES = {INTEGER16: "INTEGER16", INTEGER32: "INTEGER32", UNSIGNED8: "UNSIGNED8",
+              UNSIGNED16: "UNSIGNED16", UNSIGNED32: "UNSIGNED32", VISIBLE_STRING: "VISIBLE_STRING"}
+TYPE_BITS = {INTEGER16: 16, INTEGER32: 32, UNSIGNED8: 8, UNSIGNED16: 16, UNSIGNED32: 32}
+TYPE_RANGE = {INTEGER16: (-2**15, 2**15 - 1), INTEGER32: (-2**31, 2**31 - 1), UNSIGNED8: (0, 255),
+              UNSIGNED16: (0, 65535), UNSIGNED32: (0, 2**32 - 1)}
+
+
+@dataclass(frozen=True, slots=True)
+class Entry:
+    """One sub-index (sub 0 of a VAR)."""
+
+    sub: int
+    name: str
+    type: int
+    access: str  # "ro", "rw", "wo", "const"
+    default: int | str = 0  # a str for strings, or "$NODEID+0x..." for node-ID relative COB-IDs
+    pdo: bool = False
+    low: int | None = None
+    high: int | None = None
+    key: str = ""  # config key shown by this entry
+    scale: float | str = 1.0  # raw = config value * scale; RES = in 6000h units
+    source: str = ""  # measured value written into the data store
+    comm: str = ""  # communication parameter of the running node
+    doc: str = ""
+    choices: tuple[int, ...] = ()  # raw values allowed (in addition to low/high)
+
+
+@dataclass(frozen=True, slots=True)
+class Obj:
+    index: int
+    name: str
+    kind: str  # "VAR", "RECORD", "ARRAY"
+    entries: tuple[Entry, ...]
+    doc: str = ""
+    group: str = field(default="")
+
+    def entry(self, sub: int) -> Entry | None:
+        for e in self.entries:
+            if e.sub == sub:
+                return e
+        return None
+
+
+def _var(index: int, name: str, typ: int, access: str, default: int | str = 0, doc: str = "",
+         **kw: object) -> Obj:
+    return Obj(index, name, "VAR", (Entry(0, name, typ, access, default, doc=doc, **kw),), doc)  # type: ignore[arg-type]
+
+
+def _count(n: int, access: str = "ro") -> Entry:
+    return Entry(0, "Highest sub-index supported", UNSIGNED8, access, n)
+
+
+def _tpdo_comm(n: int) -> Obj:
+    base = (0x180, 0x280, 0x380, 0x480)[n]
+    base |= 0 if n == 0 else 0x80000000  # TPDO2-4 not valid by default
+    return Obj(0x1800 + n, f"TPDO{n + 1} communication parameter", "RECORD", (
+        _count(5),
+        Entry(1, "COB-ID", UNSIGNED32, "rw", f"$NODEID+0x{base:X}", comm=f"tpdo{n}.cob_id",
+              doc="bit 31 = PDO not valid, bit 30 = no RTR; bits 0-10 the CAN-ID"),
+        Entry(2, "Transmission type", UNSIGNED8, "rw", 254, comm=f"tpdo{n}.transmission_type",
+              doc="0 acyclic sync, 1-240 every n-th SYNC, 254/255 event"),
+        Entry(3, "Inhibit time", UNSIGNED16, "rw", 0, comm=f"tpdo{n}.inhibit", doc="100 us"),
+        Entry(5, "Event timer", UNSIGNED16, "rw", 100, comm=f"tpdo{n}.event_timer",
+              doc="ms; 0 = off"),
+    ), group="communication")
+
+
+def _tpdo_map(n: int, defaults: tuple[int, ...]) -> Obj:
+    entries = [Entry(0, "Number of mapped objects", UNSIGNED8, "rw", len(defaults), comm=f"tpdo{n}.count",
+                     low=0, high=8)]
+    for i in range(8):
+        entries.append(Entry(i + 1, f"Mapped object {i + 1}", UNSIGNED32, "rw",
+                             defaults[i] if i < len(defaults) else 0, comm=f"tpdo{n}.map{i + 1}"))
+    return Obj(0x1A00 + n, f"TPDO{n + 1} mapping parameter", "RECORD", tuple(entries), group="communication")
+
+
+def _slope_block(base: int, axis: str, bits: int) -> list[Obj]:
+    """6010h-6014h / 6020h-6024h (16 bit) or 6110h-6114h / 6120h-6124h (32 bit)."""
+    typ = INTEGER16 if bits == 16 else INTEGER32
+    ax = "long" if axis == "longitudinal" else "lateral"
+    key = f"slope.{axis}"
+    name = f"Slope {ax}{bits}"
+    return [
+        _var(base, name, typ, "ro", 0, pdo=True, source=f"slope_{ax[:3]}{bits}",
+             doc=f"{axis} slope in units of 6000h (config [slope.{axis}] arithmetic applied)"),
+        _var(base + 1, f"{name} operating parameter", UNSIGNED8, "rw", 2, key=f"{key}.invert",
+             low=0, high=3, doc="bit 0 = invert sign; bit 1 = scaling (offsets) on: always on, "
+             "written value ignored"),
+        _var(base + 2, f"{name} preset value", typ, "rw", 0,
+             source=f"preset_{ax[:3]}", doc="write: the slope reads this value now (offset recomputed)"),
+        _var(base + 3, f"{name} offset", typ, "rw", 0, key=f"{key}.offset_deg", scale=RES,
+             doc="offset in units of 6000h"),
+        _var(base + 4, f"Differential {name.lower()[0]}{name[1:]} offset", typ, "rw", 0,
+             key=f"{key}.differential_offset_deg", scale=RES, doc="added after the offset"),
+    ]
+
+
+OBJECTS: tuple[Obj, ...] = (
+    # --- CiA 301 communication profile -----------------------------------------------------------
+    _var(0x1000, "Device type", UNSIGNED32, "ro", DEVICE_TYPE, doc="0x0004019A: profile 410, two axes "
+         "up to 32 bit"),
+    _var(0x1001, "Error register", UNSIGNED8, "ro", 0, pdo=True, source="error_register",
+         doc="bit 0 generic, 3 temperature, 4 communication, 5 profile, 7 manufacturer"),
+    Obj(0x1003, "Pre-defined error field", "ARRAY", (
+        Entry(0, "Number of errors", UNSIGNED8, "rw", 0, comm="errors.count", low=0, high=0,
+              doc="write 0 to clear the history"),
+        *(Entry(i, f"Standard error field {i}", UNSIGNED32, "ro", 0, comm=f"errors.{i}",
+                doc="newest first: low 16 bits EMCY code, high 16 bits extra info")
+          for i in range(1, ERROR_HISTORY_LEN + 1)),
+    ), group="communication"),
+    _var(0x1005, "COB-ID SYNC", UNSIGNED32, "rw", 0x80, comm="sync_cob_id",
+         doc="bits 0-10 the CAN-ID; the node consumes SYNC (bit 30 generate = 0)"),
+    _var(0x1008, "Manufacturer device name", VISIBLE_STRING, "const", "gatewayd tilt gateway"),
+    _var(0x1009, "Manufacturer hardware version", VISIBLE_STRING, "const", "",
+         source="hardware_version", doc="the sensor chip"),
+    _var(0x100A, "Manufacturer software version", VISIBLE_STRING, "const", "",
+         source="software_version", doc="gatewayd version"),
+    Obj(0x1010, "Store parameters", "ARRAY", (
+        _count(4),
+        Entry(1, "Save all parameters", UNSIGNED32, "rw", 1, comm="store.all",
+              doc='write 0x65766173 "save"; reads 1 (saves on command)'),
+        Entry(2, "Save communication parameters", UNSIGNED32, "rw", 1, comm="store.communication"),
+        Entry(3, "Save application parameters", UNSIGNED32, "rw", 1, comm="store.application"),
+        Entry(4, "Save manufacturer parameters", UNSIGNED32, "rw", 1, comm="store.manufacturer"),
+    ), group="communication"),
+    Obj(0x1011, "Restore default parameters", "ARRAY", (
+        _count(4),
+        Entry(1, "Restore all default parameters", UNSIGNED32, "rw", 1, comm="restore.all",
+              doc='write 0x64616F6C "load"; defaults = the config file, active after reset node'),
+        Entry(2, "Restore communication default parameters", UNSIGNED32, "rw", 1,
+              comm="restore.communication"),
+        Entry(3, "Restore application default parameters", UNSIGNED32, "rw", 1, comm="restore.application"),
+        Entry(4, "Restore manufacturer default parameters", UNSIGNED32, "rw", 1,
+              comm="restore.manufacturer"),
+    ), group="communication"),
+    _var(0x1014, "COB-ID EMCY", UNSIGNED32, "rw", "$NODEID+0x80", comm="emcy_cob_id",
+         doc="bit 31 = EMCY not valid"),
+    _var(0x1015, "Inhibit time EMCY", UNSIGNED16, "rw", 0, comm="emcy_inhibit", doc="100 us"),
+    _var(0x1017, "Producer heartbeat time", UNSIGNED16, "rw", 1000, comm="heartbeat", doc="ms; 0 = off"),
+    Obj(0x1018, "Identity object", "RECORD", (
+        _count(4),
+        Entry(1, "Vendor-ID", UNSIGNED32, "ro", 0, source="vendor_id"),
+        Entry(2, "Product code", UNSIGNED32, "ro", 0x410, source="product_code"),
+        Entry(3, "Revision number", UNSIGNED32, "ro", 0, source="revision",
+              doc="major.minor of gatewayd in the high/low 16 bits"),
+        Entry(4, "Serial number", UNSIGNED32, "ro", 0, source="serial_number"),
+    ), group="communication"),
+    Obj(0x1029, "Error behavior", "ARRAY", (
+        _count(1),
+        Entry(1, "Communication error", UNSIGNED8, "rw", 0, comm="error_behaviour", low=0, high=2,
+              doc="0 pre-operational, 1 no change, 2 stopped"),
+    ), group="communication"),
+    Obj(0x1200, "SDO server parameter", "RECORD", (
+        _count(2),
+        Entry(1, "COB-ID client to server", UNSIGNED32, "ro", "$NODEID+0x600"),
+        Entry(2, "COB-ID server to client", UNSIGNED32, "ro", "$NODEID+0x580"),
+    ), group="communication"),
+    *(_tpdo_comm(n) for n in range(4)),
+    _tpdo_map(0, (0x60100010, 0x60200010)),
+    _tpdo_map(1, (0x61100020, 0x61200020)),
+    _tpdo_map(2, (0x21000220, 0x21000320)),
+    _tpdo_map(3, (0x10010008, 0x21000408, 0x21000110, 0x21000510, 0x23000308)),
+    # --- manufacturer objects --------------------------------------------------------------------
+    Obj(0x2000, "Filter and mode", "RECORD", (
+        _count(4),
+        Entry(1, "Average samples", UNSIGNED16, "rw", 1, key="estimator.average_samples",
+              doc="moving average over n samples"),
+        Entry(2, "Low-pass cut-off", UNSIGNED32, "rw", 0, key="estimator.lowpass_hz", scale=100.0,
+              doc="0.01 Hz; 0 = off"),
+        Entry(3, "Estimator mode", UNSIGNED8, "rw", 0, key="estimator.mode",
+              doc="0 static (accelerometer), 1 dynamic (gyro fusion)"),
+        Entry(4, "Slope source", UNSIGNED8, "rw", 0, key="slope.source",
+              doc="0 AN5551 dual plane (theta/psi), 1 pitch/roll"),
+    ), group="manufacturer"),
+    Obj(0x2100, "Measurement", "RECORD", (
+        _count(7),
+        Entry(1, "Temperature", INTEGER16, "ro", 0, pdo=True, source="temperature", doc="0.01 degC"),
+        Entry(2, "Euler pitch", INTEGER32, "ro", 0, pdo=True, source="pitch", doc="0.001 deg"),
+        Entry(3, "Euler roll", INTEGER32, "ro", 0, pdo=True, source="roll", doc="0.001 deg"),
+        Entry(4, "Valid", UNSIGNED8, "ro", 0, pdo=True, source="valid", doc="1 = the angles are valid"),
+        Entry(5, "Error estimate", UNSIGNED16, "ro", 0, pdo=True, source="error",
+              doc="1-sigma angle error, 0.001 deg"),
+        Entry(6, "Result flags", UNSIGNED32, "ro", 0, pdo=True, source="flags",
+              doc="ResultFlag bits (docs/canopen.md)"),
+        Entry(7, "Sample count", UNSIGNED32, "ro", 0, pdo=True, source="sample_count",
+              doc="samples since start, modulo 2^32"),
+    ), group="manufacturer"),
+    Obj(0x2200, "Calibration", "RECORD", (
+        _count(4),
+        Entry(1, "Command", UNSIGNED8, "rw", 0, source="calibration_command", low=0, high=6,
+              doc="1 start runtime calibration, 2 stop, 3 reset, 4 zero-set both axes, 5 zero-set "
+              "longitudinal, 6 zero-set lateral; reads the last command"),
+        Entry(2, "State", VISIBLE_STRING, "ro", "", source="calibration_state"),
+        Entry(3, "Quality", UNSIGNED8, "ro", 0, pdo=True, source="calibration_quality",
+              doc="0 unknown, 1 poor, 2 ok, 3 good"),
+        Entry(4, "Valid", UNSIGNED8, "ro", 0, pdo=True, source="calibration_valid"),
+    ), group="manufacturer"),
+    Obj(0x2300, "Alarm limits", "RECORD", (
+        _count(3),
+        Entry(1, "Longitudinal limit", UNSIGNED16, "rw", 0, key="outputs.canopen.alarm_long_deg",
+              scale=100.0, doc="0.01 deg; |slope| above it raises EMCY 5010h; 0 = off"),
+        Entry(2, "Lateral limit", UNSIGNED16, "rw", 0, key="outputs.canopen.alarm_lat_deg", scale=100.0,
+              doc="0.01 deg; EMCY 5020h; 0 = off"),
+        Entry(3, "Alarm status", UNSIGNED8, "ro", 0, pdo=True, source="alarm",
+              doc="bit 0 longitudinal, bit 1 lateral"),
+    ), group="manufacturer"),
+    # --- CiA 410 device profile ------------------------------------------------------------------
+    _var(0x6000, "Resolution", UNSIGNED16, "rw", 10, key="outputs.canopen.resolution",
+         choices=(1, 10, 100, 1000),
+         doc="unit of the slope objects in 0.001 deg: 1, 10, 100, 1000"),
+    *_slope_block(0x6010, "longitudinal", 16),
+    *_slope_block(0x6020, "lateral", 16),
+    *_slope_block(0x6110, "longitudinal", 32),
+    *_slope_block(0x6120, "lateral", 32),
+)
+
+BY_INDEX: dict[int, Obj] = {o.index: o for o in OBJECTS}
+ENUM_KEYS: dict[str, tuple[str, ...]] = {  # raw value = position in the tuple
+    "estimator.mode": ("static", "dynamic"),
+    "slope.source": ("dual_plane", "pitch_roll"),
+}
+
+
+def group_of(index: int) -> str:
+    if index < 0x2000:
+        return "communication"
+    return "manufacturer" if index < 0x6000 else "profile"
+
+
+def resolve_default(value: int | str, node_id: int) -> int | str:
+    """``"$NODEID+0x180"`` (or ``"$NODEID+0x80000280"``: not valid) for a node-ID."""
+    if isinstance(value, str) and "$NODEID" in value:
+        return sum(node_id if part == "$NODEID" else int(part, 0) for part in value.split("+"))
+    return value
+
+
+def parse_mapping(text: str) -> tuple[int, int]:
+    """``"6010"`` or ``"2100.2"`` -> (index, sub); ValueError names what is wrong."""
+    idx_s, _, sub_s = text.partition(".")
+    try:
+        index, sub = int(idx_s, 16), int(sub_s or "0", 16)
+    except ValueError:
+        raise ValueError(f"mapping entry {text!r}: expected hex \"index\" or \"index.sub\"") from None
+    return index, sub
+
+
+def mappable(index: int, sub: int) -> Entry:
+    """The entry of a PDO-mappable object; ValueError (naming it) for a missing or unmappable one."""
+    obj = BY_INDEX.get(index)
+    entry = obj.entry(sub) if obj else None
+    if entry is None:
+        raise ValueError(f"object {index:04X}h.{sub} does not exist")
+    if not entry.pdo:
+        raise ValueError(f"object {index:04X}h.{sub} ({entry.name}) cannot be mapped to a PDO")
+    return entry
+
+
+def build_od(node_id: int) -> canopen.ObjectDictionary:
+    """The canopen ObjectDictionary of `OBJECTS` for a node-ID (defaults resolved)."""
+    od = canopen.ObjectDictionary()
+    od.node_id = node_id
+    for obj in OBJECTS:
+        if obj.kind == "VAR":
+            od.add_object(_variable(obj.entries[0], obj.index, node_id, obj.name))
+            continue
+        parent: ODRecord | ODArray = ODRecord(obj.name, obj.index) if obj.kind == "RECORD" \
+            else ODArray(obj.name, obj.index)
+        for e in obj.entries:
+            parent.add_member(_variable(e, obj.index, node_id))
+        od.add_object(parent)
+    return od
+
+
+def _variable(e: Entry, index: int, node_id: int, name: str | None = None) -> ODVariable:
+    v = ODVariable(name or e.name, index, e.sub)
+    v.data_type = e.type
+    v.access_type = e.access
+    v.pdo_mappable = e.pdo
+    default = resolve_default(e.default, node_id)
+    v.default = default
+    v.value = default
+    v.min, v.max = e.low, e.high
+    v.description = e.doc
+    return v

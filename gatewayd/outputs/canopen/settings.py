@@ -1,0 +1,117 @@
+"""``[outputs.canopen]``: the CiA 410 inclinometer node (bus, node-ID, heartbeat, TPDOs, identity, alarms).
+
+These are the values the node starts with and returns to on NMT reset communication; SDO writes to
+the communication objects (1005h, 1014h-1017h, 1029h, 1800h-1803h, 1A00h-1A03h) change the running
+node only, until a 1010h "save" writes them back here (into state_dir/parameters.toml).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gatewayd.config.fields import section, setting
+from gatewayd.outputs.can_bus import BITRATES
+
+TRANSMISSION_TYPES = (*range(0, 241), 254, 255)  # 252/253 (RTR) are not supported: RTR is not answered
+
+
+@dataclass(frozen=True, slots=True)
+class TpdoSettings:
+    """One transmit PDO: CiA 301 1800h+n (communication) and 1A00h+n (mapping)."""
+
+    enabled: bool = setting(False, doc="PDO valid (COB-ID bit 31 clear); sent only in OPERATIONAL.")
+    cob_id: int = setting(0, doc="COB-ID; 0 = the CiA 301 default 0x180/0x280/0x380/0x480 + node-ID.",
+                          min=0, max=0x7FF)
+    transmission_type: int = setting(254, doc="0 = on SYNC after a change, 1-240 = every n-th SYNC, "
+                                     "254/255 = event timer and change of state.",
+                                     choices=TRANSMISSION_TYPES)
+    inhibit_time_100us: int = setting(0, doc="Minimum gap between two frames of this PDO (254/255).",
+                                      unit="100 us", min=0, max=65535)
+    event_timer_ms: int = setting(100, doc="Sent every this many ms (254/255); 0 = no timer.", unit="ms",
+                                  min=0, max=65535)
+    change_threshold: int = setting(0, doc="Change of state (254/255): sent when a mapped value moved by "
+                                    "at least this many units since the last frame; 0 = off.",
+                                    min=0, max=2**31 - 1)
+    mapping: tuple[str, ...] = setting(default_factory=tuple, doc="Mapped objects, \"index\" or "
+                                       "\"index.sub\" in hex (at most 64 bits), e.g. [\"6010\", \"6020\"].",
+                                       example='["6010", "6020"]')
+
+
+@dataclass(frozen=True, slots=True)
+class TpdoSettings1(TpdoSettings):
+    """TPDO1 (default: the 16-bit slopes 6010h/6020h every 100 ms, like SICK TMM and DIS QG65D)."""
+
+    enabled: bool = setting(True, doc="PDO valid (COB-ID bit 31 clear); sent only in OPERATIONAL.")
+    mapping: tuple[str, ...] = setting(default_factory=lambda: ("6010", "6020"),
+                                       doc="Mapped objects, \"index\" or \"index.sub\" in hex.")
+
+
+@dataclass(frozen=True, slots=True)
+class TpdoSettings2(TpdoSettings):
+    """TPDO2 (default off: the 32-bit slopes 6110h/6120h)."""
+
+    mapping: tuple[str, ...] = setting(default_factory=lambda: ("6110", "6120"),
+                                       doc="Mapped objects, \"index\" or \"index.sub\" in hex.")
+
+
+@dataclass(frozen=True, slots=True)
+class TpdoSettings3(TpdoSettings):
+    """TPDO3 (default off: Euler pitch and roll, 2100h.2/.3, 0.001 deg)."""
+
+    mapping: tuple[str, ...] = setting(default_factory=lambda: ("2100.2", "2100.3"),
+                                       doc="Mapped objects, \"index\" or \"index.sub\" in hex.")
+
+
+@dataclass(frozen=True, slots=True)
+class TpdoSettings4(TpdoSettings):
+    """TPDO4 (default off: status: error register, validity, temperature, error estimate, alarms)."""
+
+    mapping: tuple[str, ...] = setting(default_factory=lambda: ("1001", "2100.4", "2100.1", "2100.5",
+                                                                "2300.3"),
+                                       doc="Mapped objects, \"index\" or \"index.sub\" in hex.")
+
+
+@dataclass(frozen=True, slots=True)
+class CanOpenSettings:
+    """CANopen CiA 410 inclinometer device (CiA 301 slave): SDO server, NMT, heartbeat, TPDOs, EMCY."""
+
+    enabled: bool = setting(False, doc="Run the CANopen node (default off: the examples enable it).")
+    interface: str = setting("virtual", doc="python-can interface: `socketcan` on a gateway, `slcan`, "
+                             "`pcan`, `kvaser`, ...; `virtual` is an in-process bus (no hardware).",
+                             example="socketcan")
+    channel: str = setting("gatewayd", doc="python-can channel: `can0`, a serial port for slcan, ...",
+                           example="can0")
+    bitrate: int = setting(250_000, doc="Bit rate (ignored by `virtual`).", unit="bit/s", choices=BITRATES)
+    open_delay_s: float = setting(0.0, doc="slcan only: wait after opening the serial port (adapters "
+                                  "that reset on open need ~2 s).", unit="s", min=0.0, max=10.0)
+    node_id: int = setting(10, doc="CANopen node-ID.", min=1, max=127)
+    rate_hz: float = setting(0.0, doc="Results per second handed to the node; 0 = every sample (the "
+                             "freshest value for SYNC, event timer and change of state).", unit="Hz",
+                             min=0.0, max=10000.0)
+    start_operational: bool = setting(False, doc="Go to OPERATIONAL by itself after boot-up (like "
+                                      "1F80h bit 2 = 1); otherwise wait in PRE-OPERATIONAL for NMT start.")
+    resolution: int = setting(10, doc="CiA 410 6000h: unit of the slope objects in 0.001 deg (1, 10, "
+                              "100 or 1000 = 0.001/0.01/0.1/1 deg).", choices=(1, 10, 100, 1000))
+    heartbeat_ms: int = setting(1000, doc="Producer heartbeat 1017h; 0 = off.", unit="ms", min=0,
+                                max=65535)
+    sync_cob_id: int = setting(0x80, doc="COB-ID SYNC 1005h.", min=1, max=0x7FF)
+    emcy_inhibit_100us: int = setting(0, doc="EMCY inhibit time 1015h.", unit="100 us", min=0, max=65535)
+    error_behaviour: int = setting(0, doc="1029h.1 on a CAN error (send failures, bus-off) in "
+                                   "OPERATIONAL: 0 = go to PRE-OPERATIONAL, 1 = no change, 2 = STOPPED.",
+                                   choices=(0, 1, 2))
+    vendor_id: int = setting(0, doc="1018h.1 vendor-ID (assigned by CiA; 0 = none).", min=0,
+                             max=2**32 - 1)
+    product_code: int = setting(0x410, doc="1018h.2 product code.", min=0, max=2**32 - 1)
+    serial_number: int = setting(0, doc="1018h.4 serial number; 0 = derived from gateway.id.", min=0,
+                                 max=2**32 - 1)
+    alarm_long_deg: float = setting(0.0, doc="Alarm when |longitudinal slope| exceeds this (2300h.1, "
+                                    "EMCY 5010h); 0 = off.", unit="deg", min=0.0, max=360.0)
+    alarm_lat_deg: float = setting(0.0, doc="Alarm when |lateral slope| exceeds this (2300h.2, EMCY "
+                                   "5020h); 0 = off.", unit="deg", min=0.0, max=360.0)
+    tpdo1: TpdoSettings1 = section(TpdoSettings1, "TPDO1 (1800h/1A00h).")
+    tpdo2: TpdoSettings2 = section(TpdoSettings2, "TPDO2 (1801h/1A01h).")
+    tpdo3: TpdoSettings3 = section(TpdoSettings3, "TPDO3 (1802h/1A02h).")
+    tpdo4: TpdoSettings4 = section(TpdoSettings4, "TPDO4 (1803h/1A03h).")
+
+    def tpdos(self) -> tuple[TpdoSettings, ...]:
+        return (self.tpdo1, self.tpdo2, self.tpdo3, self.tpdo4)
