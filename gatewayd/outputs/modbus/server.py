@@ -24,6 +24,7 @@ import contextlib
 import contextvars
 import logging
 import math
+import termios
 import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
@@ -299,6 +300,13 @@ class ModbusOutput(Output):
         return int(self.tcp.transport.sockets[0].getsockname()[1])  # type: ignore[attr-defined]
 
     async def start(self) -> None:
+        try:
+            await self._start()
+        except BaseException:
+            await self.stop()  # a half-started output must not keep its port (the daemon retries start)
+            raise
+
+    async def _start(self) -> None:
         cfg = self.gateway.config() if self.gateway is not None else None
         if self.gateway is not None and (last := self.gateway.status().last_result) is not None:
             self.registers.publish(last)  # a restart (own settings written) keeps serving at once
@@ -336,10 +344,16 @@ class ModbusOutput(Output):
             await server.serve_forever(background=True)
             if r.rs485 == "kernel":
                 self._set_rs485(server)
-        except (RuntimeError, OSError, ValueError) as exc:
+        except (RuntimeError, OSError, ValueError, termios.error) as exc:
             with contextlib.suppress(Exception):
                 await server.shutdown()
-            why = f": {exc}" if not isinstance(exc, RuntimeError) else " (missing, busy or no permission)"
+            if isinstance(exc, RuntimeError):
+                why = " (missing, busy or no permission)"
+            elif isinstance(exc, termios.error):  # tcsetattr refused the line settings
+                why = (f": the port refused {r.baudrate} bit/s, parity {r.parity}, {r.stop_bits} stop bit(s) "
+                       f"({exc}); a pty accepts parity none only")
+            else:
+                why = f": {exc}"
             self._errors["rtu"] = f"outputs.modbus.rtu: cannot open serial port {r.port}{why}"
             self._update_health()
             return False
