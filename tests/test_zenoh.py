@@ -375,3 +375,70 @@ def test_cli_sub_get_cmd_alive(tmp_path: Path) -> None:
         assert r.returncode == 0 and json.loads(r.stdout) == {"alive": "gatewayd/gwA/alive"}, r
     finally:
         proc.kill()
+
+
+async def test_sensor_fault_reaches_tilt_and_status_keys(tmp_path: Path) -> None:
+    """In-process daemon (emulated bus kept for fault injection), the zenoh output built from the
+    config, a separate loopback session subscribing: a cable cut shows as an invalid SENSOR_FAULT
+    sample and a status with the fault at once; the recovery as valid again."""
+    import asyncio
+    import dataclasses
+
+    from gatewayd.config.load import load_config
+    from gatewayd.daemon import Daemon
+    from gatewayd.systemd import Notifier
+
+    port = free_port()
+    cfg = load_config(daemon_toml(tmp_path, zenoh={"listen": [f"tcp/127.0.0.1:{port}"]}))
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, recovery_backoff_s=0.05,
+                                                              recovery_backoff_max_s=0.2))
+
+    class KeepBus:
+        bus: Any = None
+
+        def __call__(self, settings: Any, clock: Any) -> Any:
+            from gatewayd.emulator import make_emulated_bus
+
+            if self.bus is None:
+                self.bus = make_emulated_bus(settings, clock)
+            return self.bus
+
+    keep = KeepBus()
+    d = Daemon(cfg, None, notifier=Notifier(env={}), open_bus=keep)
+    task = asyncio.create_task(d.run(install_signals=False))
+    s = open_session("peer", connect=(f"tcp/127.0.0.1:{port}",))
+    tilt = Collector()
+    status: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+    try:
+        await asyncio.wait_for(d.ready.wait(), 5.0)
+        s.declare_subscriber("gatewayd/gwA/tilt0/tilt", tilt)
+        s.declare_subscriber("gatewayd/gwA/tilt0/status",
+                             lambda x: status.put(json.loads(x.payload.to_bytes())))
+
+        async def until(pred: Any, source: Any, timeout: float) -> Any:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < timeout:
+                try:
+                    item = source.get_nowait()
+                except queue.Empty:
+                    await asyncio.sleep(0.005)
+                    continue
+                if pred(item):
+                    return item
+            raise AssertionError(f"not within {timeout} s")
+
+        await until(lambda x: x[1]["valid"], tilt.q, 3.0)
+        keep.bus.faults(cfg.sensor.address).disconnect()
+        # the next read fails (one poll, 16/104 s = 0.15 s) and the fault result bypasses the rate:
+        # 0.5 s leaves room for a busy machine
+        _, bad, _ = await until(lambda x: not x[1]["valid"], tilt.q, 0.5)
+        assert "SENSOR_FAULT" in bad["flag_names"] and bad["pitch_deg"] is None
+        st = await until(lambda x: x["fault"] is not None, status, 0.5)
+        assert st["valid"] is False and st["faults"] == 1 and "SENSOR_FAULT" in st["flag_names"]
+        keep.bus.faults(cfg.sensor.address).reconnect()
+        st = await until(lambda x: x["fault"] is None and x["valid"], status, 3.0)
+        assert st["faults"] == 1 and st["ready"]
+    finally:
+        s.close()
+        d.request_stop()
+        assert await asyncio.wait_for(task, 5.0) == 0
