@@ -26,6 +26,7 @@ from gatewayd.systemd import Notifier
 EDS = str(Path(__file__).resolve().parents[1] / "docs" / "gatewayd.eds")
 NODE = 10
 PITCH, ROLL = 12.5, -3.25
+SIGMA6_DEG = 0.006  # 6 sigma of the 64-sample mean at 104 Hz (see test_sdo_values_and_abort_codes)
 # dual plane (AN5551 eq. 4/5): theta = asin(up_x) = pitch, psi = asin(up_y) = asin(sin(roll) cos(pitch))
 THETA = PITCH
 PSI = math.degrees(math.asin(math.sin(math.radians(ROLL)) * math.cos(math.radians(PITCH))))
@@ -42,7 +43,9 @@ fifo_watermark = 4
 scenario = "fixed"
 pitch_deg = {PITCH}
 roll_deg = {ROLL}
-errors = "none"
+errors = "ideal"
+[estimator]
+average_samples = 64
 [outputs.jsonlines]
 enabled = false
 [outputs.modbus]
@@ -77,6 +80,8 @@ async def start_daemon(text: str, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]
     task = asyncio.create_task(d.run(install_signals=False))
     await asyncio.wait_for(d.ready.wait(), 5.0)
     await wait_for(lambda: _runner_started(d), 3.0, "canopen output started")
+    # the 64-sample average settles in 0.6 s at 104 Hz (results flagged SETTLING until then)
+    await wait_for(lambda: d.last_result is not None and d.last_result.valid, 3.0, "a valid result")
     return d, task
 
 
@@ -130,8 +135,10 @@ async def call(fn: Any, *a: Any, **kw: Any) -> Any:
 async def test_sdo_values_and_abort_codes(tmp_path: Path, channel: str, master: Master) -> None:
     d, task = await start_daemon(config_text(tmp_path, channel))
     try:
-        # resolution 10 = 0.01 deg; errors = "none" leaves only 16-bit quantisation at +-2 g
-        # (61 ug = 0.0035 deg), so the rounded value is within one resolution step
+        # resolution 10 = 0.01 deg. errors = "ideal": noise and quantisation only. AN5551's 95 ug
+        # RMS at 50 Hz scales with sqrt(bandwidth) to 137 ug at 104 Hz = 0.0079 deg per sample;
+        # the 64-sample average takes it to 0.001 deg, 6 sigma = 0.006 deg: with rounding to
+        # 0.01 deg the value is within one resolution step
         long16 = i16((await call(master.read, index=0x6010, sub=0))["value"])
         lat16 = i16((await call(master.read, index=0x6020, sub=0))["value"])
         assert abs(long16 - THETA * 100) <= 1 and abs(lat16 - PSI * 100) <= 1, (long16, lat16)

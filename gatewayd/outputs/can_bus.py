@@ -183,24 +183,3 @@ def wait_closed(interface: str, channel: str, timeout: float = 2.0) -> bool:
                 return True
         time.sleep(0.01)
     return False
-
-
-def patch_can_remote() -> None:
-    """python-can-remote 0.3.0's CyclicSendTask.modify_data calls ``super(self)`` (TypeError).
-
-    gatewayd sends its periodic frames itself, but anyone mixing canopen's periodic tasks with the
-    ``remote`` interface in this process gets the working method.
-    """
-    try:
-        from can_remote import client
-    except ImportError:
-        return
-    cls = client.CyclicSendTask
-    if getattr(cls, "_gatewayd_patched", False):
-        return
-
-    def modify_data(self: Any, msgs: Any) -> None:
-        super(cls, self).modify_data(msgs)
-
-    cls.modify_data = modify_data
-    cls._gatewayd_patched = True

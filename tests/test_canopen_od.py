@@ -1,0 +1,60 @@
+"""The object dictionary is defined once: the committed EDS and docs/canopen.md are what the code
+generates, the EDS loads in canopen's own parser with the same objects, and the config rules
+refuse TPDO mappings the device could not send."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import canopen
+import pytest
+
+from gatewayd.config.load import ConfigError, loads_config
+from gatewayd.outputs.canopen.eds import generate_eds, generate_markdown
+from gatewayd.outputs.canopen.od import OBJECTS, build_od
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def test_committed_eds_and_object_table_are_current() -> None:
+    assert (DOCS / "gatewayd.eds").read_text(encoding="utf-8") == generate_eds(), \
+        "docs/gatewayd.eds is stale: run `gatewayd canopen-docs`"
+    assert (DOCS / "canopen.md").read_text(encoding="utf-8") == generate_markdown(), \
+        "docs/canopen.md is stale: run `gatewayd canopen-docs`"
+
+
+@pytest.mark.parametrize("node_id", [1, 10, 127])
+def test_eds_loads_in_canopen_with_the_same_objects(node_id: int) -> None:
+    od = canopen.import_od(str(DOCS / "gatewayd.eds"), node_id=node_id)
+    ours = build_od(node_id)
+    assert sorted(od) == sorted(ours) == sorted(o.index for o in OBJECTS)
+    for obj in OBJECTS:
+        for e in obj.entries:
+            a = od[obj.index] if obj.kind == "VAR" else od[obj.index][e.sub]
+            b = ours[obj.index] if obj.kind == "VAR" else ours[obj.index][e.sub]
+            assert (a.data_type, a.access_type, a.pdo_mappable, a.default) == \
+                (b.data_type, b.access_type, b.pdo_mappable, b.default), (hex(obj.index), e.sub)
+    assert od[0x1800][1].default == 0x180 + node_id  # $NODEID resolved by the parser
+    assert od[0x1801][1].default == 0x80000280 + node_id  # TPDO2 not valid by default
+    assert od[0x1000].default == 0x0004019A
+    assert od["Slope long16"].data_type == canopen.objectdictionary.INTEGER16
+
+
+@pytest.mark.parametrize(("mapping", "why"), [
+    ('["6010", "6110", "6120"]', "at most 64 bits"),
+    ('["6011"]', "cannot be mapped"),
+    ('["7000"]', "does not exist"),
+    ('["zz"]', "expected hex"),
+])
+def test_bad_tpdo_mapping_is_refused_naming_the_key(mapping: str, why: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        loads_config(f"[outputs.canopen.tpdo2]\nmapping = {mapping}\n", "x.toml")
+    text = str(err.value)
+    assert "x.toml: outputs.canopen.tpdo2.mapping" in text and why in text, text
+
+
+def test_shared_bus_needs_one_bitrate() -> None:
+    with pytest.raises(ConfigError) as err:
+        loads_config("[outputs.canopen]\nenabled = true\n[outputs.j1939]\nenabled = true\n"
+                     "bitrate = 500000\n", "x.toml")
+    assert "outputs.j1939.bitrate = 500000" in str(err.value)
