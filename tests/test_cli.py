@@ -61,7 +61,8 @@ def test_check_config_good_file_prints_summary_and_exits_0(tmp_path: Path) -> No
     assert "  sensor:    row07-tilt: iis2iclx on /dev/i2c-1 at 0x6A" in lines
     assert "             26 Hz, ±1 g" in lines
     assert "  estimator: static, average 26" in lines
-    assert "  outputs:   jsonlines (stdout)" in lines
+    outputs = [x for x in lines if x.startswith("  outputs:   ")]
+    assert outputs and outputs[0].startswith("  outputs:   jsonlines (stdout)"), lines  # enabled, in order
 
 
 def test_check_config_print_is_the_effective_config(tmp_path: Path) -> None:

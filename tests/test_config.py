@@ -435,7 +435,8 @@ def test_annotated_default_lists_every_key() -> None:
     data = tomllib.loads((ROOT / "config/gatewayd.toml").read_text(encoding="utf-8"))
     for info in all_settings():
         if info.default is not None:
-            assert get_value_from_dict(data, info.key) == info.default, info.key
+            default = list(info.default) if isinstance(info.default, tuple) else info.default  # TOML arrays
+            assert get_value_from_dict(data, info.key) == default, info.key
 
 
 def get_value_from_dict(data: dict, key: str) -> object:
