@@ -84,6 +84,10 @@ recovery_backoff_max_s = 0.2
 [outputs.jsonlines]
 path = "-"
 rate_hz = {rate_hz}
+[outputs.modbus]
+enabled = false  # these tests are about the daemon, not the servers (which have their own tests)
+[outputs.zenoh]
+enabled = false
 {extra}
 """
 

@@ -120,6 +120,10 @@ speed = 5.0
 [outputs.jsonlines]
 path = "-"
 rate_hz = 10.0
+[outputs.modbus]
+enabled = false
+[outputs.zenoh]
+enabled = false
 """)
     proc = subprocess.Popen([sys.executable, "-m", "gatewayd", "run", "--config", str(cfg)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

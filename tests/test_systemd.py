@@ -152,6 +152,10 @@ speed = 4.0
 status_interval_s = 0.5
 [outputs.jsonlines]
 path = "{tmp_path / 'out.jsonl'}"
+[outputs.modbus]
+enabled = false
+[outputs.zenoh]
+enabled = false
 """)
     return cfg
 
