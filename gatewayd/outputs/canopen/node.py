@@ -829,6 +829,9 @@ class CanOpenDevice:
                     raise SdoAbortedError(ABORT_VALUE)
                 c.sync_cob_id = value & 0x7FF
                 self._resubscribe_sync()
+            elif name == "emcy_cob_id":
+                if value != 0x80 + self.node_id:
+                    raise SdoAbortedError(ABORT_VALUE)  # fixed at 80h + node-ID (no "EMCY invalid" bit)
             elif name == "emcy_inhibit":
                 c.emcy_inhibit_100us = value
             elif name == "error_behaviour":
