@@ -114,6 +114,22 @@ class GyroBias:
         fits = [linear_fit(t - t0, np.array([r[1 + i] for r in rows]), w) for i in range(3)]
         return np.array([f[0] for f in fits]), t0, np.array([f[1] for f in fits])
 
+    def slope(self) -> np.ndarray | None:
+        """Bias against temperature (dps/degC): the learnt table's line, else the stored tempco."""
+        m = self.model() if self.settings.learn_temperature else None
+        if m is not None:
+            return m[2]
+        if self.prior is not None and np.any(self.prior[2]):
+            return self.prior[2]
+        return None
+
+    def model_delta(self, t_from: float, t_to: float) -> np.ndarray | None:
+        """b(t_to) - b(t_from) of the temperature model (None without a model or temperatures)."""
+        k = self.slope()
+        if k is None or not (math.isfinite(t_from) and math.isfinite(t_to)):
+            return None
+        return k * (t_to - t_from)
+
     def bias_at(self, temperature_c: float) -> np.ndarray | None:
         """The bias to subtract now: fresh at-rest estimate, else the temperature model, else the prior."""
         if self.weight_s > 0 and (

@@ -2,8 +2,17 @@
 
 Per sample: x_cal = R M(T) (x_raw - b(T)) on the accelerometer (the MotionAC2 / MotionDI form: b the
 zero-g bias, M the sensitivity and cross-axis matrix, both following the die temperature T through
-the stored coefficients, AN5551 eq. 12; R the mounting) and g_cal = R (g_raw - b_g(T)) on the gyro,
-b_g the at-rest estimate or the learnt bias-against-temperature model. The stage also runs the
+the stored coefficients, AN5551 eq. 12; R the mounting) and g_cal = R (g_raw - d(T)) on the gyro.
+
+The gyro bias belongs to the dynamic estimator's state (DynamicTilt estimates it while it runs), so
+the stage does not subtract it; it hands it over: at the first batch `gyro_seed` holds R b_g(T_0)
+with its uncertainty, b_g the stored bias or the learnt bias-against-temperature model (MotionGT) at
+the die temperature of that moment, and the pipeline passes it to `DynamicTilt.set_gyro_bias`.
+Until the seed is taken the stage subtracts b_g itself (so no sample runs uncorrected), after that
+only d(T) = b_g(T) - b_g(T_0), the change the temperature model predicts since the seed: the EKF's
+bias state stays the bias at T_0 however the die warms while the machine moves. The at-rest
+estimator keeps learning the model whenever the device is still and writes it to the store (every
+``gyro.save_interval_s`` of sensor time), so the next start seeds from it. The stage also runs the
 procedures that find the parameters from the same stream: runtime calibration (2-axis circle or
 3-axis ellipsoid, started by the `calibration_start` command) and the gyro bias at rest.
 
@@ -20,7 +29,6 @@ import dataclasses
 import logging
 import math
 import threading
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -48,6 +56,10 @@ ACCEL_BIAS_MAX_G = 0.5
 GYRO_BIAS_MAX_DPS = 100.0
 GYRO_NOISE_DENSITY_MDPS = 5.0  # ISM330DHCX typical, mdps/√Hz (sets the at-rest uncertainty)
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
+# Least uncertainty handed to the EKF with a seed: a stored bias is from another day (turn-on
+# repeatability, ageing) and a learnt model is a line through bins, so never trust it below this.
+GYRO_SEED_SIGMA_MIN_DPS = 0.005
+_REFUSALS: dict[str, str] = {}  # store path -> the refusal already logged (log it once)
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,11 +113,11 @@ def validate(settings: CalibrationSettings, source: str = "calibration") -> None
 
 def settings_from_record(rec: CalibrationRecord) -> CalibrationSettings:
     a = rec.accel
-    g = rec.gyro
     return CalibrationSettings(
         accel_bias_g=a.bias_g,
         accel_matrix=a.matrix,
-        gyro_bias_dps=g.bias_dps if g else (0.0, 0.0, 0.0),
+        # the stored gyro bias is the at-rest estimator's prior and the dynamic estimator's seed,
+        # not a fixed subtraction (the EKF owns the bias state: see the module docstring)
         accel_reference_temp_c=a.reference_temp_c,
         accel_bias_tempco_g_per_c=a.bias_tempco_g_per_c,
         accel_sensitivity_tempco_per_c=a.sensitivity_tempco_per_c,
@@ -148,10 +160,13 @@ class CalibrationStage:
         self._windower: Any = None
         self._gyro: Any = None
         self._gyro_windower: Any = None
-        self._gyro_last_save = time.monotonic()
-        self.gyro_seed: tuple[tuple[float, float, float], float] | None = (
-            None  # for DynamicTilt.set_gyro_bias
-        )
+        self._gyro_last_save_t: float | None = None  # sensor time of the last store write
+        self._gyro_dirty = False  # still windows since the last store write
+        # for DynamicTilt.set_gyro_bias (machine frame, dps; sigma dps); the pipeline takes it
+        self.gyro_seed: tuple[tuple[float, float, float], float] | None = None
+        self._seed_armed = True  # the next batch with gyro data makes a seed
+        self._seed_bias: np.ndarray | None = None  # sensor frame, what the seed carries
+        self._seed_temp = math.nan
         self._mount = np.eye(3)
         self._mount_identity = True
         self._temp_comp = self.config.temperature_compensation
@@ -200,11 +215,19 @@ class CalibrationStage:
         try:
             rec = store.load(self.state_dir, identity_of(self.info))
         except store.StoreError as exc:
-            log.error("calibration refused, results flagged CALIBRATION_INVALID: %s", exc)
+            # once per file and problem: a pipeline rebuilt on a reload or a slope write loads the
+            # store again, and the same refusal repeated would read as a new fault
+            path = str(store.store_path(self.state_dir))
+            if _REFUSALS.get(path) != str(exc):
+                _REFUSALS[path] = str(exc)
+                log.error("calibration refused, results flagged CALIBRATION_INVALID: %s", exc)
+            else:
+                log.debug("calibration still refused: %s", exc)
             self.set_settings(CalibrationSettings())
             self.mark_invalid(str(exc))
             self.state = "invalid"
             return
+        _REFUSALS.pop(str(store.store_path(self.state_dir)), None)
         if rec is None:
             return
         self.apply_record(rec, save=False)
@@ -224,7 +247,8 @@ class CalibrationStage:
         with self._lock:
             self.set_settings(settings_from_record(rec), source="calibration record")
             self.record = rec
-            self.state = "calibrated"
+            # a record holding only the learnt gyro model (method "none") is no accel calibration
+            self.state = "calibrated" if rec.method != "none" else "uncalibrated"
             if self._gyro is not None and rec.gyro is not None:
                 g = rec.gyro
                 self._gyro.set_prior(
@@ -234,9 +258,9 @@ class CalibrationStage:
                     g.sigma_dps,
                     g.table,
                 )
-                self.gyro_seed = ((0.0, 0.0, 0.0), float(g.sigma_dps))
         if save and self.state_dir is not None:
             path = store.save(self.state_dir, rec)
+            _REFUSALS.pop(str(path), None)
             log.info("calibration saved to %s: %s, quality %s", path, rec.method, rec.quality)
 
     def set_settings(self, settings: CalibrationSettings, source: str = "calibration") -> None:
@@ -323,6 +347,8 @@ class CalibrationStage:
             if self._gyro is not None:
                 self._setup_gyro()
             removed = store.remove(self.state_dir) if self.state_dir is not None else False
+            if self.state_dir is not None:
+                _REFUSALS.pop(str(store.store_path(self.state_dir)), None)
         log.info("calibration reset%s", " (stored record deleted)" if removed else "")
         return {**self.status(), "removed": removed}
 
@@ -457,7 +483,7 @@ class CalibrationStage:
             out = (a - bias) @ mt
         gyro = batch.gyro_dps
         if gyro is not None:
-            gb = self._gbias if gbias is None else gbias
+            gb = self._gbias if gbias is None else self._gbias + gbias
             if gb.any() or not self._mount_identity:
                 gyro = (np.asarray(gyro, dtype=float) - gb) @ self._mount.T
         return dataclasses.replace(batch, accel_g=out, gyro_dps=gyro)
@@ -488,29 +514,47 @@ class CalibrationStage:
             self._finish("finished" if done_good else "timed out")
 
     def _feed_gyro(self, batch: SampleBatch) -> np.ndarray | None:
+        """Learn at rest; returns what to subtract from this batch's gyro (sensor frame), None for nothing."""
         if batch.gyro_dps is None:
             return None
         g = self._gyro
-        had = g.weight_s > 0
+        temp = batch.temperature_c
         for w in self._gyro_windower.feed(
-            batch.t, np.asarray(batch.accel_g, float), np.asarray(batch.gyro_dps, float), batch.temperature_c
+            batch.t, np.asarray(batch.accel_g, float), np.asarray(batch.gyro_dps, float), temp
         ):
-            g.update(w, w.n / self.info.odr_hz if self.info else 0.5)
-        if not had and g.weight_s > 0 and g.rest_time_s >= 2.0:
-            self.gyro_seed = ((0.0, 0.0, 0.0), max(g.sigma_dps, 0.002))
-        elif not had:
-            pass
+            if g.update(w, w.n / self.info.odr_hz if self.info else 0.5):
+                self._gyro_dirty = True
+        if self._seed_armed:
+            self._seed_armed = False
+            b = g.bias_at(temp)
+            if b is not None:  # the stored bias / learnt model at this temperature
+                self._seed_bias, self._seed_temp = b, temp
+                sigma = max(float(g.sigma_dps), GYRO_SEED_SIGMA_MIN_DPS)
+                self.gyro_seed = (_t3(self._mount @ b), sigma)
+        self._maybe_save_gyro(float(batch.t[-1]))
+        if self._seed_bias is None:
+            return None
+        if self.gyro_seed is not None:  # not taken by the estimator yet: correct this batch here
+            return self._seed_bias
+        return g.model_delta(self._seed_temp, temp)
+
+    def rearm_gyro_seed(self) -> None:
+        """The estimator was reset (sensor re-open): hand it the bias again at the next batch."""
+        with self._lock:
+            self._seed_armed = True
+            self._seed_bias = None
+            self.gyro_seed = None
+
+    def _maybe_save_gyro(self, t_now: float) -> None:
         si = self.config.gyro.save_interval_s
-        if (
-            si > 0
-            and self.record is not None
-            and self.state_dir
-            and g.weight_s > 0
-            and time.monotonic() - self._gyro_last_save > si
-        ):
-            self._gyro_last_save = time.monotonic()
+        if si <= 0 or not self.state_dir or self.invalid_reason:
+            return  # an invalid store is not overwritten behind the operator's back
+        if self._gyro_last_save_t is None:
+            self._gyro_last_save_t = t_now
+        if self._gyro_dirty and t_now - self._gyro_last_save_t >= si:
+            self._gyro_last_save_t = t_now
+            self._gyro_dirty = False
             self._save_gyro()
-        return g.bias_at(batch.temperature_c)
 
     def _gyro_record(self) -> Any:
         from gatewayd.calibration.store import GyroCalibration
@@ -534,11 +578,13 @@ class CalibrationStage:
 
     def _save_gyro(self) -> None:
         from gatewayd.calibration import store
+        from gatewayd.calibration.store import CalibrationRecord
 
         gr = self._gyro_record()
-        if gr is None or self.record is None or self.state_dir is None:
+        if gr is None or self.state_dir is None or self.info is None:
             return
-        self.record = dataclasses.replace(self.record, gyro=gr)
+        base = self.record if self.record is not None else CalibrationRecord(identity_of(self.info))
+        self.record = dataclasses.replace(base, gyro=gr)
         try:
             store.save(self.state_dir, self.record)
         except OSError as exc:
