@@ -45,6 +45,7 @@ from gatewayd.config.schema import Config, SensorSettings
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.outputs import REGISTRY, build_outputs
 from gatewayd.outputs.base import Output
+from gatewayd.profiles.stage import ProfileStage
 from gatewayd.sensors.base import SampleBatch, SensorDriver, SensorError, SensorInfo, SensorIOError
 from gatewayd.systemd import Notifier
 
@@ -353,6 +354,7 @@ class Daemon:
         self._fault_since = 0.0
         self._started_wall = time.monotonic()
         self.commands = CommandLayer(self, base=config)  # the Gateway handle outputs get
+        self.profiles = ProfileStage(config.profiles, config.gateway.state_dir, config.slope)
 
     # --- lifecycle ---------------------------------------------------------------------------------
 
@@ -583,14 +585,16 @@ class Daemon:
         self._worker = _Worker("gatewayd-sensor")
 
     @staticmethod
-    def _step(driver: SensorDriver, pipeline: Any, verify: bool) -> tuple[SampleBatch, TiltBatch | None]:
+    def _step(driver: SensorDriver, pipeline: Any, verify: bool,
+              profiles: ProfileStage | None = None) -> tuple[SampleBatch, TiltBatch | None]:
         """One blocking round on the worker thread: verify (now and then), read the FIFO, compute."""
         if verify:
             driver.verify_configuration()
         batch = driver.read_batch()
         if len(batch) == 0:
             return batch, None
-        return batch, pipeline.update(batch)
+        tb = pipeline.update(batch)
+        return batch, tb if profiles is None else profiles.update(tb)
 
     async def _read_loop(self) -> None:
         driver = self.driver
@@ -605,7 +609,7 @@ class Daemon:
                 next_verify = t0 + VERIFY_INTERVAL_S
             try:
                 batch, tb = await self._worker.call(self._step, driver, self.pipeline, verify,
-                                                    timeout=timeout + 1.0)
+                                                    self.profiles, timeout=timeout + 1.0)
             except TimeoutError:
                 self._replace_worker()
                 raise _Stale(f"sensor read did not return within {timeout + 1.0:.2f} s (bus hung?)") from None
@@ -644,8 +648,8 @@ class Daemon:
         last = self.last_result
         if last is None:
             return fault_result(math.nan, 0, flags, mode=self.config.estimator.mode).latest()
-        return fault_result(last.t, last.sample_count, flags, mode=last.mode,
-                            temperature_c=last.temperature_c).latest()
+        return self.profiles.update(fault_result(last.t, last.sample_count, flags, mode=last.mode,
+                                                 temperature_c=last.temperature_c)).latest()
 
     # --- reload ------------------------------------------------------------------------------------
 
@@ -689,6 +693,8 @@ class Daemon:
             set_log_level(new.gateway.log_level)
             if new.gateway.state_dir != old.gateway.state_dir:
                 check_state_dir(new.gateway.state_dir)
+        if "profiles" in changed or "slope" in changed:
+            self.profiles.reconfigure(new.profiles, new.slope)
         if "sensor" in changed:
             self._restart_sensor = True  # the sensor task closes and re-opens, with a new pipeline
             self._wake_up()
@@ -770,7 +776,8 @@ class Daemon:
 # --- helpers ---------------------------------------------------------------------------------------
 
 
-_NOT_PIPELINE = frozenset({"gateway", "outputs", "daemon"})
+# profiles: the daemon's own stage, reconfigured in place (alarm states and latches kept)
+_NOT_PIPELINE = frozenset({"gateway", "outputs", "daemon", "profiles"})
 
 
 def _pipeline_changes(old: Config, new: Config) -> list[str]:

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from gatewayd.config.schema import Config
+from gatewayd.profiles.rules import profile_rules
 from gatewayd.sensors import registers as regs
 
 SYSTEM_CONFIG_PATH = Path("/etc/gatewayd/gatewayd.toml")
@@ -729,6 +730,7 @@ RULES: tuple[Rule, ...] = (
          _mounting_rule),
     Rule("outputs.modbus.rtu.port", ("outputs.modbus.rtu.enabled", "outputs.modbus.enabled"), "Required when "
          "outputs.modbus.rtu.enabled = true.", _modbus_rtu_rule),
+    *profile_rules(Rule, get_value),
 )
 
 

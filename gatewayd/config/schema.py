@@ -17,6 +17,7 @@ from gatewayd.outputs.canopen.settings import CanOpenSettings
 from gatewayd.outputs.j1939 import J1939Settings
 from gatewayd.outputs.modbus.settings import ModbusSettings
 from gatewayd.outputs.zenoh_settings import ZenohSettings
+from gatewayd.profiles.settings import ProfileSettings
 from gatewayd.sensors import registers as regs
 
 ALL_ODRS = tuple(sorted({*regs.supported_odrs(regs.IIS2ICLX), *regs.supported_odrs(regs.ISM330DHCX)}))
@@ -183,5 +184,6 @@ class Config:
     estimator: EstimatorSettings = section(EstimatorSettings, "Angle estimation.")
     slope: SlopeSettings = section(SlopeSettings, "Slope axes (CiA 410 arithmetic) shared by every output.")
     calibration: CalibrationConfig = section(CalibrationConfig, "Calibration and mounting.")
+    profiles: ProfileSettings = section(ProfileSettings, "Alarms and application profiles (docs/profiles.md).")
     outputs: OutputsSettings = section(OutputsSettings, "Outputs.")
     daemon: DaemonSettings = section(DaemonSettings, "Supervision.")

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from enum import IntFlag
+from typing import Any
 
 import numpy as np
 
@@ -86,6 +87,8 @@ class TiltResult:
     # dynamic mode: the accelerometer reading split into gravity (= up, 1 g) and linear acceleration, g
     gravity_g: tuple[float, float, float] | None = None
     linear_accel_g: tuple[float, float, float] | None = None
+    # alarm states and application-profile quantities (gatewayd.profiles.stage.ProfileReport), if any
+    profile: Any = None
 
     def as_dict(self) -> dict[str, object]:
         out: dict[str, object] = {}
@@ -95,6 +98,8 @@ class TiltResult:
                 v = int(v)
             elif isinstance(v, float) and not math.isfinite(v):
                 v = None
+            elif hasattr(v, "as_dict"):
+                v = v.as_dict()
             elif isinstance(v, tuple):
                 v = [None if isinstance(x, float) and not math.isfinite(x) else x for x in v]
             out[f.name] = v
@@ -128,6 +133,7 @@ class TiltBatch:
     slope_lat_deg: np.ndarray | None = None
     gravity_g: np.ndarray | None = None  # (N, 3), dynamic mode
     linear_accel_g: np.ndarray | None = None  # (N, 3), dynamic mode
+    profile: tuple[Any, ...] | None = None  # (N,) ProfileReport per row, set by the profile stage
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -167,6 +173,7 @@ class TiltBatch:
             gravity_g=None if self.gravity_g is None else tuple(float(v) for v in self.gravity_g[i]),
             linear_accel_g=None if self.linear_accel_g is None
             else tuple(float(v) for v in self.linear_accel_g[i]),
+            profile=None if self.profile is None else self.profile[i],
         )
 
     def latest(self) -> TiltResult:

@@ -1,0 +1,1 @@
+"""Application profiles and alarms (docs/profiles.md): alarms, leveling, rollover, solar tracker."""

@@ -1,0 +1,230 @@
+"""The profile stage the daemon runs after the pipeline: every result row gets a `ProfileReport`.
+
+Pure per-sample state machines (alarms, leveling, rollover, solar); the only I/O is the rollover
+event log (atomic write on a trip). The report rides on the result (`TiltResult.profile`), so every
+output publishes the same alarm states for the same sample. With no profile and no alarm enabled
+the stage returns the batch untouched (no cost).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from gatewayd.estimators.result import INVALIDATING, TiltBatch
+from gatewayd.profiles.alarms import Alarm, AlarmLevel, AlarmState
+from gatewayd.profiles.leveling import Leveling, LevelingReport
+from gatewayd.profiles.rollover import Rollover, RolloverReport
+from gatewayd.profiles.settings import ALARM_SOURCES, ProfileSettings
+from gatewayd.profiles.solar import SolarReport, SolarTracker
+
+# every alarm in bit order (Modbus alarm register, CANopen 2300h, zenoh `alarm` key)
+ALARM_NAMES: tuple[str, ...] = (
+    *(n for n, _ in ALARM_SOURCES),
+    "leveling",
+    "rollover",
+    "roll_rate",
+    "tracking_error",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileReport:
+    """Alarm states and profile quantities for one sample (None: that profile is off)."""
+
+    t: float
+    alarms: tuple[tuple[str, AlarmState], ...]  # every *enabled* alarm, in ALARM_NAMES order
+    leveling: LevelingReport | None = None
+    rollover: RolloverReport | None = None
+    solar: SolarReport | None = None
+
+    def alarm(self, name: str) -> AlarmState | None:
+        return next((a for n, a in self.alarms if n == name), None)
+
+    @property
+    def level(self) -> AlarmLevel:
+        return max((a.level for _, a in self.alarms), default=AlarmLevel.OK)
+
+    def bits(self, level: AlarmLevel = AlarmLevel.WARN) -> int:
+        """Bit i (ALARM_NAMES order) set when alarm i is at ``level`` or above."""
+        return sum(1 << ALARM_NAMES.index(n) for n, a in self.alarms if a.level >= level)
+
+    @property
+    def fault(self) -> bool:
+        return any(a.fault for _, a in self.alarms)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "t": self.t if math.isfinite(self.t) else None,
+            "level": self.level.name,
+            "warn_bits": self.bits(AlarmLevel.WARN),
+            "trip_bits": self.bits(AlarmLevel.TRIP),
+            "alarms": {n: a.as_dict() for n, a in self.alarms},
+            "leveling": None if self.leveling is None else self.leveling.as_dict(),
+            "rollover": None if self.rollover is None else self.rollover.as_dict(),
+            "solar": None if self.solar is None else self.solar.as_dict(),
+        }
+
+
+def _slope_signs(slope: Any) -> tuple[float, float]:
+    if slope is None:
+        return 1.0, 1.0
+    return (-1.0 if slope.longitudinal.invert else 1.0, -1.0 if slope.lateral.invert else 1.0)
+
+
+class ProfileStage:
+    """Runs the enabled alarms and profiles on each row; `reconfigure` takes effect at the next batch."""
+
+    def __init__(self, settings: ProfileSettings, state_dir: str | None = None, slope: Any = None) -> None:
+        self.settings = settings
+        self.state_dir = state_dir
+        self.signs = _slope_signs(slope)
+        self._lock = threading.Lock()
+        self._pending: tuple[ProfileSettings, Any] | None = None
+        self.alarms = {n: Alarm(getattr(settings.alarms, n), n) for n, _ in ALARM_SOURCES}
+        self.leveling = Leveling(settings.leveling)
+        self.rollover = Rollover(settings.rollover, state_dir)
+        self.solar = SolarTracker(settings.solar)
+        self.last: ProfileReport | None = None
+
+    @property
+    def active(self) -> bool:
+        s = self.settings
+        return (
+            any(getattr(s.alarms, n).enabled for n, _ in ALARM_SOURCES)
+            or s.leveling.enabled
+            or s.rollover.enabled
+            or s.solar.enabled
+        )
+
+    def reconfigure(self, settings: ProfileSettings, slope: Any = None) -> None:
+        """Thresholds changed (config write, reload): keep every alarm's state, apply from the next batch."""
+        with self._lock:
+            self._pending = (settings, slope)
+
+    def _apply_pending(self) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        settings, slope = pending
+        self.settings = settings
+        if slope is not None:
+            self.signs = _slope_signs(slope)
+        for n, _ in ALARM_SOURCES:
+            self.alarms[n].reconfigure(getattr(settings.alarms, n))
+        self.leveling.reconfigure(settings.leveling)
+        self.rollover.reconfigure(settings.rollover)
+        self.solar.reconfigure(settings.solar)
+
+    def reset_alarms(self) -> None:
+        """Release every latch (command alarm_reset); the levels then follow the values."""
+        for a in (
+            *self.alarms.values(),
+            self.leveling.alarm,
+            self.rollover.alarm,
+            self.rollover.rate_alarm,
+            self.solar.alarm,
+        ):
+            a.reset()
+
+    def update(self, tb: TiltBatch) -> TiltBatch:
+        self._apply_pending()
+        if not self.active or len(tb) == 0:
+            return tb
+        s = self.settings
+        valid = (tb.flags.astype("int64") & int(INVALIDATING)) == 0
+        nan = math.nan
+        n = len(tb)
+        sources = {attr: getattr(tb, attr) for _, attr in ALARM_SOURCES}
+        lin = tb.linear_accel_g
+        dynamic = tb.mode == "dynamic"
+        reports: list[ProfileReport] = []
+        enabled = [(name, attr) for name, attr in ALARM_SOURCES if getattr(s.alarms, name).enabled]
+        for i in range(n):
+            t = float(tb.t[i])
+            ok = bool(valid[i])
+            states: dict[str, AlarmState] = {}
+            for name, attr in enabled:
+                arr = sources[attr]
+                v = float(arr[i]) if ok and arr is not None else nan
+                states[name] = self.alarms[name].update(t, v)
+            lo = float(tb.slope_long_deg[i]) if ok and tb.slope_long_deg is not None else nan
+            la = float(tb.slope_lat_deg[i]) if ok and tb.slope_lat_deg is not None else nan
+            lev = rol = sol = None
+            if s.leveling.enabled:
+                lev = self.leveling.update(t, lo, la, corrections=(i == n - 1 or bool(s.leveling.supports)))
+                states["leveling"] = lev.alarm
+            if s.rollover.enabled:
+                acc = (
+                    None if lin is None or not ok else (float(lin[i, 0]), float(lin[i, 1]), float(lin[i, 2]))
+                )
+                rol = self.rollover.update(t, lo, la, acc, dynamic, self.signs)
+                states["rollover"] = rol.alarm
+                if s.rollover.roll_rate.enabled:
+                    states["roll_rate"] = rol.rate_alarm
+            if s.solar.enabled:
+                sol = self.solar.update(t, lo, la)
+                states["tracking_error"] = sol.alarm
+            alarms = tuple((nm, states[nm]) for nm in ALARM_NAMES if nm in states)
+            reports.append(ProfileReport(t, alarms, lev, rol, sol))
+        self.last = reports[-1]
+        return dataclasses.replace(tb, profile=tuple(reports))
+
+
+def stage_of(host: Any) -> ProfileStage:
+    """The daemon's profile stage, for the named commands."""
+    from gatewayd.commands import CommandError, CommandErrorKind
+
+    stage = getattr(host, "profiles", None)
+    if not isinstance(stage, ProfileStage):
+        raise CommandError(CommandErrorKind.FAILED, "no profile stage in this gateway")
+    return stage
+
+
+async def _alarm_reset(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    stage_of(layer.host).reset_alarms()
+    return {"reset": True}
+
+
+async def _rollover_clear(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    import asyncio
+
+    stage = stage_of(layer.host)
+    await asyncio.to_thread(stage.rollover.clear)
+    return {"cleared": True}
+
+
+async def _rollover_events(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    return {"events": list(stage_of(layer.host).rollover.log.events)}
+
+
+def _register() -> None:
+    from gatewayd.commands import CommandSpec, register_command
+
+    register_command(
+        CommandSpec(
+            "alarm_reset", "Release every latched alarm (levels then follow the values).", (), _alarm_reset
+        )
+    )
+    register_command(
+        CommandSpec(
+            "rollover_clear", "Empty the rollover event log and release its latches.", (), _rollover_clear
+        )
+    )
+    register_command(
+        CommandSpec(
+            "rollover_events",
+            "The rollover event log (time, angles, rates, margin).",
+            (),
+            _rollover_events,
+            writes=False,
+        )
+    )
+
+
+_register()
