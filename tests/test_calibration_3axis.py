@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from calibration_rig import concat, rig, tumble
 
 from gatewayd.calibration.ellipsoid import Ellipsoid3D
 from gatewayd.calibration.gyro import GyroBias
+from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
 from gatewayd.calibration.windows import Windower
 from gatewayd.emulator import motion as m
@@ -27,6 +29,15 @@ MODEL = ErrorModel.typical(
 
 def random_pose_errors(stage: CalibrationStage | None, n: int = 24, seed: int = 2) -> np.ndarray:
     """Tilt error (deg: angle between measured and true up) at ``n`` random orientations, 1 s means."""
+    meas, true = random_pose_ups(stage, n, seed)
+    cos = np.sum(meas * true, axis=1) / np.linalg.norm(meas, axis=1)
+    return np.degrees(np.arccos(np.minimum(1.0, cos)))
+
+
+def random_pose_ups(
+    stage: CalibrationStage | None, n: int = 24, seed: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """(measured 1 s mean readings, true up unit vectors), (n, 3) each, at ``n`` random orientations."""
     rng = np.random.default_rng(seed)
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -49,13 +60,11 @@ def random_pose_errors(stage: CalibrationStage | None, n: int = 24, seed: int = 
     if stage is not None:
         batches = [stage.update(b) for b in batches]
     t, a, _ = concat(batches)
-    errs = []
+    ups = []
     for i in range(n):
         sel = (t >= 2.0 * i + 0.75) & (t < 2.0 * i + 1.75)
-        up = a[sel].mean(axis=0)
-        true_up = rots[i][:, 2]
-        errs.append(math.degrees(math.acos(min(1.0, float(up @ true_up) / float(np.linalg.norm(up))))))
-    return np.asarray(errs)
+        ups.append(a[sel].mean(axis=0))
+    return np.asarray(ups), rots[:, :, 2]
 
 
 def test_six_position_max_tilt_error_over_random_orientations() -> None:
@@ -138,3 +147,72 @@ def test_gyro_bias_against_temperature_is_learnt() -> None:
         np.array((0.35, -0.2, 0.12)) + np.array((0.004, -0.002, 0.001)) * 15.0,
         atol=0.01,
     )
+
+
+def still_poses(n: int, seed: int, hold_s: float = 2.0, one_plane: bool = False) -> m.PoseTrajectory:
+    """``n`` orientations (random over the sphere, or all about one axis), each held ``hold_s``."""
+    if one_plane:
+        p, r = np.zeros(n), np.linspace(-180.0, 180.0, n, endpoint=False)
+    else:
+        u = np.random.default_rng(seed).normal(size=(n, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        p, r = np.degrees(np.arcsin(u[:, 0])), np.degrees(np.arctan2(u[:, 1], u[:, 2]))
+    times, pp, rr = [0.0], [p[0]], [r[0]]
+    for i in range(n):
+        times += [hold_s * i + 0.5, hold_s * (i + 1)]
+        pp += [p[i], p[i]]
+        rr += [r[i], r[i]]
+    return m.PoseTrajectory.from_keyframes(times, m.pose_matrix(np.array(pp), np.array(rr)))
+
+
+def runtime_run(n: int, one_plane: bool = False) -> tuple[CalibrationStage, dict[str, object]]:
+    """The stage's runtime (ellipsoid) calibration on the real driver over ``n`` still poses."""
+    r0 = rig(m.FixedPose(), MODEL)
+    cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(min_collection_s=1e4))
+    stage = CalibrationStage(info=r0.info, config=cfg)
+    r0.close()
+    stage.start_runtime()
+    r = rig(still_poses(n, 3, one_plane=one_plane), MODEL, seed=8)
+    for b in r.read(2.0 * n + 0.5):
+        stage.update(b)
+    r.close()
+    return stage, stage.stop_runtime()
+
+
+def best_rotation(meas: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Kabsch: the rotation Q minimising sum |Q meas_i - true_i|^2."""
+    u, _, vt = np.linalg.svd(true.T @ meas)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+@pytest.mark.parametrize(("n", "one_plane", "quality"), [(5, False, "UNKNOWN"), (24, True, "POOR")])
+def test_runtime_ellipsoid_without_diversity_is_not_applied(n: int, one_plane: bool, quality: str) -> None:
+    stage, out = runtime_run(n, one_plane)
+    assert out["applied"] is False
+    assert out["last_run"]["quality"] == quality, out["last_run"]  # type: ignore[index]
+    assert stage.record is None and stage.settings.accel_bias_g == (0.0, 0.0, 0.0)
+
+
+def test_runtime_ellipsoid_from_still_poses_on_a_typical_device() -> None:
+    stage, out = runtime_run(24)
+    assert out["applied"] is True and out["quality"] == "GOOD", out
+    before = random_pose_errors(None)
+    meas, true = random_pose_ups(stage)
+    after = random_pose_errors(stage)
+    # gravity alone cannot see a rotation of the sensor frame: what the fit leaves is one fixed
+    # rotation, as large as the antisymmetric part of the cross-axis the triangular frame does not
+    # model (this device: 0.6 % -> 0.35 deg). With it removed, the rest is bias, scale and
+    # non-orthogonality left over: 1 s means (0.55 mg / sqrt(104): 0.003 deg) and the cubic
+    # nonlinearity (0.014 deg) -> 0.05 deg, the 6-position bound.
+    q = best_rotation(meas, true)
+    residual = np.degrees(
+        np.arccos(np.minimum(1.0, np.sum((meas @ q.T) * true, 1) / np.linalg.norm(meas, axis=1)))
+    )
+    angle = np.degrees(np.arccos((np.trace(q) - 1.0) / 2.0))
+    assert before.max() > 1.0  # ~7 mg offsets, 1 % cross-axis: 1.5 deg raw
+    assert after.max() < 0.5 < before.max() / 3  # the shape errors are gone, the frame rotation is not
+    assert residual.max() <= 0.05
+    assert angle < 0.8  # the largest cross-axis term of the device is 1.4 %
+    # the magnitude is right everywhere: |a| = 1 g to the residual of the fit (poses were still)
+    np.testing.assert_allclose(np.linalg.norm(meas, axis=1), 1.0, atol=5e-4)  # 0.5 mg: nonlinearity

@@ -13,8 +13,12 @@ import pytest
 from gatewayd.calibration import store
 from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, SensorIdentity
 from gatewayd.commands import COMMANDS, CommandError, CommandErrorKind
+from gatewayd.config.load import loads_config
+from gatewayd.daemon import Daemon
 from gatewayd.estimators.result import ResultFlag
+from gatewayd.systemd import Notifier
 from tests.test_commands import start, stop
+from tests.test_daemon import Collect
 
 EMULATED = SensorIdentity("iis2iclx", "emulator", 0x6A)
 
@@ -123,10 +127,11 @@ async def test_bad_calibration_file_is_refused_and_the_daemon_keeps_running(
     }
     with caplog.at_level(logging.ERROR, logger="gatewayd.calibration"):
         d, task, out = await start(tmp_path)
-    assert any(
-        "calibration refused" in r.message and str(path) in r.message and expect[damage] in r.message
-        for r in caplog.records
-    ), [r.message for r in caplog.records]
+        # a slope write rebuilds the pipeline, which reads the store again: still one log line
+        await out.gateway.set_config({"slope.lateral.invert": True}, source="test")
+    refusals = [r.message for r in caplog.records if "calibration refused" in r.message]
+    assert len(refusals) == 1, refusals
+    assert str(path) in refusals[0] and expect[damage] in refusals[0]
     st = out.gateway.status().calibration
     assert st["valid"] is False and st["state"] == "invalid" and expect[damage] in st["reason"]
     await asyncio.sleep(0.2)
@@ -141,3 +146,90 @@ async def test_bad_calibration_file_is_refused_and_the_daemon_keeps_running(
     await asyncio.sleep(0.2)
     assert out.results[-1].valid
     await stop(d, task)
+
+
+def imu_config(state: Path, replay: Path) -> str:
+    return f"""
+[gateway]
+state_dir = "{state}"
+[sensor]
+chip = "ism330dhcx"
+odr_hz = 52
+[sensor.bus]
+kind = "emulator"
+[sensor.emulator]
+scenario = "replay"
+replay_file = "{replay}"
+errors = "typical"
+seed = 4
+speed = 40
+[calibration.runtime]
+min_collection_s = 10
+[outputs.jsonlines]
+enabled = false
+[outputs.modbus]
+enabled = false
+[outputs.zenoh]
+enabled = false
+[outputs.canopen]
+enabled = false
+"""
+
+
+async def start_imu(state: Path, replay: Path) -> tuple[Daemon, asyncio.Task[int], Collect]:
+    out = Collect()
+    d = Daemon(loads_config(imu_config(state, replay), "<test>"), None, notifier=Notifier(env={}),
+               outputs=[("collect", out, 0.0)])
+    task = asyncio.create_task(d.run(install_signals=False))
+    await asyncio.wait_for(d.ready.wait(), 5.0)
+    return d, task, out
+
+
+async def test_3_axis_runtime_calibration_in_the_daemon_ends_good_is_stored_and_survives_a_restart(
+    tmp_path: Path,
+) -> None:
+    """An emulated ISM330DHCX (datasheet-typical draw) held still in 24 random poses, 2 s each: the
+    ellipsoid run started by the command ends by itself once GOOD, is applied, stored, and loaded
+    by the next daemon."""
+    rng = np.random.default_rng(12)
+    u = rng.normal(size=(24, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    rows = ["t,pitch_deg,roll_deg"]
+    for i, (x, y, z) in enumerate(u):
+        p, r = np.degrees(np.arcsin(x)), np.degrees(np.arctan2(y, z))
+        rows += [f"{2.0 * i + 0.5},{p:.4f},{r:.4f}", f"{2.0 * i + 2.0},{p:.4f},{r:.4f}"]
+    replay = tmp_path / "poses.csv"
+    replay.write_text("\n".join(rows) + "\n")
+    state = tmp_path / "state"
+    state.mkdir()
+    d, task, out = await start_imu(state, replay)
+    try:
+        gw = out.gateway
+        st = await gw.command("calibration_start", {"method": "runtime"}, source="test")
+        assert st["state"] == "collecting"
+        await asyncio.sleep(0.3)
+        assert out.results[-1].flags & ResultFlag.CALIBRATING
+        for _ in range(100):  # 48 s of poses at speed 40: ~1.2 s
+            await asyncio.sleep(0.05)
+            if gw.status().calibration["state"] != "collecting":
+                break
+        cal = gw.status().calibration
+        assert cal["state"] == "calibrated" and cal["method"] == "ellipsoid", cal
+        assert cal["quality"] == "GOOD" and cal["valid"] is True
+        # the stage's noise model: 0.5 s window means of 0.55 mg -> 0.1 mg; a GOOD fit's residual
+        # is within 3 sigma + 0.3 mg for nonlinearity
+        assert cal["residual_mg"] < 0.7
+        await asyncio.sleep(0.2)
+        assert not out.results[-1].flags & ResultFlag.CALIBRATING
+    finally:
+        await stop(d, task)
+    rec = store.load(state)
+    assert rec is not None and rec.method == "ellipsoid" and rec.sensor.chip == "ism330dhcx"
+    # a typical draw: offsets of ~10 mg and sensitivity of ~1 % found (a fit that did nothing fails)
+    assert max(abs(v) for v in rec.accel.bias_g) > 0.002
+    d, task, out = await start_imu(state, replay)
+    try:
+        cal = out.gateway.status().calibration
+        assert cal["state"] == "calibrated" and cal["method"] == "ellipsoid" and cal["valid"]
+    finally:
+        await stop(d, task)

@@ -94,6 +94,18 @@ class Ellipsoid3D:
                 f"{n_pose} distinct poses: need {MIN_POSES}",
             )
             return self.last
+        if spread < OK_SPREAD:  # all poses near one plane: the quadric is degenerate, do not even fit
+            self.last = FitResult(
+                np.zeros(3),
+                eye,
+                "POOR",
+                math.nan,
+                self.points,
+                cov,
+                f"{n_pose} poses, spread {spread:.2f}: poses near one plane leave an axis unseen; "
+                f"need spread >= {OK_SPREAD} (tilt the device out of that plane)",
+            )
+            return self.last
         pts = np.asarray([a for p in self._poses for a in p])  # every point: a pose mean would cut corners
         try:
             centre, shape = fit_ellipsoid(pts)
