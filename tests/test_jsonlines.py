@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -159,6 +160,11 @@ def test_registry_builds_enabled_outputs_with_their_rate() -> None:
 
     assert output_class("jsonlines") is JsonLinesOutput
     assert set(REGISTRY) <= {f for f in OutputsSettings.__dataclass_fields__}  # every entry names a table
-    built = build_outputs(OutputsSettings(jsonlines=JsonLinesSettings(rate_hz=25.0)))
+    defaults = OutputsSettings()
+    others_off = {n: dataclasses.replace(getattr(defaults, n), enabled=False)
+                  for n in REGISTRY if n != "jsonlines"}
+    built = build_outputs(OutputsSettings(jsonlines=JsonLinesSettings(rate_hz=25.0), **others_off))
     assert [(n, type(o), r) for n, o, r in built] == [("jsonlines", JsonLinesOutput, 25.0)]
-    assert build_outputs(OutputsSettings(jsonlines=JsonLinesSettings(enabled=False))) == []
+    assert build_outputs(OutputsSettings(jsonlines=JsonLinesSettings(enabled=False), **others_off)) == []
+    # with the defaults every registered output is enabled, in registry order
+    assert [n for n, _, _ in build_outputs(defaults)] == list(REGISTRY)

@@ -50,7 +50,8 @@ CLAIM_WAIT_S = 0.25  # J1939-81: wait after the claim before other traffic (addr
 class J1939Settings:
     """SAE J1939 slope sensor messages (SSI2/SSI) with a claimed address."""
 
-    enabled: bool = setting(False, doc="Run the J1939 node (default off: the examples enable it).")
+    enabled: bool = setting(True, doc="Run the J1939 node (the embedded default: on a python-can "
+                            "`virtual` channel).")
     interface: str = setting("virtual", doc="python-can interface (`socketcan`, `slcan`, `pcan`, ...); "
                              "the same interface and channel as [outputs.canopen] shares one bus.",
                              example="socketcan")

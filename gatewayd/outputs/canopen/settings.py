@@ -75,7 +75,8 @@ class TpdoSettings4(TpdoSettings):
 class CanOpenSettings:
     """CANopen CiA 410 inclinometer device (CiA 301 slave): SDO server, NMT, heartbeat, TPDOs, EMCY."""
 
-    enabled: bool = setting(False, doc="Run the CANopen node (default off: the examples enable it).")
+    enabled: bool = setting(True, doc="Run the CANopen node (the embedded default: on a python-can "
+                            "`virtual` channel, so the whole stack runs with no hardware).")
     interface: str = setting("virtual", doc="python-can interface: `socketcan` on a gateway, `slcan`, "
                              "`pcan`, `kvaser`, ...; `virtual` is an in-process bus (no hardware).",
                              example="socketcan")
