@@ -161,3 +161,28 @@ def test_temperature_compensation_over_the_full_range() -> None:
     assert uncomp > 0.08  # 1.6 mg at 105 degC on each axis with opposite signs: ~0.13 deg uncompensated
     assert comp <= 0.05  # acceptance bound
     assert math.isfinite(comp)
+
+
+def test_runtime_calibration_learns_temperature_coefficients_per_bin() -> None:
+    """Three slow turns at -20, 25 and 70 degC (a tracker through the seasons): the runtime fit per
+    10 degC bin, then a line through the bins, gives the 0.02 mg/degC offset drift; applied, it
+    holds the -40..105 degC sweep within the acceptance bound."""
+    stage = runtime_stage(collection_s=1200.0)
+    stage.start_runtime()
+    plateaus = m.PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
+    scn = m.PlaneRotation(rate_dps=RATE_DPS).with_temperature(plateaus)
+    r = rig(scn, MODEL, seed=5, temperature_batch_hz=12.5)
+    for b in r.read(3 * 360.0):
+        stage.update(b)
+    out = stage.stop_runtime()
+    # OK, not GOOD: the all-points residual carries the +-1.8 mg the offsets drift over the bins
+    assert out["applied"] and out["quality"] in ("OK", "GOOD"), out
+    rec = stage.record
+    assert rec is not None and rec.method == "runtime2d"
+    # per-bin bias: ~144 still windows of 13 µg noise per turn -> ~2 µg; over 90 degC the slope's
+    # error is ~3e-8 g/degC; 2e-6 bound = 10 % of the drift
+    np.testing.assert_allclose(rec.accel.bias_tempco_g_per_c[:2], (2e-5, -2e-5), atol=2e-6)
+    np.testing.assert_allclose(rec.accel.bias_g[:2], (0.008, -0.008), atol=2e-5)  # at 25 degC
+    sweep = m.TemperatureSweep(period_s=144.0)
+    err = np.max(np.abs(circle_errors(stage, sweep)))
+    assert err <= 0.05  # acceptance bound over -40..105 degC

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gatewayd.calibration import store
@@ -62,3 +63,51 @@ def test_fixture_tumble_step_by_step_then_show_export_import_reset(
     assert main(["calibrate", "--config", cfg, "import", str(exported)]) == 0
     assert main(["calibrate", "--config", cfg, "show"]) == 0
     assert '"method": "tumble4"' in capsys.readouterr().out
+
+
+def test_factory_temperature_run_two_point_and_n_point(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The chamber form on an emulated IIS2ICLX (typical draw): after the tumble at 25 degC, points
+    at the die temperatures the chamber holds, then the fit into the stored calibration."""
+    cfg = config(tmp_path)
+    base = ["calibrate", "--config", cfg]
+    script = tmp_path / "all.txt"
+    script.write_text("0\n90\n180\n270\n")
+    assert main([*base, "tumble", "--script", str(script), "--dwell", "2"]) == 0
+    before = store.load(tmp_path / "state")
+    assert before is not None and before.method == "tumble4"
+    assert main([*base, "temperature", "--fit"]) == 1  # no points yet
+    assert "need two or more" in capsys.readouterr().err
+    for temp in (-20.0, 85.0):
+        argv = [*base, "temperature", "--point", "--pose", "90", "--dwell", "5"]
+        assert main([*argv, "--emulate-temperature", str(temp)]) == 0
+    assert main([*base, "temperature", "--fit"]) == 0
+    out = capsys.readouterr().out
+    assert "AN5551 2-point (eq. 11)" in out
+    two = store.load(tmp_path / "state")
+    assert two is not None and two.method == "tumble4"  # the tumble's bias and matrix are kept
+    assert two.accel.bias_g == before.accel.bias_g and two.accel.matrix == before.accel.matrix
+    # the emulated device's drift: ErrorModel.typical("iis2iclx", 1) (the config's seed)
+    from gatewayd.emulator.errors import ErrorModel
+
+    dev = ErrorModel.typical("iis2iclx", 1).accel
+    kb_true = np.asarray(dev.bias_tempco_mg_per_c[:2]) * 1e-3
+    # pose 90 (X up): x reads 1 g, so its slope is bias drift + sensitivity drift * 1 g; y reads 0
+    # and sees the bias drift only. 5 s means of 137 µg noise (8.5 µg) over 105 degC: 0.1 µg/degC
+    want = kb_true + np.array([dev.sensitivity_tempco_per_c[0], 0.0])
+    np.testing.assert_allclose(two.accel.bias_tempco_g_per_c[:2], want, atol=1e-6)
+    assert not (tmp_path / "state" / "temperature-session.json").exists()
+    # N-point, two poses (Y up and Y down) at three temperatures: bias and sensitivity apart
+    for temp in (-30.0, 25.0, 90.0):
+        for pose in ("0", "180"):
+            argv = [*base, "temperature", "--point", "--pose", pose, "--dwell", "5"]
+            assert main([*argv, "--emulate-temperature", str(temp)]) == 0
+    assert main([*base, "temperature", "--fit"]) == 0
+    assert "6-point least-squares line" in capsys.readouterr().out
+    n = store.load(tmp_path / "state")
+    assert n is not None
+    # y sees +1 g and -1 g: the even part is the bias drift, the odd part the sensitivity drift
+    # (2 poses x 3 temperatures of 8.5 µg means: ~0.1 µg/degC and ~0.1 ppm/degC; bounds 10x)
+    assert n.accel.bias_tempco_g_per_c[1] == pytest.approx(kb_true[1], abs=1e-6)
+    assert n.accel.sensitivity_tempco_per_c[1] == pytest.approx(dev.sensitivity_tempco_per_c[1], abs=2e-6)

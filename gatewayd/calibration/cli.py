@@ -1,4 +1,4 @@
-"""`gatewayd calibrate ...`: show | reset | export FILE | import FILE | tumble.
+"""`gatewayd calibrate ...`: show | reset | export FILE | import FILE | tumble | temperature.
 
 ``tumble`` guides a person through the multi-position calibration (4 positions about Z on an
 IIS2ICLX, 6 on an ISM330DHCX): it says which position, waits for stillness, shows progress, refuses a
@@ -8,11 +8,19 @@ state_dir/tumble-session.json until all are done), ``--script FILE`` runs a list
 without prompts. On the emulator (``sensor.bus.kind = "emulator"``) the fixture is emulated too: the
 emulated part is moved to each position (``--emulate-pose NAME`` puts it elsewhere, to try a wrong
 step). The daemon reads the stored calibration at start (restart it, or SIGHUP-reload a change).
+
+``temperature`` is the factory temperature run for a chamber (non-interactive, one call per point):
+``--point`` records the still mean at the die temperature of now (``--pose NAME`` a tumble position,
+for the sensitivity drift, which needs two poses or more), kept in state_dir/temperature-session.json;
+``--fit`` fits per axis (two points: AN5551 eq. 11 exactly; more: the least-squares line) and writes
+the coefficients into the stored calibration (eq. 12 then applies them). On the emulator,
+``--emulate-temperature C`` sets the die temperature (the chamber) and ``--pose`` moves the part.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -23,6 +31,7 @@ from typing import Any
 import numpy as np
 
 SESSION_FILE = "tumble-session.json"
+TEMPERATURE_SESSION_FILE = "temperature-session.json"
 STILL_STD_G = 0.002  # a step is taken once every axis' standard deviation over the dwell is below this
 
 
@@ -42,6 +51,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for stillness per step")
     p.add_argument("--emulate-pose", metavar="NAME", help="emulator only: put the part in this pose instead")
     p.add_argument("--restart", action="store_true", help="forget a half-done fixture session first")
+    p = sub.add_parser("temperature", help="factory temperature run: record points, then fit (chamber)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--point", action="store_true", help="record the still reading at the current temperature")
+    g.add_argument("--fit", action="store_true", help="fit the recorded points and store the coefficients")
+    g.add_argument("--restart", action="store_true", help="forget the recorded points")
+    p.add_argument("--pose", default="fixed", help="tumble position of this point (default: fixed)")
+    p.add_argument("--dwell", type=float, default=10.0, help="seconds averaged per point (default 10)")
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for stillness")
+    p.add_argument("--emulate-temperature", type=float, metavar="C", help="emulator only: die temperature")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -80,6 +98,8 @@ def main(args: argparse.Namespace) -> int:
             return EXIT_OK
         if args.action == "tumble":
             return _tumble(cfg, args)
+        if args.action == "temperature":
+            return _temperature(cfg, args)
     except store.StoreError as exc:
         print(str(exc), file=sys.stderr)
         return EXIT_FAILURE
@@ -92,7 +112,7 @@ def main(args: argparse.Namespace) -> int:
 class _Sensor:
     """The configured sensor (real or emulated), plus the emulated fixture when there is one."""
 
-    def __init__(self, cfg: Any) -> None:
+    def __init__(self, cfg: Any, temperature_c: float | None = None) -> None:
         from gatewayd.sensors.open import bus_name, default_clock, make_driver, open_bus
 
         s = cfg.sensor
@@ -105,7 +125,8 @@ class _Sensor:
             from gatewayd.sensors.clock import ManualClock
 
             self.clock: Any = ManualClock()
-            self.fixture = Fixture(temperature_c=s.emulator.temperature_c)
+            temp = s.emulator.temperature_c if temperature_c is None else temperature_c
+            self.fixture = Fixture(temperature_c=temp)
             model = ErrorModel.from_name(s.emulator.errors, s.chip, s.emulator.seed)
             phys = SensorPhysics(self.fixture, model, seed=s.emulator.seed, lookahead_s=0.0)
             bus = make_emulated_bus(s, self.clock, phys)
@@ -232,4 +253,88 @@ def _tumble(cfg: Any, args: argparse.Namespace) -> int:
     )
     path = store.save(cfg.gateway.state_dir, rec)
     print(f"stored {path}: bias {np.round(fit.bias_g * 1e3, 3).tolist()} mg")
+    return EXIT_OK
+
+
+def _temperature(cfg: Any, args: argparse.Namespace) -> int:
+    """One step of the factory temperature run (see the module docstring)."""
+    from gatewayd.calibration import store
+    from gatewayd.calibration.fixture import pose_rotation
+    from gatewayd.calibration.stage import _t3, identity_of
+    from gatewayd.calibration.store import CalibrationRecord
+    from gatewayd.calibration.temperature import TemperatureCalibration
+    from gatewayd.calibration.tumble import TumbleError, canonical
+    from gatewayd.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
+
+    state = Path(cfg.gateway.state_dir)
+    session = state / TEMPERATURE_SESSION_FILE
+    if args.restart:
+        session.unlink(missing_ok=True)
+        print("temperature points forgotten")
+        return EXIT_OK
+    points: list[dict[str, Any]] = json.loads(session.read_text()) if session.exists() else []
+    if args.point:
+        if args.emulate_temperature is not None and cfg.sensor.bus.kind != "emulator":
+            print("--emulate-temperature needs sensor.bus.kind = \"emulator\"", file=sys.stderr)
+            return EXIT_USAGE
+        sensor = _Sensor(cfg, args.emulate_temperature)
+        axes = sensor.info.accel_axes
+        pose = args.pose
+        if pose != "fixed":
+            try:
+                pose = canonical(pose, axes)
+            except TumbleError as exc:
+                print(str(exc), file=sys.stderr)
+                return EXIT_USAGE
+            if sensor.fixture is not None:
+                sensor.fixture.move_to(sensor.clock.now(), pose_rotation(pose, axes), 1.0)
+                sensor.wait(1.5)
+        try:
+            mean, _, count, temp = sensor.still_mean(args.dwell, args.timeout)
+        except TimeoutError as exc:
+            print(f"REFUSED: {exc}")
+            return EXIT_FAILURE
+        finally:
+            sensor.driver.close()
+        if not math.isfinite(temp):
+            print("REFUSED: the sensor gave no temperature reading", file=sys.stderr)
+            return EXIT_FAILURE
+        points.append({"temperature_c": temp, "accel_g": [float(v) for v in mean], "pose": pose})
+        state.mkdir(parents=True, exist_ok=True)
+        session.write_text(json.dumps(points))
+        shown = np.round(mean[:axes] * 1e3, 3).tolist()
+        print(f"point {len(points)}: {temp:.2f} degC, pose {pose}: {shown} mg over {count} samples")
+        temps = sorted(p["temperature_c"] for p in points)
+        print(f"{len(points)} points over {temps[-1] - temps[0]:.1f} degC (session {session})")
+        return EXIT_OK
+    # --fit
+    rec = store.load(state)
+    ref = rec.accel.reference_temp_c if rec is not None else 25.0
+    tc = TemperatureCalibration(reference_temp_c=ref)
+    for p in points:
+        tc.add(p["temperature_c"], np.asarray([np.nan if v is None else v for v in p["accel_g"]]), p["pose"])
+    try:
+        kb, ks = tc.fit()
+    except ValueError as exc:
+        print(f"cannot fit: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    how = "AN5551 2-point (eq. 11)" if len(points) == 2 else f"{len(points)}-point least-squares line"
+    print(f"{how}, about {ref:g} degC:")
+    print(f"  bias slope: {np.round(kb * 1e3, 5).tolist()} mg/degC")
+    print(f"  sensitivity slope: {np.round(ks * 1e6, 3).tolist()} ppm/degC")
+    if rec is None:
+        sensor = _Sensor(cfg)
+        sensor.driver.close()
+        rec = CalibrationRecord(identity_of(sensor.info), "none", "UNKNOWN")
+    accel = dataclasses.replace(rec.accel, bias_tempco_g_per_c=_t3(kb), sensitivity_tempco_per_c=_t3(ks))
+    notes = {**rec.notes, "temperature": {"points": len(points), "span_c": tc.span_c(), "method": how}}
+    rec = dataclasses.replace(rec, accel=accel, notes=notes, created="")
+    try:
+        store.check(rec)
+    except store.StoreError as exc:
+        print(f"not stored: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    path = store.save(state, rec)
+    session.unlink(missing_ok=True)
+    print(f"stored {path}")
     return EXIT_OK

@@ -179,7 +179,9 @@ class Runtime2D:
             return "POOR", f"only {cov:.0f} deg of the circle seen: need 180 deg for OK"
         if cov >= 300.0 and resid_mg <= good_resid:
             return "GOOD", ""
-        return "OK", "" if cov >= 300.0 else f"{cov:.0f} deg seen: 300 deg for GOOD"
+        if cov >= 300.0:
+            return "OK", f"residual {resid_mg:.3f} mg: {good_resid:.3f} mg for GOOD"
+        return "OK", f"{cov:.0f} deg seen: 300 deg for GOOD"
 
     def _with_temperature(self, data: np.ndarray, base: FitResult) -> FitResult:
         """Per temperature bin fits, then a linear fit of offset and scale against temperature."""
