@@ -4,8 +4,9 @@
 
 IIS2ICLX with the issue's pinned AN5551 Table 2 errors (+8/-8 mg, +2/-2 %, 1 % cross-axis, 0.02 mg/degC)
 stepped round the circle (5 deg steps, 1 s means): uncalibrated, 4-point tumble, runtime from a
-1 deg/s turn, and tumble + temperature compensation over a -40..105 degC sweep. ISM330DHCX typical
-device: 6-position over 24 random orientations. Prints a table, writes
+1 deg/s turn, tumble + temperature compensation over a -40..105 degC sweep, and tempcos learnt at
+run time. ISM330DHCX typical device: 6-position and runtime ellipsoid over 24 random orientations
+(the ellipsoid also with its unobservable frame rotation removed). Prints a table, writes
 benchmarks/results/calibration.json and docs/calibration-error.png (error against angle).
 """
 
@@ -86,6 +87,15 @@ def main() -> int:
         t2.circle_errors(t2.stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep),
         0.05,
     )
+    st = t2.runtime_stage(collection_s=1200.0)
+    st.start_runtime()
+    plateaus = m.PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
+    rr = rig(m.PlaneRotation(rate_dps=1.0).with_temperature(plateaus), t2.MODEL, seed=5,
+             temperature_batch_hz=12.5)
+    for b in rr.read(3 * 360.0):
+        st.update(b)
+    st.stop_runtime()
+    add("IIS2ICLX runtime, tempcos learnt (3 turns), -40..105 degC", t2.circle_errors(st, sweep), 0.05)
     tb3, r3 = tumble(t3.MODEL)
     r3.close()
     f3, _ = tb3.fit()
@@ -94,6 +104,13 @@ def main() -> int:
     )
     add("ISM330DHCX uncalibrated, 24 random poses", t3.random_pose_errors(None), None, curve=False)
     add("ISM330DHCX 6-position, 24 random poses", t3.random_pose_errors(s3), 0.05, curve=False)
+    s3r, _ = t3.runtime_run(24)
+    add("ISM330DHCX runtime ellipsoid, 24 random poses", t3.random_pose_errors(s3r), None, curve=False)
+    meas, true = t3.random_pose_ups(s3r)
+    q = t3.best_rotation(meas, true)
+    cos = np.sum((meas @ q.T) * true, 1) / np.linalg.norm(meas, axis=1)
+    add("ISM330DHCX runtime ellipsoid, frame rotation removed", np.degrees(np.arccos(np.minimum(1.0, cos))),
+        0.05, curve=False)
 
     print(f"{'case':<56} {'max deg':>9} {'rms deg':>9} {'bound':>8}")
     for row in rows:
