@@ -31,6 +31,7 @@ Modelling choices where the reference is silent (sensors.md "Not confirmed"):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -543,6 +544,9 @@ class Lsm6dsxChip:
         self._last_source_t = float(uniq[-1])
         noise_odr = (self._xl if self._xl.active else self._g).f
         analog = self.source.sample(uniq, noise_odr)
+        if self.faults.analog_active:  # injected shock / temperature: before the digital side, like physics
+            accel, temp = self.faults.apply_analog(analog.accel_g, analog.temperature_c)
+            analog = dataclasses.replace(analog, accel_g=accel, temperature_c=temp)
 
         parts: list[tuple[np.ndarray, int, int, np.ndarray]] = []  # times, prio, tag, uint16 data (m, 3)
         pos = 0
