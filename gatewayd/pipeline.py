@@ -80,9 +80,8 @@ class Pipeline:
 
     def __init__(self, config: Config, info: SensorInfo, *, mode: str | None = None,
                  calibration: CalibrationStage | None = None) -> None:
-        settings = config.estimator
-        if mode is not None and mode != settings.mode:
-            settings = dataclasses.replace(settings, mode=mode)
+        self._mode = mode
+        settings = self._estimator_settings(config)
         self.config = config
         self.info = info
         self.settings = settings
@@ -91,9 +90,32 @@ class Pipeline:
         # recent source angles of valid results, for zero-set / preset (mean over a short window)
         self._recent: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=RECENT_BATCHES)
 
+    def _estimator_settings(self, config: Config) -> EstimatorSettings:
+        settings = config.estimator
+        if self._mode is not None and self._mode != settings.mode:
+            settings = dataclasses.replace(settings, mode=self._mode)
+        return settings
+
     @property
     def mode(self) -> str:
         return self.settings.mode
+
+    def reconfigure(self, config: Config) -> list[str]:
+        """A config change with the same sensor: rebuild only the stages the change touches, so a slope
+        write (zero-set, preset, a Modbus or SDO offset) keeps a runtime calibration in progress, the
+        learnt gyro bias and the filter state. Returns the stages rebuilt."""
+        old, self.config = self.config, config
+        rebuilt = []
+        if config.calibration != old.calibration:
+            self.calibration = CalibrationStage.from_config(config, self.info)
+            rebuilt.append("calibration")
+        settings = self._estimator_settings(config)
+        if settings != self.settings or rebuilt:
+            self.settings = settings
+            self.estimator = make_estimator(settings, self.info)
+            self.calibration.rearm_gyro_seed()  # the new estimator starts from the known gyro bias
+            rebuilt.append("estimator")
+        return rebuilt
 
     def update(self, batch: SampleBatch) -> TiltBatch:
         result = self.estimator.update(self.calibration.update(batch))
@@ -128,8 +150,9 @@ class Pipeline:
         return float(np.degrees(np.arctan2(np.sin(v).mean(), np.cos(v).mean())))
 
     def reset(self) -> None:
-        """After a sensor re-open: the estimator settles again."""
+        """After a sensor re-open: the estimator settles again, from the known gyro bias."""
         self.estimator.reset()
+        self.calibration.rearm_gyro_seed()
 
 
 def fault_result(t: float | Sequence[float] | np.ndarray, count: int,

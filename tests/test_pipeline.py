@@ -171,3 +171,22 @@ def test_slope_axes_follow_the_cia410_arithmetic() -> None:
                       lateral=SlopeAxisSettings(offset_deg=-2.0, differential_offset_deg=0.5))
     long_deg, lat_deg = slope_axes(tb, s)
     assert long_deg[0] == -30.0 + 5.0 and lat_deg[0] == pytest.approx(22.8 - 2.0 + 0.5)
+
+
+def test_reconfigure_rebuilds_only_what_the_change_touches() -> None:
+    # A slope write (zero-set, preset, an SDO offset) must keep the calibration stage (a runtime run in
+    # progress, the learnt gyro bias) and the estimator's filter state; an estimator change rebuilds it.
+    cfg = Config()
+    p = pl.Pipeline(cfg, info(3))
+    stage, est = p.calibration, p.estimator
+    slope = dataclasses.replace(cfg.slope, longitudinal=dataclasses.replace(cfg.slope.longitudinal,
+                                                                               offset_deg=-3.0))
+    assert p.reconfigure(dataclasses.replace(cfg, slope=slope)) == []
+    assert p.calibration is stage and p.estimator is est and p.config.slope.longitudinal.offset_deg == -3.0
+    a = np.tile(up_of(10.0, 0.0), (32, 1))
+    tb = p.update(SampleBatch(t=np.arange(32) / 104.0, accel_g=a, accel_axes=3))
+    assert tb.slope_long_deg[-1] == pytest.approx(tb.theta_deg[-1] - 3.0)  # the new offset is in effect
+    est_cfg = dataclasses.replace(cfg, slope=slope,
+                                  estimator=dataclasses.replace(cfg.estimator, average_samples=4))
+    assert p.reconfigure(est_cfg) == ["estimator"]
+    assert p.calibration is stage and p.estimator is not est and p.estimator.settings.average_samples == 4
