@@ -142,6 +142,7 @@ class GatewayStatus:
     outputs: dict[str, str] = field(default_factory=dict)  # name -> health text
     calibration: dict[str, Any] = field(default_factory=dict)  # filled by the calibration stage
     saved_parameters: bool = False  # parameters.toml holds saved protocol writes
+    counters: dict[str, Any] = field(default_factory=dict)  # faults by kind, latency... (gatewayd.status)
 
 
 class Gateway(Protocol):

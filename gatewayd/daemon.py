@@ -10,9 +10,15 @@ One asyncio loop runs:
   intermediate results (counted in its health), a raising one is counted and logged, and neither
   blocks the sensor task or the other outputs;
 - supervision: sensor faults (SensorError/OSError, a bus call that hangs, no sample for
-  ``sensor.read_timeout_s``) publish an invalid result at once, are logged once per episode and
-  recovered by re-opening with exponential backoff; signals (TERM/INT stop, HUP reloads);
-  sd_notify READY/STATUS/WATCHDOG/RELOADING/STOPPING.
+  ``sensor.read_timeout_s``, a stuck output) publish an invalid result at once, are counted by kind
+  (`fault_kind`) and logged once per episode, and are recovered from by re-opening with exponential
+  backoff; a relapse before the recovery is confirmed (`CONFIRM_SAMPLES` good samples) continues
+  the same episode. Data faults the chip reports in the batch (saturation, temperature out of
+  range, FIFO overrun) invalidate the affected rows and are counted and logged once per episode
+  without a re-open (the chip is fine, the physics is not). A **stale watchdog** task flags the
+  outputs STALE when the read itself stalls (the sensor task cannot, it is waiting for the bus).
+  Signals (TERM/INT stop, HUP reloads); sd_notify READY/STATUS/WATCHDOG/RELOADING/STOPPING; a
+  local status socket (`gatewayd.status`) for `gatewayd status`.
 
 Time: sensor-side durations (ODR, watermark, read timeout) are seconds of sensor time; with the
 emulator at ``speed`` s they pass s times faster on the wall clock, so the daemon divides them by
@@ -23,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import math
 import os
@@ -33,7 +40,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +53,16 @@ from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.outputs import REGISTRY, build_outputs
 from gatewayd.outputs.base import Output
 from gatewayd.profiles.stage import ProfileStage
-from gatewayd.sensors.base import SampleBatch, SensorDriver, SensorError, SensorInfo, SensorIOError
+from gatewayd.sensors.base import (
+    SampleBatch,
+    SensorConfigError,
+    SensorDriver,
+    SensorError,
+    SensorIdentityError,
+    SensorInfo,
+    SensorIOError,
+    SensorNotFound,
+)
 from gatewayd.systemd import Notifier
 
 log = logging.getLogger("gatewayd.daemon")
@@ -57,6 +73,17 @@ MIN_TIMEOUT_S = 0.1  # wall s floor of the read timeout: scheduling jitter is no
 OPEN_TIMEOUT_S = 10.0  # wall s for open() (reset, boot waits, settling): longer means a hung bus
 OUTPUT_RETRY_S = (1.0, 30.0)  # wall s: first and longest wait before retrying a failed Output.start()
 STOP_TIMEOUT_S = 2.0  # wall s an output's stop() or the driver's close() may take at shutdown
+# Good samples after a re-open before a recovery counts: twice the driver's stuck-output run (32),
+# so a chip that comes back stuck is one episode, not a new fault per backoff cycle.
+CONFIRM_SAMPLES = 64
+
+# Fault kinds, the keys of DaemonStats.faults_by_kind (and of the status counters).
+FAULT_KINDS = ("i2c_nack", "i2c_timeout", "bus_hung", "not_found", "wrong_who_am_i", "chip_reset",
+               "stale", "stuck", "saturated", "temperature_range", "fifo_overrun", "other")
+# Data faults: the chip works, the rows carrying these flags are invalid (FIFO_OVERRUN rows are
+# marked STALE: they arrive late, the reader fell behind by more than the FIFO holds).
+DATA_FAULTS = (("saturated", ResultFlag.SATURATED), ("temperature_range", ResultFlag.TEMPERATURE_RANGE),
+               ("fifo_overrun", ResultFlag.FIFO_OVERRUN))
 
 BusOpener = Callable[[SensorSettings, Any], Any]
 DriverMaker = Callable[[SensorSettings, Any, Any], SensorDriver]
@@ -277,17 +304,50 @@ class _Stale(Exception):
     """No new sample within the read timeout."""
 
 
+class _Stuck(Exception):
+    """The driver flagged a stuck output: re-initialise the chip."""
+
+
+def fault_kind(exc: BaseException) -> str:
+    """The counter a sensor exception belongs to (see FAULT_KINDS)."""
+    if isinstance(exc, _Stale):
+        return "bus_hung" if "did not return" in str(exc) else "stale"
+    if isinstance(exc, _Stuck):
+        return "stuck"
+    if isinstance(exc, SensorIdentityError):
+        return "wrong_who_am_i"
+    if isinstance(exc, SensorNotFound):
+        return "not_found"
+    if isinstance(exc, SensorConfigError):
+        return "chip_reset"
+    cause = exc if isinstance(exc, OSError) else exc.__cause__
+    if isinstance(exc, SensorIOError) and "did not finish" in str(exc):
+        return "bus_hung"
+    if isinstance(cause, OSError):
+        return "i2c_timeout" if cause.errno == errno.ETIMEDOUT else "i2c_nack"
+    return "other"
+
+
 @dataclass(slots=True)
 class DaemonStats:
-    """Counters for STATUS, the status log and tests."""
+    """Counters for STATUS, the status log, `gatewayd status` and tests."""
 
     samples: int = 0  # samples through the pipeline since start
     batches: int = 0
-    faults: int = 0  # fault episodes (each one logged once)
+    dropped_samples: int = 0  # lost in the chip (FIFO overrun, timestamp gaps) before reaching us
+    faults: int = 0  # fault episodes (each one logged once), sensor and data faults together
+    faults_by_kind: dict[str, int] = field(default_factory=dict)
     recoveries: int = 0
     open_attempts: int = 0
     reloads: int = 0
     reloads_refused: int = 0
+    loop_latency_ms: float = 0.0  # last batch: bus read + pipeline + hand-over to the outputs
+    loop_latency_max_ms: float = 0.0  # worst since start
+    loop_latency_sum_ms: float = 0.0
+
+    def count_fault(self, kind: str) -> None:
+        self.faults += 1
+        self.faults_by_kind[kind] = self.faults_by_kind.get(kind, 0) + 1
 
 
 def _default_open_bus(settings: SensorSettings, clock: Any) -> Any:
@@ -353,6 +413,14 @@ class Daemon:
         self._retry_in = 0.0
         self._fault_since = 0.0
         self._started_wall = time.monotonic()
+        self.fault_kind: str | None = None  # kind of the open sensor fault episode
+        self._confirm_at: int | None = None  # samples count at which a pending recovery is confirmed
+        self._stale_flagged = False  # the stale watchdog published STALE for the current gap
+        self._stale_since = 0.0
+        self._episode_kinds: set[str] = set()
+        self._backoff = config.daemon.recovery_backoff_s
+        self.data_faults: dict[str, float] = {}  # open data-fault episodes: kind -> wall start
+        self.status_server: Any = None
         self.commands = CommandLayer(self, base=config)  # the Gateway handle outputs get
         self.profiles = ProfileStage(config.profiles, config.gateway.state_dir, config.slope)
 
@@ -380,7 +448,9 @@ class Daemon:
                  self.config_path or "embedded default")
         self._start_outputs(self._build_outputs(self.config))
         self._sensor_task = asyncio.create_task(self._sensor_main(), name="sensor")
-        self._tasks += [asyncio.create_task(self._status_main(), name="status")]
+        self._tasks += [asyncio.create_task(self._status_main(), name="status"),
+                        asyncio.create_task(self._stale_main(), name="stale-watchdog")]
+        await self._start_status_server()
         if self.notifier.watchdog_interval_s is not None:
             self._tasks.append(asyncio.create_task(self._watchdog_main(), name="watchdog"))
         try:
@@ -425,6 +495,8 @@ class Daemon:
         await self._close_driver()
         for r in self.runners:
             await r.stop()
+        if self.status_server is not None:
+            await self.status_server.stop()
         self._worker.close()
         log.info("stopped: %d samples, %d faults", self.stats.samples, self.stats.faults)
         self.notifier.close()
@@ -496,7 +568,7 @@ class Daemon:
             self._fail(exc, "sensor task")
 
     async def _sensor_loop(self) -> None:
-        backoff = self.config.daemon.recovery_backoff_s
+        self._backoff = self.config.daemon.recovery_backoff_s
         failed_opens = 0
         while not self._stop.is_set():
             self._woken = False
@@ -506,32 +578,36 @@ class Daemon:
                 await self._open_sensor()
             except (SensorError, OSError) as exc:
                 failed_opens += 1
-                self._enter_fault(f"open failed: {exc}", ResultFlag.SENSOR_FAULT)
-                log.debug("sensor open attempt %d failed: %s; next in %.2f s", failed_opens, exc, backoff)
-                self._retry_in = backoff
-                await self._sleep(backoff)
-                backoff = min(backoff * 2, self.config.daemon.recovery_backoff_max_s)
+                self._enter_fault(f"open failed: {exc}", ResultFlag.SENSOR_FAULT, fault_kind(exc))
+                log.debug("sensor open attempt %d failed: %s; next in %.2f s", failed_opens, exc,
+                          self._backoff)
+                await self._back_off()
                 continue
             if self.fault is not None:
-                log.info("sensor recovered after %d failed re-open(s), %.1f s after the fault", failed_opens,
-                         time.monotonic() - self._fault_since)
-                self.stats.recoveries += 1
+                # data flows again; the episode ends once CONFIRM_SAMPLES good samples went through
+                # (the backoff stays where it is until then, so a flapping chip is retried ever slower)
+                self._confirm_at = self.stats.samples + CONFIRM_SAMPLES
+                self._failed_opens = failed_opens
                 self.fault = None
-            backoff = self.config.daemon.recovery_backoff_s
             failed_opens = 0
             try:
                 await self._read_loop()
             except (SensorError, OSError) as exc:
-                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT)
+                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT, fault_kind(exc))
             except _Stale as exc:
-                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT | ResultFlag.STALE)
+                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT | ResultFlag.STALE, fault_kind(exc))
+            except _Stuck as exc:
+                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT | ResultFlag.STUCK, "stuck")
             finally:
                 await self._close_driver()
             if self.fault is not None and not self._stop.is_set():
                 # not instantly: a chip that just reset or browned out needs a moment
-                self._retry_in = backoff
-                await self._sleep(backoff)
-                backoff = min(backoff * 2, self.config.daemon.recovery_backoff_max_s)
+                await self._back_off()
+
+    async def _back_off(self) -> None:
+        self._retry_in = self._backoff
+        await self._sleep(self._backoff)
+        self._backoff = min(self._backoff * 2, self.config.daemon.recovery_backoff_max_s)
 
     async def _open_sensor(self) -> None:
         settings = self.config.sensor
@@ -587,11 +663,15 @@ class Daemon:
     @staticmethod
     def _step(driver: SensorDriver, pipeline: Any, verify: bool,
               profiles: ProfileStage | None = None) -> tuple[SampleBatch, TiltBatch | None]:
-        """One blocking round on the worker thread: verify (now and then), read the FIFO, compute."""
+        """One blocking round on the worker thread: verify (now and then, and on an empty FIFO), read
+        the FIFO, compute."""
         if verify:
             driver.verify_configuration()
         batch = driver.read_batch()
         if len(batch) == 0:
+            # a watermark period passed and nothing came: a chip that lost its configuration (reset,
+            # brown-out) stops sampling, so look now instead of at the next once-a-second check
+            driver.verify_configuration()
             return batch, None
         tb = pipeline.update(batch)
         return batch, tb if profiles is None else profiles.update(tb)
@@ -614,12 +694,26 @@ class Daemon:
                 self._replace_worker()
                 raise _Stale(f"sensor read did not return within {timeout + 1.0:.2f} s (bus hung?)") from None
             now = time.monotonic()
+            self.stats.dropped_samples += int(batch.dropped)
             if tb is not None and len(tb):
+                stuck = self._check_data_faults(tb)
+                if stuck:
+                    raise _Stuck("output stuck: the same raw reading repeated beyond what noise allows")
                 self._last_sample_wall = now
+                if self._stale_flagged:
+                    self._stale_flagged = False
+                    log.info("samples again after a %.2f s gap", now - self._stale_since)
                 self.stats.samples += len(batch)
                 self.stats.batches += 1
                 self._publish_batch(tb)
                 self.last_result = tb.latest()
+                lat = (time.monotonic() - t0) * 1e3
+                st = self.stats
+                st.loop_latency_ms = lat
+                st.loop_latency_max_ms = max(st.loop_latency_max_ms, lat)
+                st.loop_latency_sum_ms += lat
+                if self._confirm_at is not None and st.samples >= self._confirm_at:
+                    self._confirm_recovery()
                 if not self.ready.is_set():
                     self.ready.set()
                     self.notifier.ready(self._status_text())
@@ -629,17 +723,79 @@ class Daemon:
                              f"(sensor.read_timeout_s = {self.config.sensor.read_timeout_s:g})")
             await self._sleep(poll - (time.monotonic() - t0))
 
-    def _enter_fault(self, reason: str, flags: ResultFlag) -> None:
-        """Outputs invalid at once; log and count once per episode (repeat attempts log at debug)."""
+    def _enter_fault(self, reason: str, flags: ResultFlag, kind: str = "other") -> None:
+        """Outputs invalid at once; count and log once per episode, and once per new kind within it
+        (a reset that is followed by a wrong WHO_AM_I on re-open shows both); repeats log at debug."""
         self._publish_urgent(self._fault_result(flags))
+        continuing = (self.fault is not None or self._confirm_at is not None
+                      or (self._stale_flagged and kind in ("stale", "bus_hung")))
+        self._confirm_at = None
         if self.fault is None:
-            self.stats.faults += 1
             self.fault = reason
-            self._fault_since = time.monotonic()
-            log.error("sensor fault: %s; outputs flagged %s, recovering (backoff %g s doubling to %g s)",
-                      reason, flags.name if flags.name else str(flags),
-                      self.config.daemon.recovery_backoff_s, self.config.daemon.recovery_backoff_max_s)
-            self.notifier.status(self._status_text())
+        if continuing:
+            if self._stale_flagged and self.fault_kind is None:
+                self.fault_kind, self._fault_since = "stale", self._stale_since
+                self._episode_kinds = {"stale"}
+            if kind not in self._episode_kinds and kind not in ("stale", "bus_hung"):
+                self._episode_kinds.add(kind)
+                self.stats.faults_by_kind[kind] = self.stats.faults_by_kind.get(kind, 0) + 1
+                self.fault = reason
+                log.error("sensor fault continues as [%s]: %s", kind, reason)
+            else:
+                log.debug("sensor fault goes on [%s]: %s", kind, reason)
+            return
+        self.stats.count_fault(kind)
+        self.fault_kind = kind
+        self._episode_kinds = {kind}
+        self._fault_since = time.monotonic()
+        log.error("sensor fault [%s]: %s; outputs flagged %s, recovering (backoff %g s doubling to %g s)",
+                  kind, reason, "|".join(f.name or "" for f in ResultFlag if f and f in flags),
+                  self.config.daemon.recovery_backoff_s, self.config.daemon.recovery_backoff_max_s)
+        self.notifier.status(self._status_text())
+
+    def _confirm_recovery(self) -> None:
+        self._confirm_at = None
+        self._backoff = self.config.daemon.recovery_backoff_s
+        self.stats.recoveries += 1
+        log.info("sensor recovered from [%s] after %d failed re-open(s), %.2f s after the fault",
+                 self.fault_kind, getattr(self, "_failed_opens", 0), time.monotonic() - self._fault_since)
+        self.fault_kind = None
+        self.notifier.status(self._status_text())
+
+    def _check_data_faults(self, tb: TiltBatch) -> bool:
+        """Open/close data-fault episodes from the batch's flags; True if the output is stuck."""
+        seen = int(np.bitwise_or.reduce(tb.flags)) if len(tb) else 0
+        if seen & ResultFlag.FIFO_OVERRUN:
+            tb.flags[(tb.flags & int(ResultFlag.FIFO_OVERRUN)) != 0] |= int(ResultFlag.STALE)
+        if seen & ResultFlag.STUCK:
+            return True
+        now = time.monotonic()
+        for kind, flag in DATA_FAULTS:
+            if seen & flag and kind not in self.data_faults:
+                self.data_faults[kind] = now
+                self.stats.count_fault(kind)
+                log.error("data fault [%s]: results flagged %s invalid while it lasts%s", kind, flag.name,
+                          "; samples lost in the chip's FIFO (the reader fell behind)"
+                          if kind == "fifo_overrun" else "")
+            elif not seen & flag and kind in self.data_faults:
+                since = self.data_faults.pop(kind)
+                self.stats.recoveries += 1
+                log.info("data fault [%s] cleared after %.2f s", kind, now - since)
+        return False
+
+    async def _stale_main(self) -> None:
+        """Flag outputs STALE when no batch arrived within the read timeout, even while a read hangs."""
+        while True:
+            poll, timeout = self._timing()
+            await asyncio.sleep(max(poll, MIN_POLL_S))
+            if (self.ready.is_set() and self.fault is None and not self._stale_flagged
+                    and time.monotonic() - self._last_sample_wall > timeout):
+                self._stale_flagged = True
+                self._stale_since = self._last_sample_wall
+                self.stats.count_fault("stale")
+                log.error("sensor fault [stale]: no sample for %.2f s; outputs flagged STALE",
+                          time.monotonic() - self._last_sample_wall)
+                self._publish_urgent(self._fault_result(ResultFlag.STALE))
 
     def _fault_result(self, flags: ResultFlag) -> TiltResult:
         """Where the data stopped (last sensor time and count), NaN angles, the fault flags."""
@@ -698,10 +854,9 @@ class Daemon:
         if "sensor" in changed:
             self._restart_sensor = True  # the sensor task closes and re-opens, with a new pipeline
             self._wake_up()
-        elif _pipeline_changes(old, new) and self.info is not None:
-            from gatewayd.pipeline import Pipeline
-
-            self.pipeline = Pipeline(new, self.info)
+        elif _pipeline_changes(old, new) and self.pipeline is not None:
+            # keeps a runtime calibration in progress and the learnt gyro bias across slope writes
+            self.pipeline.reconfigure(new)
         if "outputs" in changed and self._fixed_outputs is None:
             self._spawn(self._rebuild_outputs(old, new), "outputs-rebuild")
         return changed
@@ -725,7 +880,41 @@ class Daemon:
             ready=self.ready.is_set(), last_result=self.last_result,
             outputs={r.name: r.health_text() for r in self.runners},
             calibration=calibration_status(self.pipeline),
+            counters=self.counters(),
         )
+
+    def counters(self) -> dict[str, Any]:
+        """Every counter `gatewayd status` and the status outputs show (see gatewayd.status)."""
+        st = self.stats
+        by_kind = dict.fromkeys(FAULT_KINDS, 0)
+        by_kind.update(st.faults_by_kind)
+        healths = {r.name: r.output.health() for r in self.runners}
+        return {
+            "samples": st.samples, "batches": st.batches, "dropped_samples": st.dropped_samples,
+            "faults": st.faults, "faults_by_kind": by_kind, "recoveries": st.recoveries,
+            "fault_kind": self.fault_kind, "active_data_faults": sorted(self.data_faults),
+            "output_errors": {n: h.errors for n, h in healths.items()},
+            "output_dropped": {n: r.mailbox.dropped for n, r in zip(healths, self.runners, strict=True)},
+            "output_published": {n: h.published for n, h in healths.items()},
+            "loop_latency_ms": {"last": st.loop_latency_ms, "max": st.loop_latency_max_ms,
+                                "mean": st.loop_latency_sum_ms / st.batches if st.batches else 0.0},
+            "open_attempts": st.open_attempts, "reloads": st.reloads, "reloads_refused": st.reloads_refused,
+        }
+
+    async def _start_status_server(self) -> None:
+        """The `gatewayd status` socket under the state dir; without one the daemon runs on (logged)."""
+        from gatewayd.status import StatusServer, socket_path
+
+        path = socket_path(self.config.gateway.state_dir)
+        server = StatusServer(path, self.status_snapshot)
+        try:
+            await server.start()
+        except OSError as exc:
+            log.warning("status socket %s not available (%s): `gatewayd status` will not answer", path,
+                        exc.strerror or exc)
+            return
+        self.status_server = server
+        log.info("status socket: %s", path)
 
     def healthy(self) -> bool:
         """Fresh samples and no fault: what the watchdog vouches for."""

@@ -368,21 +368,24 @@ async def test_disconnect_flags_outputs_at_once_and_recovers(tmp_path: Path,
     assert not bad.valid and math.isnan(bad.pitch_deg)
     await asyncio.sleep(1.0)  # backoff 0.05, 0.1, 0.2, 0.2 ... s: several failed re-opens
     assert d.stats.open_attempts >= 5 and d.stats.faults == 1 and d.fault is not None
-    fault_logs = [r for r in caplog.records if r.getMessage().startswith("sensor fault:")]
+    fault_logs = [r for r in caplog.records if r.getMessage().startswith("sensor fault [")]
     assert len(fault_logs) == 1  # logged once, not once per attempt
     faults.reconnect()
     n1 = len(out.results)
     await wait_until(lambda: any(r.valid for r in out.results[n1:]), 2.0, "valid results after reconnect")
-    assert d.fault is None and d.stats.recoveries == 1
+    assert d.fault is None
+    # the recovery counts once CONFIRM_SAMPLES (64) good samples went through: 0.15 s at 416 samples/s
+    await wait_until(lambda: d.stats.recoveries == 1, 1.0, "recovery confirmed")
     assert any("sensor recovered" in r.getMessage() for r in caplog.records)
     assert await stop(d, task) == 0
 
 
 @pytest.mark.parametrize(("read_timeout_s", "flag", "within", "reason"), [
-    # read timeout 0.2 s of sensor time = 50 ms wall at speed 4, floored at 0.1 s: STALE comes first
-    (0.2, ResultFlag.STALE, 0.5, "no sample for"),
-    # read timeout 30 s: the once-a-second verify_configuration() finds the reset registers
-    (30.0, ResultFlag.SENSOR_FAULT, 1.6, "register"),
+    # the chip stops sampling after a reset; the first empty FIFO read (one poll, 16/104/4 = 38 ms)
+    # makes the daemon read the configuration back at once, long before STALE (0.1 s floor) would
+    (0.2, ResultFlag.SENSOR_FAULT, 0.3, "register"),
+    # read timeout 30 s: the same, nothing waits for the timeout
+    (30.0, ResultFlag.SENSOR_FAULT, 0.3, "register"),
 ])
 async def test_brownout_is_caught_and_recovered(tmp_path: Path, caplog: pytest.LogCaptureFixture,
                                                 read_timeout_s: float, flag: ResultFlag, within: float,
@@ -399,8 +402,9 @@ async def test_brownout_is_caught_and_recovered(tmp_path: Path, caplog: pytest.L
     await wait_until(lambda: any(r.flags & flag for r in out.results[n0:]), within, f"{flag.name} result")
     n1 = len(out.results)
     await wait_until(lambda: any(r.valid for r in out.results[n1:]), 2.0, "valid results after re-open")
-    assert d.stats.faults == 1 and d.stats.recoveries == 1
-    fault_logs = [r.getMessage() for r in caplog.records if r.getMessage().startswith("sensor fault:")]
+    await wait_until(lambda: d.stats.recoveries == 1, 1.0, "recovery confirmed")
+    assert d.stats.faults == 1 and d.stats.faults_by_kind == {"chip_reset": 1}
+    fault_logs = [r.getMessage() for r in caplog.records if r.getMessage().startswith("sensor fault [")]
     assert len(fault_logs) == 1 and reason in fault_logs[0], fault_logs
     assert await stop(d, task) == 0
 

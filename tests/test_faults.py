@@ -227,9 +227,9 @@ async def wait_all(probes: Probes, valid: bool, after: float, timeout: float, wh
         if all(t is not None for t in times.values()):
             return max(t for t in times.values() if t is not None) - after
         if time.monotonic() > deadline:
+            seen = {n: (None if t is None else round(t - after, 3)) for n, t in times.items()}
             raise AssertionError(f"{what}: not every output showed valid={valid} within {timeout} s: "
-                                 f"{ {n: (None if t is None else round(t - after, 3)) for n, t in times.items()} }"
-                                 f"; states {probes.states()}")
+                                 f"{seen}; states {probes.states()}")
         await asyncio.sleep(0.005)
 
 

@@ -40,12 +40,13 @@ stack with no hardware. CANopen and J1939 on the same interface and channel shar
   parameters into `[outputs.canopen]`); they survive a restart. 1011h with "load" (0x64616F6C)
   returns to the config file at once (the saved file is removed; communication parameters
   follow on the next reset). A wrong signature aborts 0x08000020. Reading either gives 1.
-- **EMCY** (0x80 + node-ID, inhibit 1015h): FF01h sensor fault or stale data, FF02h calibration
-  invalid, 4200h temperature out of range, 5010h/5020h longitudinal/lateral alarm limit (2300h),
-  8140h sending recovered after CAN errors. Bytes 3-4 carry the result flags (low 16 bits). When
-  an error clears, EMCY 0000h is sent with the remaining error register and the cleared code in
-  bytes 3-4. 1001h: bit 0 generic, 3 temperature, 4 communication, 5 profile, 7 manufacturer.
-  1003h keeps the newest 8 (EMCY code | info << 16); write 0 to sub 0 to clear.
+- **EMCY** (0x80 + node-ID, inhibit 1015h): FF01h sensor fault, stale, saturated or
+  stuck data, FF02h calibration invalid, 4200h temperature out of range, 5010h/5020h
+  longitudinal/lateral alarm limit (2300h), 8140h sending recovered after CAN errors. Bytes 3-4
+  carry the result flags (low 16 bits). When an error clears, EMCY 0000h is sent with the
+  remaining error register and the cleared code in bytes 3-4. 1001h: bit 0 generic, 3
+  temperature, 4 communication, 5 profile, 7 manufacturer. 1003h keeps the newest 8 (EMCY
+  code | info << 16); write 0 to sub 0 to clear.
 - **Bus trouble**: send errors and bus-off are counted in the output's health, never raised;
   1029h.1 decides what happens in OPERATIONAL (0 pre-operational, 1 nothing, 2 stopped).
 - **Rebuilds**: writing an object of `[outputs.canopen]` (6000h, 2300h, 1010h communication save)

@@ -61,6 +61,7 @@ from gatewayd.outputs.canopen.od import (
     parse_mapping,
 )
 from gatewayd.outputs.canopen.settings import TRANSMISSION_TYPES, CanOpenSettings, TpdoSettings
+from gatewayd.profiles.canopen_objects import EMCY_PROFILE_TRIP, profile_raw, profile_trip
 
 log = logging.getLogger("gatewayd.canopen")
 
@@ -88,6 +89,7 @@ EMCY_BUS_RECOVERED = 0x8140
 EMCY_BITS = {EMCY_SENSOR: ERR_MANUFACTURER, EMCY_CALIBRATION: ERR_MANUFACTURER,
              EMCY_TEMPERATURE: ERR_TEMPERATURE, EMCY_ALARM_LONG: ERR_PROFILE, EMCY_ALARM_LAT: ERR_PROFILE,
              EMCY_BUS_RECOVERED: ERR_COMMUNICATION}
+EMCY_BITS[EMCY_PROFILE_TRIP] = ERR_PROFILE  # any [profiles] alarm at trip (docs/profiles.md)
 
 PARK_S = 2.0  # s a stopped node's state waits for its replacement (an output rebuild)
 STATUS_REFRESH_S = 0.5  # s between calibration status reads for 2200h
@@ -402,12 +404,16 @@ class CanOpenDevice:
         if 0 < s.alarm_lat_deg < abs(r.slope_lat_deg):
             alarm |= 2
         raw[(0x2300, 3)] = alarm
+        raw.update(profile_raw(r))  # 2400h: [profiles] alarms and quantities
         errors = {
-            EMCY_SENSOR: bool(r.flags & (ResultFlag.SENSOR_FAULT | ResultFlag.STALE)),
+            # every invalidating sensor condition (a saturated or stuck reading is as wrong as no reading)
+            EMCY_SENSOR: bool(r.flags & (ResultFlag.SENSOR_FAULT | ResultFlag.STALE | ResultFlag.SATURATED
+                                         | ResultFlag.STUCK)),
             EMCY_CALIBRATION: bool(r.flags & ResultFlag.CALIBRATION_INVALID),
             EMCY_TEMPERATURE: bool(r.flags & ResultFlag.TEMPERATURE_RANGE),
             EMCY_ALARM_LONG: bool(alarm & 1),
             EMCY_ALARM_LAT: bool(alarm & 2),
+            EMCY_PROFILE_TRIP: profile_trip(r),
         }
         with self._lock:
             self._last_result = r
