@@ -54,6 +54,7 @@ from gatewayd.outputs import REGISTRY, build_outputs
 from gatewayd.outputs.base import Output
 from gatewayd.profiles.stage import ProfileStage
 from gatewayd.sensors.base import (
+    BatchFlag,
     SampleBatch,
     SensorConfigError,
     SensorDriver,
@@ -694,7 +695,8 @@ class Daemon:
                 self._replace_worker()
                 raise _Stale(f"sensor read did not return within {timeout + 1.0:.2f} s (bus hung?)") from None
             now = time.monotonic()
-            self.stats.dropped_samples += int(batch.dropped)
+            if batch.flags & (BatchFlag.FIFO_OVERRUN | BatchFlag.TIMESTAMP_GAP):
+                self.stats.dropped_samples += int(batch.dropped)  # lost, not settling discards
             if tb is not None and len(tb):
                 stuck = self._check_data_faults(tb)
                 if stuck:

@@ -336,3 +336,42 @@ async def test_every_fault_kind_invalid_on_every_output_and_recovered(
         assert sum(f"[{k}]" in m for m in errors) == n, (k, n, errors)
     assert len(errors) == sum(counters["faults_by_kind"].values()), errors
     assert math.isfinite(counters["loop_latency_ms"]["max"])
+
+
+async def test_gatewayd_status_over_the_socket(tmp_path: Path, channel: str) -> None:
+    """`gatewayd status` asks the running daemon over <state_dir>/status.sock: counters included."""
+    import subprocess
+    import sys
+
+    from gatewayd.status import query, socket_path
+
+    mport, zport = free_port(), free_port()
+    text = config_text(tmp_path, channel, mport, zport)
+    cfg_file = tmp_path / "gw.toml"
+    cfg_file.write_text(text)
+    cfg = loads_config(text, "<status>")
+    keep = KeepBus()
+    d = Daemon(cfg, None, notifier=Notifier(env={}), open_bus=keep)
+    task = asyncio.create_task(d.run(install_signals=False))
+    try:
+        await asyncio.wait_for(d.ready.wait(), 10.0)
+        keep.bus.faults(cfg.sensor.address).timeout(1)
+        await asyncio.sleep(0.5)
+        doc = await asyncio.to_thread(query, socket_path(tmp_path))
+        cmd = [sys.executable, "-m", "gatewayd", "status", "--config", str(cfg_file)]
+        proc = await asyncio.to_thread(subprocess.run, cmd, capture_output=True, text=True, timeout=20)
+    finally:
+        d.request_stop()
+        await asyncio.wait_for(task, 10.0)
+    c = doc["counters"]
+    assert doc["ready"] and doc["gateway_id"] == "faults"
+    assert c["faults_by_kind"]["i2c_timeout"] == 1 and c["faults"] == 1 and c["samples"] > 100
+    assert set(c["output_errors"]) == {"jsonlines", "modbus", "zenoh", "canopen", "j1939"}
+    assert c["loop_latency_ms"]["max"] >= c["loop_latency_ms"]["mean"] > 0
+    assert proc.returncode == 0, proc.stderr
+    assert "i2c_timeout=1" in proc.stdout and "samples" in proc.stdout, proc.stdout
+    assert not socket_path(tmp_path).exists()  # removed at shutdown
+    # nobody listening: a clear error naming the socket, exit 1
+    gone = subprocess.run([sys.executable, "-m", "gatewayd", "status", "--socket", str(tmp_path / "x.sock")],
+                          capture_output=True, text=True, timeout=20)
+    assert gone.returncode == 1 and "no gatewayd answers on" in gone.stderr and "x.sock" in gone.stderr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import array
+import itertools
 import os
 import re
 import shutil
@@ -30,6 +31,7 @@ class FakeSystemd:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
         self.sock.bind(address)
         self.messages: list[tuple[int, str]] = []  # (sender pid, datagram)
+        self.timed: list[tuple[float, int, str]] = []  # (arrival, pid, datagram)
 
     def receive(self, timeout: float) -> list[tuple[int, str]]:
         """Collect datagrams for up to ``timeout`` s (returns early on none pending after the deadline)."""
@@ -46,6 +48,7 @@ class FakeSystemd:
                 if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS:
                     pid = array.array("i", payload[:12])[0]  # struct ucred {pid, uid, gid}
             got.append((pid, data.decode()))
+            self.timed.append((time.monotonic(), pid, data.decode()))
         self.messages += got
         return got
 
@@ -176,6 +179,11 @@ def test_daemon_notifies_ready_status_watchdog_stopping(tmp_path: Path, fake: Fa
         statuses = [m for m in after if m.startswith("STATUS=")]
         # WATCHDOG_USEC 0.4 s -> a ping every 0.2 s: about 6 in 1.3 s; >= 4 leaves room for a slow start
         assert len(pings) >= 4, after
+        # at the rate WATCHDOG_USEC asks for: half the timeout apart, never as late as the timeout
+        ping_t = [t for t, _pid, m in fake.timed if m == "WATCHDOG=1" and t > t_ready]
+        gaps = [b - a for a, b in itertools.pairwise(ping_t)]
+        assert gaps and all(0.1 < g < 0.4 for g in gaps), gaps
+        assert abs(sorted(gaps)[len(gaps) // 2] - 0.2) < 0.05, gaps  # median 0.2 s
         # status_interval_s 0.5 -> 2 STATUS lines in 1.3 s; they carry the sample rate
         assert len(statuses) >= 2 and all("samples/s" in s for s in statuses), statuses
         rate = float(statuses[-1].split("; ")[0].removeprefix("STATUS=").split()[0])
