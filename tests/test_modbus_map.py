@@ -48,7 +48,7 @@ def test_the_fixed_core_never_moves() -> None:
         (0, "valid"), (1, "sensor_fault"), (2, "calibration_in_progress"), (3, "calibration_invalid"),
         (4, "dynamic_mode"), (5, "alarm_active"), (6, "stale")]
     assert M.BY_NAME[(M.INPUT, "pitch")].resolution == 0.01
-    assert M.INPUT_SIZE == 148 and M.HOLDING_SIZE == 56
+    assert M.INPUT_SIZE == 283 and M.HOLDING_SIZE == 56  # 148-282: the profiles block (additive)
     assert M.BY_NAME[(M.INPUT, "pitch")].plc == 30002 and M.BY_NAME[(M.HOLDING, "unlock")].plc == 40001
 
 
@@ -139,8 +139,8 @@ def test_write_decoding() -> None:
     for name, word in (("mode", 2), ("long_invert", 2), ("long_offset", 0x8000), ("rtu_parity", 3)):
         with pytest.raises(M.DecodeError, match=f"holding register {hr[name].address}"):
             M.decode_write(hr[name], [word])
-    # 40-49 reserved for alarm limits: nothing writable there yet
-    assert all(a not in M.HOLDING_AT for a in range(40, 50))
+    # 40-49: alarm limits and profile inputs (gatewayd/profiles/modbus_block.py), all writable
+    assert all(M.HOLDING_AT[a].writable for a in range(40, 50))
 
 
 def test_holding_reads_show_the_config() -> None:
@@ -151,7 +151,8 @@ def test_holding_reads_show_the_config() -> None:
                                      "outputs.modbus.rtu.baudrate": 115200}, "<test>")
     regs = M.encode_holdings(M.Frame(None, None, cfg))
     assert regs[11] == 26 and regs[31] == (-150) & 0xFFFF and regs[52] == 1152 and regs[55] == 0
-    assert regs[40:50] == [0] * 10
+    # alarm limits at their defaults (warn 5 deg, trip 10 deg; rollover margin 40 % / 20 %), deployed, no stow
+    assert regs[40:50] == [500, 1000, 500, 1000, 400, 200, 0, 0, 500, 1000]
 
 
 def test_generated_doc_is_current() -> None:

@@ -257,8 +257,8 @@ async def test_unlock_validated_write_save_and_restart(tmp_path: Path) -> None:
         assert d.config.estimator.average_samples == 8 and d.config.estimator.lowpass_hz == 0.0
         assert not (await c.write_registers(10, [0, 16, 250], device_id=1)).isError()
         assert (d.config.estimator.average_samples, d.config.estimator.lowpass_hz) == (16, 2.5)
-        # bad addresses: reserved alarm limits, a read-only/unknown address, past the end
-        for addr in (45, 5, 56):
+        # bad addresses: reserved, a read-only/unknown address, past the end
+        for addr in (35, 5, 56):
             rr = await c.write_register(addr, 1, device_id=1)
             assert rr.isError() and rr.exception_code == 2, addr
         rr = await c.write_register(1, 99, device_id=1)  # no such command code

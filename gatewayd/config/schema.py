@@ -184,6 +184,6 @@ class Config:
     estimator: EstimatorSettings = section(EstimatorSettings, "Angle estimation.")
     slope: SlopeSettings = section(SlopeSettings, "Slope axes (CiA 410 arithmetic) shared by every output.")
     calibration: CalibrationConfig = section(CalibrationConfig, "Calibration and mounting.")
-    profiles: ProfileSettings = section(ProfileSettings, "Alarms and application profiles (docs/profiles.md).")
+    profiles: ProfileSettings = section(ProfileSettings, "Alarms and profiles (docs/profiles.md).")
     outputs: OutputsSettings = section(OutputsSettings, "Outputs.")
     daemon: DaemonSettings = section(DaemonSettings, "Supervision.")

@@ -128,6 +128,9 @@ class ZenohOutput(Output):
         self.deadband_held = 0  # not sent: inside the deadband
         self.status_published = 0
         self.queries = 0
+        self.alarm_published = 0  # [profiles] alarm key
+        self._alarm_last: tuple[Any, float] | None = None
+        self._alarm_json: bytes | None = None
         self.commands_run = 0
         self.commands_refused = 0
 
@@ -245,7 +248,11 @@ class ZenohOutput(Output):
                 self.key("calibration"), encoding=json_enc, priority=zenoh.Priority.DATA,
                 congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
             enqueue = self._queries.put
+            alarm = session.declare_publisher(  # [profiles]: alarm states on change (docs/profiles.md)
+                self.key("alarm"), encoding=json_enc, priority=zenoh.Priority.DATA_HIGH,
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
             handles: list[Any] = [
+                session.declare_queryable(self.key("alarm"), enqueue, complete=True),
                 session.declare_queryable(self.key("status"), enqueue, complete=True),
                 session.declare_queryable(self.key("config"), enqueue, complete=True),
                 session.declare_queryable(self.key("calibration"), enqueue, complete=True),
@@ -256,7 +263,9 @@ class ZenohOutput(Output):
             with contextlib.suppress(Exception):
                 session.close()
             raise
-        return _Live(session, tilt, status, calibration, handles)
+        live = _Live(session, tilt, status, calibration, handles)
+        live.alarm = alarm  # type: ignore[attr-defined]
+        return live
 
     # --- tilt (event loop) -------------------------------------------------------------------------
 
@@ -270,6 +279,8 @@ class ZenohOutput(Output):
             self.tilt_skipped += 1
             self._set_error(self._open_error or "zenoh session not open yet")
             return
+        if result.profile is not None:  # alarm changes go out whatever the tilt deadband holds back
+            self._publish_alarm(live, result)
         if not self._due(result):
             self.deadband_held += 1
             return
@@ -280,6 +291,26 @@ class ZenohOutput(Output):
             return
         self._last_sent = result
         self.tilt_published += 1
+
+    def _publish_alarm(self, live: _Live, result: TiltResult) -> None:
+        """``<prefix>/alarm``: the ProfileReport as JSON on every change of an alarm state (levels, latch,
+        fault, level reached, tracker mode) and at least every status_interval_s of sensor time."""
+        from gatewayd.profiles.stage import change_signature
+
+        p = result.profile
+        sig = change_signature(p)
+        last = self._alarm_last
+        if last is not None and last[0] == sig and 0 <= p.t - last[1] < self.settings.status_interval_s:
+            return
+        body = codec.dumps(p.as_dict())
+        try:
+            live.alarm.put(body)  # type: ignore[attr-defined]
+        except Exception as exc:
+            self._set_error(f"alarm put failed: {exc}")
+            return
+        self._alarm_last = (sig, p.t)
+        self._alarm_json = body
+        self.alarm_published += 1
 
     def _due(self, r: TiltResult) -> bool:
         """Deadband: publish on a change beyond the threshold, a validity/flag change, or a heartbeat."""
@@ -414,6 +445,12 @@ class ZenohOutput(Output):
             self._reply_on_loop(q, self._config_coro())
         elif leaf == "calibration":
             self._reply_on_loop(q, self._calibration_coro())
+        elif leaf == "alarm":
+            body = self._alarm_json
+            if body is None:
+                _reply_err(q, "UNKNOWN", "no alarm report: no [profiles] alarm or profile is enabled")
+            else:
+                q.reply(q.key_expr, body, encoding=zenoh.Encoding(codec.JSON_ENCODING))
         elif leaf.startswith("cmd/"):
             self._command(q, leaf[4:])
         else:
@@ -525,7 +562,7 @@ def _close_live(live: _Live) -> None:
     for h in live.handles:
         with contextlib.suppress(Exception):
             h.undeclare()
-    for p in (live.tilt, live.status, live.calibration):
+    for p in (live.tilt, live.status, live.calibration, getattr(live, "alarm", None)):
         with contextlib.suppress(Exception):
             p.undeclare()
     with contextlib.suppress(Exception):

@@ -215,3 +215,4 @@ class Alarm:
             level, v, self._warn.pending or self._trip.pending, held, fault, self.since_t, self.trips
         )
         return self.state
+

@@ -50,6 +50,20 @@ class LevelWindow:
 
 
 @dataclass(frozen=True, slots=True)
+class StowedWindow(LevelWindow):
+    """The stowed (travel) window: wider deadband and limits than deployed by default."""
+
+    deadband_long_deg: float = setting(1.0, doc="Level reached when |longitudinal - set-point| is at most "
+                                       "this.", unit="deg", min=0.0, max=90.0)
+    deadband_lat_deg: float = setting(1.0, doc="Level reached when |lateral - set-point| is at most this.",
+                                      unit="deg", min=0.0, max=90.0)
+    warn_deg: float = setting(8.0, doc="Warning when the larger axis error reaches this.", unit="deg",
+                              min=0.0, max=90.0)
+    trip_deg: float = setting(10.0, doc="Trip when the larger axis error reaches this.", unit="deg",
+                              min=0.0, max=90.0)
+
+
+@dataclass(frozen=True, slots=True)
 class SupportPoint:
     """One support (jack, outrigger, leg) of the platform."""
 
@@ -73,7 +87,7 @@ class LevelingSettings:
         choices=MACHINE_STATES,
     )
     deployed: LevelWindow = section(LevelWindow, "Window while deployed (outriggers down, working).")
-    stowed: LevelWindow = section(LevelWindow, "Window while stowed (travel).")
+    stowed: StowedWindow = section(StowedWindow, "Window while stowed (travel).")
     hysteresis_deg: float = setting(
         0.05,
         doc="Level reached clears only this far outside the deadband; "
@@ -105,14 +119,10 @@ class LevelingSettings:
         return self.stowed if self.state == "stowed" else self.deployed
 
 
-def level_window_problem(s: LevelingSettings) -> str | None:
-    for name in MACHINE_STATES:
-        w: LevelWindow = getattr(s, name)
-        if w.trip_deg < w.warn_deg:
-            return f"profiles.leveling.{name}.trip_deg = {w.trip_deg:g} below warn_deg = {w.warn_deg:g}"
-    names = [p.name for p in s.supports]
+def support_names_problem(s: LevelingSettings) -> str | None:
+    names = [p.name for p in s.supports if p.name]
     if len(set(names)) != len(names):
-        return f"profiles.leveling.supports: names repeat ({', '.join(names)})"
+        return f"unique support names, got {', '.join(names)}"
     return None
 
 
@@ -200,7 +210,8 @@ __all__ = [
     "Leveling",
     "LevelingReport",
     "LevelingSettings",
+    "StowedWindow",
     "SupportPoint",
     "height_corrections",
-    "level_window_problem",
+    "support_names_problem",
 ]

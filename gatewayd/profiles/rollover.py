@@ -22,10 +22,10 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from gatewayd.config.fields import setting
+from gatewayd.config.fields import section, setting
 from gatewayd.persist import atomic_write_text
 from gatewayd.profiles.alarms import Alarm, AlarmLevel, AlarmSettings, AlarmState
 
@@ -34,30 +34,35 @@ log = logging.getLogger("gatewayd.profiles.rollover")
 EVENTS_FILE = "rollover-events.json"
 
 
-def _margin_alarm() -> AlarmSettings:
-    return AlarmSettings(
-        enabled=True,
-        direction="below",
-        warn=40.0,
-        trip=20.0,
-        hysteresis=5.0,
-        activation_delay_s=0.5,
-        release_delay_s=1.0,
-        latched=True,
-        fail_safe=False,
-    )
+@dataclass(frozen=True, slots=True)
+class MarginAlarmSettings(AlarmSettings):
+    """Alarm on the stability margin in % (direction below; the activation delay is the persistence time)."""
+
+    enabled: bool = setting(True, doc="Evaluate this alarm.")
+    direction: str = setting("below", doc="`below`: margin at or below the thresholds.",
+                             choices=("abs", "above", "below"))
+    warn: float = setting(40.0, doc="Warning threshold, %.", min=-1e6, max=1e6)
+    trip: float = setting(20.0, doc="Trip threshold, %.", min=-1e6, max=1e6)
+    hysteresis: float = setting(5.0, doc="A level clears only this far back above its threshold, %.",
+                                min=0.0, max=1e6)
+    activation_delay_s: float = setting(0.5, doc="Persistence: below the threshold this long before the "
+                                        "level sets.", unit="s", min=0.0, max=3600.0)
+    release_delay_s: float = setting(1.0, doc="Above threshold + hysteresis this long before the level "
+                                     "clears.", unit="s", min=0.0, max=3600.0)
+    latched: bool = setting(True, doc="A trip stays until reset (alarm_reset or rollover_clear).")
 
 
-def _rate_alarm() -> AlarmSettings:
-    return AlarmSettings(
-        enabled=False,
-        direction="abs",
-        warn=15.0,
-        trip=30.0,
-        hysteresis=2.0,
-        activation_delay_s=0.1,
-        release_delay_s=0.5,
-    )
+@dataclass(frozen=True, slots=True)
+class RollRateAlarmSettings(AlarmSettings):
+    """Alarm on |roll rate| in dps (dynamic mode)."""
+
+    warn: float = setting(15.0, doc="Warning threshold, dps.", min=-1e6, max=1e6)
+    trip: float = setting(30.0, doc="Trip threshold, dps.", min=-1e6, max=1e6)
+    hysteresis: float = setting(2.0, doc="Hysteresis, dps.", min=0.0, max=1e6)
+    activation_delay_s: float = setting(0.1, doc="Above the threshold this long before the level sets.",
+                                        unit="s", min=0.0, max=3600.0)
+    release_delay_s: float = setting(0.5, doc="Clear this long before the level clears.", unit="s",
+                                     min=0.0, max=3600.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,17 +91,8 @@ class RolloverSettings:
         5.0, doc="Low-pass cut-off of the roll rate.", unit="Hz", min=0.1, max=100.0
     )
     max_events: int = setting(100, doc="Events kept in the log (oldest dropped).", min=1, max=10000)
-    margin: AlarmSettings = field(
-        default_factory=_margin_alarm,
-        metadata={
-            "doc": "Alarm on the stability margin in % (direction below; activation delay = persistence).",
-            "section": True,
-        },
-    )
-    roll_rate: AlarmSettings = field(
-        default_factory=_rate_alarm,
-        metadata={"doc": "Alarm on |roll rate| in dps (dynamic mode).", "section": True},
-    )
+    margin: MarginAlarmSettings = section(MarginAlarmSettings, "Alarm on the stability margin, %.")
+    roll_rate: RollRateAlarmSettings = section(RollRateAlarmSettings, "Alarm on |roll rate|, dps.")
 
 
 @dataclass(frozen=True, slots=True)

@@ -6,7 +6,7 @@ from collections.abc import Callable
 from typing import Any
 
 from gatewayd.profiles.alarms import threshold_order_problem
-from gatewayd.profiles.leveling import level_window_problem
+from gatewayd.profiles.leveling import MACHINE_STATES, support_names_problem
 from gatewayd.profiles.settings import ALARM_SOURCES
 from gatewayd.profiles.solar import clock_problem
 
@@ -22,6 +22,13 @@ def _alarm_rule(key: str, get_value: Callable[[Any, str], Any]) -> Callable[[Any
     return lambda c: threshold_order_problem(get_value(c, key))
 
 
+def _window_rule(w: str) -> Callable[[Any], str | None]:
+    def check(c: Any) -> str | None:
+        win = getattr(c.profiles.leveling, w)
+        return None if win.trip_deg >= win.warn_deg else f"at least warn_deg = {win.warn_deg:g}"
+    return check
+
+
 def profile_rules(rule: Any, get_value: Callable[[Any, str], Any]) -> list[Any]:
     """``rule`` is load.Rule; ``get_value(config, dotted key)`` reads a section or key."""
     out = [
@@ -33,14 +40,11 @@ def profile_rules(rule: Any, get_value: Callable[[Any, str], Any]) -> list[Any]:
         )
         for k in ALARM_KEYS
     ]
-    out.append(
-        rule(
-            "profiles.leveling.supports",
-            ("profiles.leveling.deployed.trip_deg", "profiles.leveling.stowed.trip_deg"),
-            "Support names unique; each window's trip_deg at least its warn_deg.",
-            lambda c: level_window_problem(c.profiles.leveling),
-        )
-    )
+    for w in MACHINE_STATES:
+        out.append(rule(f"profiles.leveling.{w}.trip_deg", (f"profiles.leveling.{w}.warn_deg",),
+                        "At least warn_deg of the same window.", _window_rule(w)))
+    out.append(rule("profiles.leveling.enabled", (), "Support names ([[profiles.leveling.supports]] name) "
+                    "unique.", lambda c: support_names_problem(c.profiles.leveling)))
     out.append(
         rule(
             "profiles.solar.clock_start_utc",

@@ -18,27 +18,29 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 
 import numpy as np
 
-from gatewayd.config.fields import setting
+from gatewayd.config.fields import section, setting
 from gatewayd.profiles.alarms import Alarm, AlarmSettings, AlarmState
 
 MODES = ("night", "tracking", "backtracking", "wind_stow")
 
 
-def _error_alarm() -> AlarmSettings:
-    return AlarmSettings(
-        enabled=True,
-        direction="abs",
-        warn=2.0,
-        trip=5.0,
-        hysteresis=0.5,
-        activation_delay_s=10.0,
-        release_delay_s=5.0,
-    )
+@dataclass(frozen=True, slots=True)
+class TrackingErrorAlarmSettings(AlarmSettings):
+    """Alarm on |tracking error| in deg (rotation - target)."""
+
+    enabled: bool = setting(True, doc="Evaluate this alarm.")
+    warn: float = setting(2.0, doc="Warning threshold, deg.", min=-1e6, max=1e6)
+    trip: float = setting(5.0, doc="Trip threshold, deg.", min=-1e6, max=1e6)
+    activation_delay_s: float = setting(10.0, doc="Beyond the threshold this long before the level sets "
+                                        "(the drive needs time to follow a target step).", unit="s",
+                                        min=0.0, max=3600.0)
+    release_delay_s: float = setting(5.0, doc="Clear this long before the level clears.", unit="s",
+                                     min=0.0, max=3600.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,9 +118,7 @@ class SolarSettings:
         min=0.0,
         max=3600.0,
     )
-    error: AlarmSettings = field(
-        default_factory=_error_alarm, metadata={"doc": "Alarm on |tracking error| in deg.", "section": True}
-    )
+    error: TrackingErrorAlarmSettings = section(TrackingErrorAlarmSettings, "Alarm on |tracking error|, deg.")
 
 
 def parse_utc(text: str) -> float:

@@ -228,3 +228,12 @@ def _register() -> None:
 
 
 _register()
+
+
+def change_signature(p: ProfileReport) -> tuple[Any, ...]:
+    """What an on-change publisher compares: every alarm's level, latch and fault, level reached, tracker
+    mode, the rollover event count (quantities alone do not make a change)."""
+    return (tuple((n, int(a.level), a.latched, a.fault) for n, a in p.alarms),
+            None if p.leveling is None else (p.leveling.level_reached, p.leveling.state),
+            None if p.rollover is None else p.rollover.event_count,
+            None if p.solar is None else p.solar.mode)

@@ -18,6 +18,7 @@ docs/canopen.md).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import canopen
 from canopen.objectdictionary import (
@@ -32,6 +33,9 @@ from canopen.objectdictionary import (
     ODVariable,
 )
 
+from gatewayd.profiles.canopen_objects import ENUM_KEYS as PROFILE_ENUM_KEYS
+from gatewayd.profiles.canopen_objects import objects as profile_objects
+
 DEVICE_TYPE = 0x0004019A
 SAVE_SIGNATURE = 0x65766173  # "save", 's' in the least significant byte (CiA 301 1010h)
 LOAD_SIGNATURE = 0x64616F6C  # "load" (CiA 301 1011h)
@@ -40,6 +44,7 @@ RES = "resolution"  # scale marker: the value is in units of 6000h
 
 TYPE_NAMES = {INTEGER16: "INTEGER16", INTEGER32: "INTEGER32", UNSIGNED8: "UNSIGNED8",
               UNSIGNED16: "UNSIGNED16", UNSIGNED32: "UNSIGNED32", VISIBLE_STRING: "VISIBLE_STRING"}
+TYPES_BY_NAME = {v: k for k, v in TYPE_NAMES.items()}
 TYPE_BITS = {INTEGER16: 16, INTEGER32: 32, UNSIGNED8: 8, UNSIGNED16: 16, UNSIGNED32: 32}
 TYPE_RANGE = {INTEGER16: (-2**15, 2**15 - 1), INTEGER32: (-2**31, 2**31 - 1), UNSIGNED8: (0, 255),
               UNSIGNED16: (0, 65535), UNSIGNED32: (0, 2**32 - 1)}
@@ -244,6 +249,7 @@ OBJECTS: tuple[Obj, ...] = (
         Entry(3, "Alarm status", UNSIGNED8, "ro", 0, pdo=True, source="alarm",
               doc="bit 0 longitudinal, bit 1 lateral"),
     ), group="manufacturer"),
+    *profile_objects(Obj, Entry, _count, TYPES_BY_NAME),  # 2400h/2401h: [profiles] (docs/profiles.md)
     # --- CiA 410 device profile ------------------------------------------------------------------
     _var(0x6000, "Resolution", UNSIGNED16, "rw", 10, key="outputs.canopen.resolution",
          choices=(1, 10, 100, 1000),
@@ -255,9 +261,10 @@ OBJECTS: tuple[Obj, ...] = (
 )
 
 BY_INDEX: dict[int, Obj] = {o.index: o for o in OBJECTS}
-ENUM_KEYS: dict[str, tuple[str, ...]] = {  # raw value = position in the tuple
+ENUM_KEYS: dict[str, tuple[Any, ...]] = {  # raw value = position in the tuple
     "estimator.mode": ("static", "dynamic"),
     "slope.source": ("dual_plane", "pitch_roll"),
+    **PROFILE_ENUM_KEYS,
 }
 
 

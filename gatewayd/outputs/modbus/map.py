@@ -173,7 +173,7 @@ STATUS_BITS: tuple[tuple[int, str, str], ...] = (
     (2, "calibration_in_progress", "A calibration procedure is running."),
     (3, "calibration_invalid", "The stored calibration is invalid (angles not to be trusted)."),
     (4, "dynamic_mode", "Dynamic (gyro-fused) tilt; 0 = static tilt."),
-    (5, "alarm_active", "Any alarm active. Always 0 until alarms are implemented."),
+    (5, "alarm_active", "Any alarm at warn or trip ([profiles], input registers 10 and 200-)."),
     (6, "stale", "Output stale: no new sample within sensor.read_timeout_s."),
     (7, "settling", "Filter or estimator still settling after start or recovery."),
     (8, "saturated", "A raw axis hit full scale."),
@@ -206,7 +206,7 @@ def status_word(f: Frame) -> int:
         "calibration_in_progress": bool(flags & F.CALIBRATING) or state == "collecting",
         "calibration_invalid": bool(flags & F.CALIBRATION_INVALID) or state == "invalid",
         "dynamic_mode": r is not None and r.mode == "dynamic",
-        "alarm_active": False,  # the alarms issue has not landed: documented as always 0
+        "alarm_active": _profile(f) is not None and _profile(f).level >= 1,
         "stale": f.stale or bool(flags & F.STALE),
         "settling": bool(flags & F.SETTLING),
         "saturated": bool(flags & F.SATURATED),
@@ -214,6 +214,15 @@ def status_word(f: Frame) -> int:
         "writes_unlocked": f.unlocked,
     }
     return sum(1 << bit for bit, name, _ in STATUS_BITS if bits[name])
+
+
+def _profile(f: Frame) -> Any:
+    return None if f.result is None else getattr(f.result, "profile", None)
+
+
+def _pbits(f: Frame, level: int) -> int:
+    p = _profile(f)
+    return 0 if p is None else p.bits(level)
 
 
 def _res(attr: str) -> Callable[[Frame], Any]:
@@ -288,8 +297,8 @@ def _inputs() -> tuple[Register, ...]:
                  get=_cal_state, codes=CAL_STATES),
         Register(INPUT, 9, "calibration_quality", "enum", "Calibration quality.", get=_cal_quality,
                  codes=CAL_QUALITY),
-        Register(INPUT, 10, "alarm_states", "bits", "One bit per alarm. Always 0 until alarms are "
-                 "implemented.", get=lambda f: 0),
+        Register(INPUT, 10, "alarm_states", "bits", "One bit per alarm at warn or trip (bit order: input "
+                 "register 200's table in docs/modbus.md).", get=lambda f: _pbits(f, 1)),
         Register(INPUT, 11, "fault_count", "uint16", "Sensor fault episodes since start.",
                  get=lambda f: None if f.status is None else f.status.faults),
         Register(INPUT, 12, "mode", "enum", "Estimator mode of this result.",
@@ -345,6 +354,9 @@ def _inputs() -> tuple[Register, ...]:
     r.append(Register(INPUT, a, "sample_time", "uint32", "Sensor time of the sample, wraps at 2^32 ms.", "ms",
                       None, lambda f: None if f.result is None or not math.isfinite(f.result.t)
                       else int(f.result.t * 1000) % 2**32))
+    from gatewayd.profiles.modbus_block import profile_inputs
+
+    r += profile_inputs(Register, INPUT)
     return tuple(r)
 
 
@@ -361,6 +373,8 @@ COMMAND_CODES: tuple[tuple[int, str, str, Mapping[str, Any]], ...] = (
     (6, "start the runtime calibration", "calibration_start", {"method": "runtime"}),
     (7, "stop the calibration", "calibration_stop", {}),
     (8, "reset the calibration", "calibration_reset", {}),
+    (9, "release every latched alarm ([profiles])", "alarm_reset", {}),
+    (10, "clear the rollover event log and its latches", "rollover_clear", {}),
 )
 COMMANDS_BY_CODE = {c[0]: c for c in COMMAND_CODES}
 
@@ -425,7 +439,10 @@ def _holdings() -> tuple[Register, ...]:
         *_axis("slope.longitudinal", "longitudinal", 20),
         *_axis("slope.lateral", "lateral", 30),
     ]
-    # 40-49: alarm limits, reserved for the alarms issue (reads 0, writes exception 02)
+    # 40-49: alarm limits and profile inputs (gatewayd/profiles/modbus_block.py)
+    from gatewayd.profiles.modbus_block import profile_holdings
+
+    r += profile_holdings(Register, HOLDING, _cfg, _cfg_code)
     r += [
         Register(HOLDING, 50, "tcp_unit_id", "uint16", "Modbus TCP unit id (1-247). The server restarts "
                  "(connections close) after the reply.", get=_cfg(f"{m}.tcp.unit_id"),
@@ -447,7 +464,7 @@ def _holdings() -> tuple[Register, ...]:
 
 INPUT_REGISTERS: tuple[Register, ...] = _inputs()
 HOLDING_REGISTERS: tuple[Register, ...] = _holdings()
-RESERVED_HOLDING = (40, 49)  # alarm limits: reserved until alarms are implemented
+RESERVED_HOLDING = (40, 49)  # alarm limits and profile inputs (historical name: no longer reserved)
 
 
 def _layout(regs: tuple[Register, ...]) -> tuple[int, dict[int, Register]]:
@@ -583,8 +600,9 @@ def render_markdown() -> str:
         "|---|---|---|---|",
         *[f"| {b} | 0x{1 << b:04X} | {n} | {d} |" for b, n, d in STATUS_BITS],
         "",
-        "Bits 11-15 are reserved (0). \"Any alarm active\" (bit 5) and input register 10 stay 0 until "
-        "the alarms feature lands; the holding registers 40-49 are reserved for its limits.",
+        "Bits 11-15 are reserved (0). \"Any alarm active\" (bit 5), input register 10 (warn-or-trip "
+        "bits) and the block from input register 200 come from `[profiles]` (docs/profiles.md); "
+        "holding registers 40-49 set alarm limits and profile inputs.",
         "",
         "## Input registers (FC 04)",
         "",
@@ -597,7 +615,7 @@ def render_markdown() -> str:
         *_md_table(HOLDING_REGISTERS),
         "",
         f"The holding table is {HOLDING_SIZE} registers long (0-{HOLDING_SIZE - 1}); "
-        f"{RESERVED_HOLDING[0]}-{RESERVED_HOLDING[1]} are reserved for alarm limits.",
+        f"{RESERVED_HOLDING[0]}-{RESERVED_HOLDING[1]} hold alarm limits and profile inputs.",
         "",
         "## Commands (holding register 1)",
         "",
