@@ -48,7 +48,8 @@ def test_the_fixed_core_never_moves() -> None:
         (0, "valid"), (1, "sensor_fault"), (2, "calibration_in_progress"), (3, "calibration_invalid"),
         (4, "dynamic_mode"), (5, "alarm_active"), (6, "stale")]
     assert M.BY_NAME[(M.INPUT, "pitch")].resolution == 0.01
-    assert M.INPUT_SIZE == 283 and M.HOLDING_SIZE == 56  # 148-282: the profiles block (additive)
+    # additive: input 148-282 the profiles block, holding 56-39999 reserved, 40000-40121 SunSpec 1 + 601
+    assert M.INPUT_SIZE == 283 and M.HOLDING_SIZE == 40122
     assert M.BY_NAME[(M.INPUT, "pitch")].plc == 30002 and M.BY_NAME[(M.HOLDING, "unlock")].plc == 40001
 
 

@@ -377,6 +377,14 @@ activation_delay_s = 0.0
         # one result per read: the three agree exactly (float32); 1 deg west of -55, noise 0.01 deg
         assert err == pytest.approx(rot - target, abs=1e-4) and target == pytest.approx(-55.0, abs=1e-4)
         assert err == pytest.approx(1.0, abs=0.05) and regs[12] == 1  # tracking
+        # SunSpec (holding 40000-40121, big-endian): "SunS", model 1 (66), model 601 (48) with one tracker,
+        # ElTrgt/ElPos in 0.001 deg (Dgr_SF -3), azimuth unimplemented, end marker
+        ss = (await mb.read_holding_registers(40000, count=122, device_id=1)).registers
+        assert ss[0:4] == [0x5375, 0x6E53, 1, 66] and ss[70:72] == [601, 48] and ss[120:122] == [0xFFFF, 0]
+        assert ss[80] == 2 and ss[96] == (-3) & 0xFFFF and ss[97] == 1  # horizontal, SF, N
+        s32 = [struct.unpack(">i", struct.pack(">HH", *ss[i:i + 2]))[0] for i in (106, 108, 110)]
+        assert s32[0] == -55000 and s32[1] == -(2**31) and abs(s32[2] - (-54000)) <= 50  # 0.05 deg
+        assert bytes(b for w in ss[81:85] for b in w.to_bytes(2, "big")) == b"20260621"
         await wait_for(lambda: col.results[-1].t > 12.5, 10.0, "past the limit")
         rows = [r.profile.solar for r in col.results if r.profile is not None and r.valid]
         modes = [s.mode for s in rows]

@@ -33,7 +33,8 @@ if TYPE_CHECKING:
 INPUT = "input"  # FC 04
 HOLDING = "holding"  # FC 03 read, FC 06 / FC 16 write
 
-WIDTH = {"bits": 1, "enum": 1, "bool": 1, "uint16": 1, "int16": 1, "uint32": 2, "int32": 2, "float32": 2}
+WIDTH = {"bits": 1, "enum": 1, "bool": 1, "uint16": 1, "int16": 1, "uint32": 2, "int32": 2, "float32": 2,
+         "string3": 3, "string5": 5, "string8": 8, "string16": 16}  # strings: SunSpec, ASCII, NUL-padded
 SENTINEL = {"int16": 0x8000, "uint16": 0xFFFF, "enum": 0xFFFF, "int32": 0x8000_0000, "uint32": 0xFFFF_FFFF}
 LIMITS = {"int16": (-32767, 32767), "uint16": (0, 65534), "enum": (0, 65534), "bool": (0, 1),
           "bits": (0, 65535), "int32": (-(2**31) + 1, 2**31 - 1), "uint32": (0, 2**32 - 2)}
@@ -106,6 +107,10 @@ def _finite(v: Any) -> bool:
 def encode_value(reg: Register, value: Any, word_order: str = "big") -> list[int]:
     """The register words of one value (sentinel for None/NaN, saturated to the type's range)."""
     t = reg.type
+    if t.startswith("string"):
+        raw_text = ("" if value is None else str(value)).encode("ascii", "replace")[:2 * reg.width]
+        b = raw_text.ljust(2 * reg.width, b"\0")
+        return [int.from_bytes(b[i:i + 2], "big") for i in range(0, len(b), 2)]
     if t == "float32":
         v = math.nan if value is None else float(value)
         try:
@@ -440,9 +445,10 @@ def _holdings() -> tuple[Register, ...]:
         *_axis("slope.lateral", "lateral", 30),
     ]
     # 40-49: alarm limits and profile inputs (gatewayd/profiles/modbus_block.py)
-    from gatewayd.profiles.modbus_block import profile_holdings
+    from gatewayd.profiles.modbus_block import profile_holdings, sunspec_holdings
 
     r += profile_holdings(Register, HOLDING, _cfg, _cfg_code)
+    r += sunspec_holdings(Register, HOLDING, _cfg)  # 40000-40121: SunSpec 1 + 601 (read-only)
     r += [
         Register(HOLDING, 50, "tcp_unit_id", "uint16", "Modbus TCP unit id (1-247). The server restarts "
                  "(connections close) after the reply.", get=_cfg(f"{m}.tcp.unit_id"),
@@ -489,7 +495,8 @@ def encode_table(regs: tuple[Register, ...], size: int, frame: Frame, word_order
     for reg in regs:
         if reg.get is None:
             continue
-        out[reg.address:reg.address + reg.width] = encode_value(reg, reg.get(frame), word_order)
+        wo = "big" if reg.name.startswith("sunspec_") else word_order  # SunSpec is big-endian, always
+        out[reg.address:reg.address + reg.width] = encode_value(reg, reg.get(frame), wo)
     return out
 
 
