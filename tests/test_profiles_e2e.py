@@ -69,6 +69,7 @@ def scenario_bus(scenario: Any) -> Any:
 
 def base_config(state: Path, modbus_port: int, zenoh_port: int, channel: str, speed: float, extra: str,
                 chip: str = "iis2iclx", odr: int = 104) -> str:
+    """Every output on loopback; Modbus writes and zenoh commands on (the tests write over both)."""
     return f"""
 [gateway]
 state_dir = "{state}"
@@ -89,6 +90,7 @@ port = {modbus_port}
 [outputs.zenoh]
 listen = ["tcp/127.0.0.1:{zenoh_port}"]
 rate_hz = 20
+commands = true
 [outputs.canopen]
 enabled = true
 channel = "{channel}"
@@ -145,10 +147,12 @@ class Subscriber:
         self.sub = self.session.declare_subscriber(
             "gatewayd/gw1/tilt0/alarm", lambda s: self.alarms.append(json.loads(bytes(s.payload.to_bytes()))))
 
-    def get(self, key: str) -> Any:
-        replies = list(self.session.get(key, timeout=3.0))
-        ok = [r.ok for r in replies if r.ok is not None]
-        return json.loads(bytes(ok[0].payload.to_bytes())) if ok else None
+    def get(self, key: str, payload: bytes | None = None) -> Any:
+        replies = list(self.session.get(key, payload=payload, timeout=3.0))
+        assert len(replies) == 1, (key, len(replies))
+        r = replies[0]
+        return (True, json.loads(bytes(r.ok.payload.to_bytes()))) if r.ok is not None else \
+            (False, json.loads(bytes(r.err.payload.to_bytes())))
 
     def close(self) -> None:
         self.sub.undeclare()
@@ -219,8 +223,8 @@ latched = true
                        "zenoh TRIP")
         levels = [(a["t"], a["alarms"]["rollover"]["level"]) for a in sub.alarms]
         assert all(lv != "TRIP" for tt, lv in levels if tt < 5.0)
-        q = await asyncio.to_thread(sub.get, "gatewayd/gw1/tilt0/alarm")
-        assert q["rollover"]["event_count"] == 1 and q["rollover"]["alarm"]["latched"] in (False, True)
+        ok, q = await asyncio.to_thread(sub.get, "gatewayd/gw1/tilt0/alarm")
+        assert ok and q["rollover"]["event_count"] == 1 and q["rollover"]["alarm"]["latched"] in (False, True)
         # the event log in the state directory, and over zenoh's command queryable... via the command layer
         ev = json.loads((tmp_path / EVENTS_FILE).read_text())["events"]
         assert len(ev) == 1 and ev[0]["lateral_deg"] > 24.0
@@ -231,6 +235,17 @@ latched = true
         assert not (await mb.write_register(1, 10, device_id=1)).isError()
         await wait_for(lambda: json.loads((tmp_path / EVENTS_FILE).read_text())["events"] == [], 2.0,
                        "log cleared")
+        # thresholds over zenoh (outputs.zenoh.commands = true): validated like the file
+        cmd = "gatewayd/gw1/tilt0/cmd/alarm_set"
+        ok, body = await asyncio.to_thread(sub.get, cmd, b'{"alarm": "rollover", "warn": 45.0, "trip": 25.0}')
+        assert ok, body
+        await wait_for(lambda: d.config.profiles.rollover.margin.trip == 25.0, 2.0, "zenoh write applied")
+        # margin alarms point down: a trip above warn is refused, naming the key; nothing changes
+        ok, body = await asyncio.to_thread(sub.get, cmd, b'{"alarm": "rollover", "warn": 10.0, "trip": 30.0}')
+        assert not ok and "profiles.rollover.margin.trip" in json.dumps(body), body
+        assert d.config.profiles.rollover.margin.warn == 45.0
+        # the write kept the alarm's state: still tripped (latch released above, margin still < 25 %)
+        assert d.profiles.rollover.alarm.level == 2
     finally:
         mb.close()
         master.close()
