@@ -229,3 +229,78 @@ def test_solar_tracker_modes_and_sign() -> None:
     assert rep.mode == "wind_stow" and rep.target_deg == 30.0
     tr.reconfigure(replace(s, clock_start_utc="2026-06-21T08:00:00Z"))  # 01:00 MST: night
     assert tr.update(0.0, 0.0, 0.0).mode == "night"
+
+
+def test_roll_rate_from_the_gyro_in_dynamic_mode() -> None:
+    """ISM330DHCX through the chip emulator, the driver, the EKF and the stage: a 20 deg roll in 2 s."""
+    from gatewayd.config.load import apply_overrides
+    from gatewayd.config.schema import Config
+    from gatewayd.emulator import make_emulated_bus
+    from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature
+    from gatewayd.emulator.physics import ErrorModel, SensorPhysics
+    from gatewayd.pipeline import Pipeline
+    from gatewayd.profiles.stage import ProfileStage
+    from gatewayd.sensors.clock import ManualClock
+    from gatewayd.sensors.open import make_driver
+
+    cfg = apply_overrides(
+        Config(),
+        {
+            "sensor.chip": "ism330dhcx",
+            "sensor.odr_hz": 104.0,
+            "estimator.mode": "dynamic",
+            "sensor.emulator.errors": "ideal",
+            "profiles.rollover.enabled": True,
+            "profiles.rollover.rate_filter_hz": 5.0,
+        },
+        "<test>",
+    )
+    traj = PoseTrajectory.from_angles([0.0, 4.0, 6.0, 30.0], [0.0] * 4, [0.0, 0.0, 20.0, 20.0])
+    clock = ManualClock()
+    phys = SensorPhysics(
+        WithTemperature(traj, ConstantTemperature(25.0)),
+        ErrorModel.from_name("ideal", cfg.sensor.chip, 1),
+        seed=1,
+    )
+    drv = make_driver(cfg.sensor, make_emulated_bus(cfg.sensor, clock, phys), clock)
+    pipe, stage = Pipeline(cfg, drv.open()), ProfileStage(cfg.profiles, None, cfg.slope)
+    t, rate, lat, acc = [], [], [], []
+    for _ in range(80):
+        clock.advance(0.1)
+        for p in stage.update(pipe.update(drv.read_batch())).profile or ():
+            t.append(p.t)
+            rate.append(p.rollover.roll_rate_dps)
+            lat.append(p.rollover.lateral_deg)
+            acc.append(p.rollover.lateral_accel_g)
+    drv.close()
+    t, rate, lat = np.array(t), np.array(rate), np.array(lat)
+
+    def roll_true(tt: np.ndarray) -> np.ndarray:  # the quintic ease of the keyframes, 20 deg over 4-6 s
+        u = np.clip((tt - 4.0) / 2.0, 0.0, 1.0)
+        return 20.0 * u**3 * (10 - 15 * u + 6 * u * u)
+
+    # the sensor's time base starts when the driver opened the chip, the scenario's at clock 0: find
+    # the offset from the angles themselves (1 ms grid), then compare rates on the same time base
+    move = (t > 3.5) & (t < 6.5)
+    offsets = np.arange(-0.1, 0.1, 0.001)
+    delta = offsets[np.argmin([np.mean((lat[move] - roll_true(t[move] + d)) ** 2) for d in offsets])]
+    tt = t + delta
+    u = np.clip((tt - 4.0) / 2.0, 0.0, 1.0)
+    true_rate = 10.0 * 30.0 * u**2 * (1 - u) ** 2  # peak 18.75 dps at 5 s
+    filt = np.zeros_like(true_rate)  # the stage's first-order 5 Hz low-pass (time constant 32 ms)
+    for i in range(1, len(t)):
+        a = 1 - math.exp(-2 * math.pi * 5.0 * (t[i] - t[i - 1]))
+        filt[i] = filt[i - 1] + a * (true_rate[i] - filt[i - 1])
+    sel = t > 2.0  # after the EKF settled
+    assert abs(delta) < 0.1 and np.nanmax(rate[sel]) == pytest.approx(18.75 * 0.99, abs=0.3)
+    # bound: the backward difference (half a sample, 4.8 ms = 0.13 dps at the steepest 27 dps/s) plus
+    # derivative noise (0.02 dps at rest, benchmarks/profiles.py) and the EKF's own lag
+    err = np.abs(rate[sel] - filt[sel])
+    assert err.max() < 0.3, err.max()
+    # the rate integrates to the 20 deg turn
+    dt = np.diff(t[sel])
+    assert float(np.sum(rate[sel][1:] * dt)) == pytest.approx(20.0, abs=0.05)
+    # at rest afterwards: lateral load angle 20 deg, no lateral acceleration
+    rest = t > 7.0
+    assert np.mean(np.array(lat)[rest]) == pytest.approx(20.0, abs=0.05)
+    assert np.max(np.abs(np.array(acc)[rest])) < 0.005
