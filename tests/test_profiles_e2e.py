@@ -1,6 +1,7 @@
 """Profiles end to end: emulator scenarios through the chip model, the real driver and the daemon,
 read back over Modbus TCP (pymodbus client), CANopen (a canopen master on a python-can virtual bus)
-and zenoh (a real session on an explicit loopback endpoint, scouting off)."""
+and zenoh (`gatewayd zenoh sub/get/cmd` in separate processes, explicit loopback endpoint, scouting
+off)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ import asyncio
 import json
 import math
 import struct
+import subprocess
+import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -17,7 +21,7 @@ import numpy as np
 import pytest
 from canopen_master import Master
 from pymodbus.client import AsyncModbusTcpClient
-from zenoh_procs import free_port, open_session
+from zenoh_procs import free_port
 
 from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
@@ -138,33 +142,41 @@ def channel() -> Any:
     assert can_bus.wait_closed("virtual", ch, 2.0)
 
 
-class Subscriber:
-    """A zenoh session connected to the daemon's endpoint, recording the alarm key."""
+class Zenoh:
+    """`gatewayd zenoh` in separate processes (a real session each, explicit endpoint, scouting off):
+    one subscriber on the alarm key for the whole test, and one process per query or command."""
 
     def __init__(self, port: int) -> None:
-        self.session = open_session("peer", connect=(f"tcp/127.0.0.1:{port}",))
+        self.base = [sys.executable, "-m", "gatewayd", "zenoh", "--mode", "peer", "--connect",
+                     f"tcp/127.0.0.1:{port}", "--timeout", "3"]
         self.alarms: list[dict[str, Any]] = []
-        self.sub = self.session.declare_subscriber(
-            "gatewayd/gw1/tilt0/alarm", lambda s: self.alarms.append(json.loads(bytes(s.payload.to_bytes()))))
+        self.proc = subprocess.Popen([*self.base, "sub", "gatewayd/gw1/tilt0/alarm"], stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True)
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
 
-    def get(self, key: str, payload: bytes | None = None) -> Any:
-        replies = list(self.session.get(key, payload=payload, timeout=3.0))
-        assert len(replies) == 1, (key, len(replies))
-        r = replies[0]
-        return (True, json.loads(bytes(r.ok.payload.to_bytes()))) if r.ok is not None else \
-            (False, json.loads(bytes(r.err.payload.to_bytes())))
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.alarms.append(json.loads(line)["value"])
+
+    def run(self, *args: str) -> tuple[bool, Any]:
+        out = subprocess.run([*self.base, *args], capture_output=True, text=True, timeout=15)
+        line = json.loads(out.stdout.splitlines()[0])
+        return ("value" in line, line.get("value", line.get("error")))
 
     def close(self) -> None:
-        self.sub.undeclare()
-        self.session.close()
+        self.proc.terminate()
+        self.proc.wait(timeout=5)
 
 
 # --- rollover: a vehicle on a side slope, a bump that must not trip, a sustained slope that must ------
 
 def side_slope_drive() -> PoseTrajectory:
-    # 10 deg side slope; at 3.0 s a bump throws it to 27 deg for ~0.15 s (above the 24 deg trip angle
-    # for < 0.3 s, shorter than the 0.5 s persistence); from 5 s the slope steepens to a sustained 25 deg
-    times = [0.0, 3.0, 3.1, 3.2, 3.3, 5.0, 5.5, 60.0]
+    # 10 deg side slope; at 8.0 s a bump throws it to 27 deg for ~0.15 s (above the 24 deg trip angle
+    # for < 0.3 s, shorter than the 0.5 s persistence); from 10 s the slope steepens to a sustained 25 deg
+    # (the lead-in gives the zenoh subscriber process time to connect before the bump)
+    times = [0.0, 8.0, 8.1, 8.2, 8.3, 10.0, 10.5, 60.0]
     roll = [10.0, 10.0, 27.0, 27.0, 10.0, 10.0, 25.0, 25.0]
     return PoseTrajectory.from_angles(times, [2.0] * len(times), roll)
 
@@ -185,22 +197,25 @@ latched = true
 """
     text = base_config(tmp_path, mport, zport, channel, 4.0, extra)
     d, task, col = await run_daemon(text, side_slope_drive())
-    sub = Subscriber(zport)
+    zen = Zenoh(zport)
     master = Master("virtual", channel, NODE, EDS)
     mb = AsyncModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
     try:
         await mb.connect()
-        await wait_for(lambda: col.results and col.results[-1].t > 7.5, 10.0, "7.5 s of the drive")
+        # the subscriber is up (it got the first periodic alarm report) before the bump at 8 s
+        await wait_for(lambda: zen.alarms, 8.0, "the zenoh subscriber's first alarm report")
+        assert zen.alarms[0]["t"] < 8.0, "zenoh subscriber connected too late to see the bump"
+        await wait_for(lambda: col.results and col.results[-1].t > 12.5, 10.0, "12.5 s of the drive")
         rows = [r for r in col.results if r.profile is not None and r.valid]
         lat = np.array([r.slope_lat_deg for r in rows])
         t = np.array([r.t for r in rows])
         level = np.array([int(r.profile.alarm("rollover").level) for r in rows])
         # the bump reached 27 deg (margin 10 %) but did not trip
-        assert lat[(t > 3.0) & (t < 3.4)].max() > 26.0
-        assert not (level[t < 5.0] == 2).any()
+        assert lat[(t > 8.0) & (t < 8.4)].max() > 26.0
+        assert not (level[t < 10.0] == 2).any()
         # the sustained slope trips once the margin has been below 20 % (lateral load > 24 deg) for 0.5 s:
         # the trip comes 0.5 s (+ one sample) after the first sample beyond 24 deg
-        first_beyond = t[(t > 5.0) & (np.abs(lat) >= 24.0)][0]
+        first_beyond = t[(t > 10.0) & (np.abs(lat) >= 24.0)][0]
         first_trip = t[level == 2][0]
         assert first_trip - first_beyond == pytest.approx(0.5, abs=1.5 / 104)
         # Modbus: status bit 5, trip bits (bit 6 = rollover), margin float, one event
@@ -218,12 +233,14 @@ latched = true
         assert trip_bits == 1 << 6 and abs(margin10 - 10 * 100 * (1 - 25 / 30)) <= 5
         emcy = [dat for _, i, dat in master.frames()["frames"] if i == 0x80 + NODE]
         assert any(le(dat[:4]) == 0x5030 for dat in emcy), emcy
-        # zenoh: the alarm key went OK -> WARN -> TRIP and never TRIP before 5 s; the query answers too
-        await wait_for(lambda: any(a["alarms"]["rollover"]["level"] == "TRIP" for a in sub.alarms), 3.0,
+        # zenoh: the alarm key reached TRIP, never before 10 s (the 0.2 s bump is shorter than the 0.5 s
+        # persistence of warn and trip alike); the query answers the latest report
+        await wait_for(lambda: any(a["alarms"]["rollover"]["level"] == "TRIP" for a in zen.alarms), 3.0,
                        "zenoh TRIP")
-        levels = [(a["t"], a["alarms"]["rollover"]["level"]) for a in sub.alarms]
-        assert all(lv != "TRIP" for tt, lv in levels if tt < 5.0)
-        ok, q = await asyncio.to_thread(sub.get, "gatewayd/gw1/tilt0/alarm")
+        levels = [(a["t"], a["alarms"]["rollover"]["level"]) for a in zen.alarms]
+        assert all(lv != "TRIP" for tt, lv in levels if tt < 10.0)
+        assert [lv for _, lv in levels][-1] == "TRIP" and levels[0][1] == "OK"
+        ok, q = await asyncio.to_thread(zen.run, "get", "gatewayd/gw1/tilt0/alarm")
         assert ok and q["rollover"]["event_count"] == 1 and q["rollover"]["alarm"]["latched"] in (False, True)
         # the event log in the state directory, and over zenoh's command queryable... via the command layer
         ev = json.loads((tmp_path / EVENTS_FILE).read_text())["events"]
@@ -236,12 +253,12 @@ latched = true
         await wait_for(lambda: json.loads((tmp_path / EVENTS_FILE).read_text())["events"] == [], 2.0,
                        "log cleared")
         # thresholds over zenoh (outputs.zenoh.commands = true): validated like the file
-        cmd = "gatewayd/gw1/tilt0/cmd/alarm_set"
-        ok, body = await asyncio.to_thread(sub.get, cmd, b'{"alarm": "rollover", "warn": 45.0, "trip": 25.0}')
+        cmd = ("cmd", "gatewayd/gw1/tilt0", "alarm_set", "alarm=rollover")
+        ok, body = await asyncio.to_thread(zen.run, *cmd, "warn=45.0", "trip=25.0")
         assert ok, body
         await wait_for(lambda: d.config.profiles.rollover.margin.trip == 25.0, 2.0, "zenoh write applied")
         # margin alarms point down: a trip above warn is refused, naming the key; nothing changes
-        ok, body = await asyncio.to_thread(sub.get, cmd, b'{"alarm": "rollover", "warn": 10.0, "trip": 30.0}')
+        ok, body = await asyncio.to_thread(zen.run, *cmd, "warn=10.0", "trip=30.0")
         assert not ok and "profiles.rollover.margin.trip" in json.dumps(body), body
         assert d.config.profiles.rollover.margin.warn == 45.0
         # the write kept the alarm's state: still tripped (latch released above, margin still < 25 %)
@@ -249,7 +266,7 @@ latched = true
     finally:
         mb.close()
         master.close()
-        sub.close()
+        zen.close()
         await stop_daemon(d, task)
 
 
@@ -381,7 +398,7 @@ activation_delay_s = 0.0
 """
     d, task, col = await run_daemon(base_config(tmp_path, mport, zport, channel, 8.0, extra, odr=52),
                                     tracker_truth(1.0))
-    sub = Subscriber(zport)
+    zen = Zenoh(zport)
     mb = AsyncModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
     try:
         await mb.connect()
@@ -431,10 +448,10 @@ activation_delay_s = 0.0
         regs = (await mb.read_input_registers(270, count=13, device_id=1)).registers
         assert regs[12] == 3 and f32(regs[2:4]) == 0.0  # stow angle 0
         # the tracker is far from flat now: the tracking error alarm trips, seen on zenoh
-        await wait_for(lambda: any(a["alarms"]["tracking_error"]["level"] == "TRIP" for a in sub.alarms), 3.0,
+        await wait_for(lambda: any(a["alarms"]["tracking_error"]["level"] == "TRIP" for a in zen.alarms), 5.0,
                        "zenoh tracking error trip")
-        assert sub.alarms[-1]["solar"]["mode"] == "wind_stow"
+        assert zen.alarms[-1]["solar"]["mode"] == "wind_stow"
     finally:
         mb.close()
-        sub.close()
+        zen.close()
         await stop_daemon(d, task)
