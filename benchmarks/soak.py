@@ -240,6 +240,11 @@ async def soak(seconds: float, seed: int = 1, tmp: Path | None = None) -> dict[s
         "tasks_start": series[0]["tasks"], "tasks_end": series[-1]["tasks"],
         "tasks_max": max(s["tasks"] for s in series),
         "threads_start": series[0]["threads"], "threads_end": series[-1]["threads"],
+        # a leak raises the floor; a short-lived task (a reload, a recovery) caught in one sample does not
+        "tasks_floor_first_third": min(s["tasks"] for s in first),
+        "tasks_floor_last_third": min(s["tasks"] for s in last),
+        "threads_floor_first_third": min(s["threads"] for s in first),
+        "threads_floor_last_third": min(s["threads"] for s in last),
         "clients": {"modbus_ok": clients.modbus_ok, "modbus_err": clients.modbus_err,
                     "zenoh_samples": clients.zenoh, "can_frames": clients.can},
         "jsonlines": samples, "series": series,
