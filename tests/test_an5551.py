@@ -144,7 +144,8 @@ def test_eq13_iis2iclx_example() -> None:
 
 def test_noise_density_agrees_with_emulator_error_model() -> None:
     # the estimator's error model and the emulator's noise must use the same figure per chip
-    errors = pytest.importorskip("gatewayd.emulator.errors")
+    from gatewayd.emulator import errors
+
     for chip, density in A.NOISE_DENSITY_G_PER_SQRT_HZ.items():
         assert errors.SPECS[chip]["accel.noise_density_ug"].value * 1e-6 == pytest.approx(density)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from gatewayd.estimators.dynamic import DynamicTilt
 from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
@@ -182,7 +181,7 @@ def test_gyro_saturation_is_flagged_and_recovered():
 
 
 def test_vibration_scenario_from_emulator_physics():
-    motion = pytest.importorskip("gatewayd.emulator.motion")
+    from gatewayd.emulator import motion
     from gatewayd.emulator.errors import ErrorModel
     from gatewayd.emulator.physics import SensorPhysics
 
