@@ -978,8 +978,13 @@ def _pipeline_changes(old: Config, new: Config) -> list[str]:
 
 
 def check_state_dir(path: str) -> bool:
-    """Log (and carry on) if the state directory is missing or not writable; nothing needs it yet."""
+    """Create the state directory if it is missing (systemd's StateDirectory= does it for the unit; a
+    hand-started daemon does it here); log and carry on without saved state if that is not possible."""
     p = Path(path)
+    if not p.exists():
+        with contextlib.suppress(OSError):
+            p.mkdir(mode=0o750, parents=True)
+            log.info("state directory %s (gateway.state_dir) created", path)
     if p.is_dir() and os.access(p, os.W_OK | os.X_OK):
         return True
     why = "does not exist" if not p.exists() else \

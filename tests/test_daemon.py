@@ -444,3 +444,15 @@ async def test_watchdog_pings_only_while_samples_are_fresh(tmp_path: Path) -> No
         assert await stop(d, task) == 0
     finally:
         sd.close()
+
+
+def test_state_dir_is_created_or_reported(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from gatewayd.daemon import check_state_dir
+
+    target = tmp_path / "var" / "lib" / "gatewayd"
+    assert check_state_dir(str(target)) and target.is_dir()  # a hand-started daemon makes its own
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with caplog.at_level(logging.WARNING, logger="gatewayd.daemon"):
+        assert not check_state_dir(str(blocker / "state"))  # cannot exist under a regular file
+    assert any("continuing without saved state" in r.getMessage() for r in caplog.records)
