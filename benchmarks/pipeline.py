@@ -115,14 +115,42 @@ class _KeepBus:
         return sum(b.busy_s for b in self.buses)
 
 
-async def _run_daemon(seconds: float, rate_hz: float, watermark: int) -> dict[str, Any]:
-    from gatewayd.config.schema import Config, JsonLinesSettings, OutputsSettings
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _outputs(which: str, rate_hz: float) -> Any:
+    """``jsonlines``: JSON lines alone (the foundation's target); ``all``: every output of the embedded
+    default (Modbus TCP, zenoh, CANopen, J1939 on a virtual channel) on free loopback ports."""
+    from gatewayd.config.load import apply_overrides
+    from gatewayd.config.schema import Config, JsonLinesSettings
+    from gatewayd.outputs import REGISTRY
+
+    jsonlines = JsonLinesSettings(path=os.devnull, rate_hz=rate_hz)
+    outputs = dataclasses.replace(Config().outputs, jsonlines=jsonlines)
+    if which == "jsonlines":
+        return dataclasses.replace(outputs, **{n: dataclasses.replace(getattr(outputs, n), enabled=False)
+                                               for n in REGISTRY if n != "jsonlines"})
+    cfg = apply_overrides(dataclasses.replace(Config(), outputs=outputs), {
+        "outputs.modbus.tcp.port": _free_port(),
+        "outputs.zenoh.listen": [f"tcp/127.0.0.1:{_free_port()}"],
+        "outputs.canopen.channel": f"bench-{os.getpid()}", "outputs.j1939.channel": f"bench-{os.getpid()}",
+    }, source="benchmark")
+    return cfg.outputs
+
+
+async def _run_daemon(seconds: float, rate_hz: float, watermark: int, which: str = "jsonlines"
+                      ) -> dict[str, Any]:
+    from gatewayd.config.schema import Config
     from gatewayd.daemon import Daemon
     from gatewayd.systemd import Notifier
 
     config = dataclasses.replace(
-        Config(), sensor=sensor_settings(speed=1.0, watermark=watermark),
-        outputs=OutputsSettings(jsonlines=JsonLinesSettings(path=os.devnull, rate_hz=rate_hz)))
+        Config(), sensor=sensor_settings(speed=1.0, watermark=watermark), outputs=_outputs(which, rate_hz))
     keep = _KeepBus()
     daemon = Daemon(config, None, notifier=Notifier(env={}), open_bus=keep)
     task = asyncio.create_task(daemon.run(install_signals=False))
@@ -139,6 +167,7 @@ async def _run_daemon(seconds: float, rate_hz: float, watermark: int) -> dict[st
     rc = await asyncio.wait_for(task, 10.0)
     daemon_cpu = cpu - busy
     return {
+        "outputs": [r.name for r in daemon.runners],
         "rate_hz": rate_hz,
         "fifo_watermark": watermark,
         "wall_s": wall,
@@ -159,11 +188,12 @@ async def _run_daemon(seconds: float, rate_hz: float, watermark: int) -> dict[st
     }
 
 
-def bench_cpu(seconds: float, rate_hz: float, watermark: int = 16) -> dict[str, Any]:
+def bench_cpu(seconds: float, rate_hz: float, watermark: int = 16, which: str = "jsonlines"
+              ) -> dict[str, Any]:
     import logging
 
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
-    return asyncio.run(_run_daemon(seconds, rate_hz, watermark))
+    return asyncio.run(_run_daemon(seconds, rate_hz, watermark, which))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -177,13 +207,15 @@ def main(argv: list[str] | None = None) -> int:
     thr = bench_throughput(bursts=30 if args.quick else 300)
     cpu_default = bench_cpu(seconds, rate_hz=10.0)
     cpu_every = bench_cpu(seconds / 2, rate_hz=0.0)
+    cpu_all = bench_cpu(seconds / 2, rate_hz=10.0, which="all")
     out = {
         "benchmark": "pipeline",
         "python": sys.version.split()[0],
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "cpus": os.cpu_count(),
         "throughput": thr,
-        "cpu_share": {"jsonlines_10hz": cpu_default, "jsonlines_every_sample": cpu_every},
+        "cpu_share": {"jsonlines_10hz": cpu_default, "jsonlines_every_sample": cpu_every,
+                      "all_default_outputs": cpu_all},
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(out, indent=2) + "\n")
@@ -198,11 +230,14 @@ def main(argv: list[str] | None = None) -> int:
           "(emulator not counted above)")
     print()
     print(f"Daemon CPU share, IIS2ICLX {ODR_HZ:g} Hz in real time, watermark 16, % of one core")
-    print(f"  {'output':<22} {'wall s':>6} {'process':>8} {'emulator':>9} {'daemon':>7} {'us/sample':>9} "
+    print(f"  {'outputs':<22} {'wall s':>6} {'process':>8} {'emulator':>9} {'daemon':>7} {'us/sample':>9} "
           f"{'samples/s':>9} {'lines/s':>7}")
-    for name, r in (("jsonlines 10 Hz", cpu_default), ("jsonlines every sample", cpu_every)):
+    for name, r in (("jsonlines 10 Hz", cpu_default), ("jsonlines every sample", cpu_every),
+                    ("all default outputs", cpu_all)):
         share = r["daemon_cpu_pct"] / CPU_TARGET_PCT
         verdict = ("OK" if r["meets_target"] else "MISSED") + f" ({share:.2f} of budget)"
+        if name == "all default outputs":
+            verdict = f"(reported; {share:.2f} of the JSON-lines budget)"
         print(f"  {name:<22} {r['wall_s']:>6.1f} {r['process_cpu_pct']:>7.2f}% "
               f"{r['emulator_cpu_pct']:>8.2f}% {r['daemon_cpu_pct']:>6.2f}% "
               f"{r['daemon_cpu_us_per_sample']:>9.1f} {r['samples_per_s']:>9.1f} {r['lines_per_s']:>7.1f}  "

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -26,8 +25,6 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-# benchmarks/can.py would shadow python-can when this runs as a script from benchmarks/
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
 RESULTS = HERE / "results" / "profiles.json"
 
 

@@ -16,7 +16,7 @@ JSON lines off) publishing on zenoh in peer mode on a free loopback port; this p
 - **CPU of the zenoh output**: process CPU (utime+stime from /proc) of the same daemon with zenoh on
   minus with zenoh off, per wall second, in % of one core.
 
-Run: ``python benchmarks/zenoh.py [--seconds N] [--quick]``; writes benchmarks/results/zenoh.json.
+Run: ``python benchmarks/zenoh_latency.py [--seconds N] [--quick]``; writes benchmarks/results/zenoh.json.
 """
 
 from __future__ import annotations

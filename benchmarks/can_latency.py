@@ -1,6 +1,6 @@
 """CAN output latency and CPU: time from a result's timestamp to its TPDO on the bus, and CPU used.
 
-    python benchmarks/can.py [--seconds 5]
+    python benchmarks/can_latency.py [--seconds 5]
 
 The CANopen device (the real `CanOpenDevice`, as the daemon runs it) sits on a python-can
 `virtual` bus; an asyncio task hands it results at 100 Hz and 1 kHz, the way the daemon's output
@@ -17,15 +17,7 @@ CPU: process CPU time per wall second with the device minus the same feeder with
 with J1939 SSI2 at 10 ms on the same bus.
 """
 
-# ruff: noqa: E402  (sys.path is fixed before the imports, see below)
 from __future__ import annotations
-
-import sys
-from pathlib import Path
-
-# run as `python benchmarks/can.py`, this file's directory comes first on sys.path and its name
-# would shadow python-can's `can` package
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import argparse
 import asyncio
@@ -35,6 +27,7 @@ import statistics
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import can
 
