@@ -208,6 +208,29 @@ async def test_pymodbus_and_mbpoll_read_the_pose(tmp_path: Path) -> None:
         await stop_daemon(d, task)
 
 
+async def test_daemon_counters_in_input_registers_150_156(tmp_path: Path) -> None:
+    port = free_port()
+    d, task = await start_daemon(config_text(tmp_path, port))
+    try:
+        await wait_serving(d)
+        await asyncio.sleep(0.4)  # a few batches through
+        c = await connect(port)
+        rr = await c.read_input_registers(150, count=7, device_id=1)
+        assert not rr.isError()
+        regs = rr.registers
+        counters = d.counters()
+        assert (regs[0] << 16 | regs[1]) == counters["dropped_samples"] == 0  # a healthy run loses nothing
+        assert (regs[2] << 16 | regs[3]) == sum(counters["output_errors"].values()) == 0
+        assert regs[4] == counters["recoveries"] == 0
+        # loop latency in 0.01 ms: a real step takes some time, and the max is at least the mean
+        assert regs[5] >= regs[6] > 0
+        # the register was read before counters() ran, and a maximum only grows
+        assert regs[5] <= round(counters["loop_latency_ms"]["max"] * 100)
+        c.close()
+    finally:
+        await stop_daemon(d, task)
+
+
 @needs_mbpoll
 async def test_writes_are_disabled_by_default(tmp_path: Path) -> None:
     port = free_port()

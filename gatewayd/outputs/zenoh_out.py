@@ -349,6 +349,7 @@ class ZenohOutput(Output):
             "t": r.t if r is not None else None,
             "fault": st.fault, "faults": st.faults, "samples": st.samples,
             "calibration": st.calibration, "outputs": st.outputs, "saved_parameters": st.saved_parameters,
+            "counters": st.counters,
             "zenoh": {"mode": self.settings.mode, "session_open": live is not None, "routers": routers,
                       "peers": peers, "tilt_published": self.tilt_published,
                       "tilt_skipped": self.tilt_skipped, "deadband_held": self.deadband_held,

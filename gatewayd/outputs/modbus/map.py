@@ -282,6 +282,16 @@ ROLL_DOC = ("Roll = lateral slope: the [slope] stage's output (source psi or rol
             "differential offset; zero-set and preset act on it).")
 
 
+def _counter(key: str, sub: str = "") -> Callable[[Frame], Any]:
+    """A daemon counter from GatewayStatus.counters; a per-output dict is summed."""
+    def get(f: Frame) -> Any:
+        value = None if f.status is None else f.status.counters.get(key)
+        if isinstance(value, Mapping):
+            value = value.get(sub) if sub else sum(value.values())
+        return value
+    return get
+
+
 def _inputs() -> tuple[Register, ...]:
     r: list[Register] = [
         Register(INPUT, 0, "status", "bits", "Status bits (table below).", get=status_word, core=True),
@@ -359,6 +369,18 @@ def _inputs() -> tuple[Register, ...]:
     r.append(Register(INPUT, a, "sample_time", "uint32", "Sensor time of the sample, wraps at 2^32 ms.", "ms",
                       None, lambda f: None if f.result is None or not math.isfinite(f.result.t)
                       else int(f.result.t * 1000) % 2**32))
+    r += [  # the daemon's counters (also in `gatewayd status` and on zenoh's status key)
+        Register(INPUT, 150, "dropped_samples", "uint32", "Samples lost since start (FIFO overrun, "
+                 "timestamp gaps; settling discards are not losses).", get=_counter("dropped_samples")),
+        Register(INPUT, 152, "output_errors", "uint32", "Errors of all outputs since start (failed "
+                 "publishes, CAN sends, ...).", get=_counter("output_errors")),
+        Register(INPUT, 154, "recoveries", "uint16", "Sensor recoveries since start.",
+                 get=_counter("recoveries")),
+        Register(INPUT, 155, "loop_latency_max", "uint16", "Longest sensor-loop step since start (bus "
+                 "read, pipeline, hand-off to the outputs).", "ms", 0.01, _counter("loop_latency_ms", "max")),
+        Register(INPUT, 156, "loop_latency_mean", "uint16", "Mean sensor-loop step since start.", "ms", 0.01,
+                 _counter("loop_latency_ms", "mean")),
+    ]
     from gatewayd.profiles.modbus_block import profile_inputs
 
     r += profile_inputs(Register, INPUT)
