@@ -22,6 +22,7 @@ from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
 from gatewayd.systemd import Notifier
+from tests.helpers import KeepBus
 
 EDS = str(Path(__file__).resolve().parents[1] / "docs" / "gatewayd.eds")
 NODE = 10
@@ -61,18 +62,6 @@ heartbeat_ms = 100
 """
 
 
-class KeepBus:
-    """One emulated chip across re-opens, so a test can cut and restore its 'cable'."""
-
-    def __init__(self) -> None:
-        self.bus: Any = None
-
-    def __call__(self, settings: Any, clock: Any) -> Any:
-        from gatewayd.emulator import make_emulated_bus
-
-        if self.bus is None:
-            self.bus = make_emulated_bus(settings, clock)
-        return self.bus
 
 
 async def start_daemon(text: str, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]:

@@ -29,6 +29,7 @@ from gatewayd.estimators.result import ResultFlag, TiltResult
 from gatewayd.outputs.base import Output
 from gatewayd.pipeline import fault_result
 from gatewayd.systemd import Notifier
+from tests.helpers import KeepBus
 
 # --- the noise bound -------------------------------------------------------------------------------
 # AN5551 gives the IIS2ICLX noise as ~95 µg RMS at ODR 50 Hz (bandwidth ODR/2 = 25 Hz); white noise
@@ -327,18 +328,6 @@ def test_mailbox_keeps_the_newest() -> None:
 # --- in process: faults ----------------------------------------------------------------------------
 
 
-class KeepBus:
-    """An open_bus that keeps one emulated chip across re-opens, like the real chip on the board."""
-
-    def __init__(self) -> None:
-        self.bus: Any = None
-
-    def __call__(self, settings: Any, clock: Any) -> Any:
-        from gatewayd.emulator import make_emulated_bus
-
-        if self.bus is None:
-            self.bus = make_emulated_bus(settings, clock)
-        return self.bus
 
 
 async def wait_until(cond: Any, timeout: float, what: str) -> float:

@@ -15,7 +15,6 @@ import asyncio
 import json
 import logging
 import math
-import socket
 import threading
 import time
 import uuid
@@ -31,6 +30,7 @@ from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
 from gatewayd.systemd import Notifier
+from tests.helpers import KeepBus, free_port
 
 NODE = 5
 J1939_SA = 128
@@ -39,10 +39,6 @@ ODR = 833.0
 FIFO_SAMPLES = 512 * 8 / 9  # 512 words, one timestamp word per 8 samples: 455 samples = 0.55 s
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def config_text(tmp: Path, channel: str, modbus_port: int, zenoh_port: int) -> str:
@@ -86,18 +82,6 @@ channel = "{channel}"
 """
 
 
-class KeepBus:
-    """One emulated chip across re-opens (the chip on the board stays the same)."""
-
-    def __init__(self) -> None:
-        self.bus: Any = None
-
-    def __call__(self, settings: Any, clock: Any) -> Any:
-        from gatewayd.emulator import make_emulated_bus
-
-        if self.bus is None:
-            self.bus = make_emulated_bus(settings, clock)
-        return self.bus
 
 
 @dataclass

@@ -22,6 +22,7 @@ from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
 from gatewayd.systemd import Notifier
+from tests.helpers import free_port
 
 N_MODBUS = 10_000
 N_SDO = 10_000
@@ -32,10 +33,6 @@ PITCH, ROLL = 12.0, -4.0
 POSE_TOL_DEG = 0.1
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def config_text(tmp: Path, port: int, channel: str) -> str:

@@ -25,6 +25,7 @@ from gatewayd.daemon import Daemon
 from gatewayd.outputs.modbus import map as M
 from gatewayd.outputs.modbus.server import ModbusOutput
 from gatewayd.systemd import Notifier
+from tests.helpers import free_port
 from tests.test_daemon import angle_sigmas_deg
 
 PITCH, ROLL, ODR = 10.0, -20.0, 104
@@ -32,10 +33,6 @@ SP, SR = angle_sigmas_deg(ODR, PITCH, ROLL)
 F32_EPS = 1e-5  # float32 keeps 24 bits: 20 deg * 2^-24 = 1.2e-6 deg
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def config_text(tmp_path: Path, port: int, *, writes: bool = False, odr: int = ODR, scenario: str = "fixed",
