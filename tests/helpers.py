@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import socket
+import time
+from collections.abc import Callable
 from typing import Any
 
 
@@ -26,3 +29,18 @@ class KeepBus:
         if self.bus is None:
             self.bus = make_emulated_bus(settings, clock)
         return self.bus
+
+
+async def stop_daemon(d: Any, task: asyncio.Task[int]) -> None:
+    """Stop an in-process Daemon started with ``asyncio.create_task(d.run(...))``; it must exit 0."""
+    d.request_stop()
+    assert await asyncio.wait_for(task, 5.0) == 0
+
+
+async def wait_for(cond: Callable[[], Any], timeout: float, what: str, step: float = 0.005) -> None:
+    """Poll ``cond`` until true; AssertionError naming ``what`` after ``timeout`` seconds."""
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"{what}: not within {timeout} s")
+        await asyncio.sleep(step)

@@ -143,7 +143,8 @@ def test_eq13_iis2iclx_example() -> None:
 
 
 def test_noise_density_agrees_with_emulator_error_model() -> None:
-    # the estimator's error model and the emulator's noise must use the same figure per chip
+    # the estimators (gatewayd.sensors.datasheet) and the emulator (its validating parser) read the same
+    # parameter file: both readers must give the same figure per chip
     from gatewayd.emulator import errors
 
     for chip, density in A.NOISE_DENSITY_G_PER_SQRT_HZ.items():

@@ -10,7 +10,6 @@ import itertools
 import math
 import statistics
 import struct
-import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
 from gatewayd.systemd import Notifier
-from tests.helpers import KeepBus
+from tests.helpers import KeepBus, stop_daemon, wait_for
 
 EDS = str(Path(__file__).resolve().parents[1] / "docs" / "gatewayd.eds")
 NODE = 10
@@ -78,17 +77,8 @@ def _runner_started(d: Daemon) -> bool:
     return any(r.name == "canopen" and r.started for r in d.runners)
 
 
-async def stop_daemon(d: Daemon, task: asyncio.Task[int]) -> None:
-    d.request_stop()
-    assert await asyncio.wait_for(task, 5.0) == 0
 
 
-async def wait_for(cond: Any, timeout: float, what: str) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"{what}: not within {timeout} s")
-        await asyncio.sleep(0.005)
 
 
 def i16(hexdata: str) -> int:

@@ -25,7 +25,7 @@ from gatewayd.daemon import Daemon
 from gatewayd.outputs.modbus import map as M
 from gatewayd.outputs.modbus.server import ModbusOutput
 from gatewayd.systemd import Notifier
-from tests.helpers import free_port
+from tests.helpers import free_port, stop_daemon
 from tests.test_daemon import angle_sigmas_deg
 
 PITCH, ROLL, ODR = 10.0, -20.0, 104
@@ -74,9 +74,6 @@ async def start_daemon(text: str, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]
     return d, task
 
 
-async def stop_daemon(d: Daemon, task: asyncio.Task[int]) -> None:
-    d.request_stop()
-    assert await asyncio.wait_for(task, 5.0) == 0
 
 
 def output_of(d: Daemon) -> ModbusOutput:

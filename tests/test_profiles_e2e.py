@@ -12,7 +12,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -32,6 +31,7 @@ from gatewayd.outputs.base import Output
 from gatewayd.profiles.rollover import EVENTS_FILE
 from gatewayd.profiles.solar import parse_utc
 from gatewayd.systemd import Notifier
+from tests.helpers import stop_daemon, wait_for
 
 EDS = str(Path(__file__).resolve().parents[1] / "docs" / "gatewayd.eds")
 NODE = 12
@@ -114,17 +114,8 @@ async def run_daemon(text: str, scenario: Any) -> tuple[Daemon, asyncio.Task[int
     return d, task, col
 
 
-async def stop_daemon(d: Daemon, task: asyncio.Task[int]) -> None:
-    d.request_stop()
-    assert await asyncio.wait_for(task, 5.0) == 0
 
 
-async def wait_for(cond: Any, timeout: float, what: str) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"{what}: not within {timeout} s")
-        await asyncio.sleep(0.01)
 
 
 def f32(words: list[int]) -> float:
