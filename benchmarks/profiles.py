@@ -155,11 +155,10 @@ def rest_noise(seconds: float) -> dict[str, Any]:
 
 def solar_vs_pvlib() -> dict[str, Any]:
     try:
-        import pandas as pd
         import pvlib
     except ImportError:
         return {"skipped": "pvlib not installed (pip install 'gatewayd[solar]')"}
-    from gatewayd.profiles.solar import SolarSettings, parse_utc, sun_position, tracker_angles
+    from gatewayd.profiles.solar import SolarSettings, parse_utc, pvlib_angles, sun_position, tracker_angles
 
     out = {}
     for day in ("2026-03-20", "2026-06-21", "2026-12-21"):
@@ -167,17 +166,7 @@ def solar_vs_pvlib() -> dict[str, Any]:
         t = parse_utc(f"{day}T00:00:00Z") + np.arange(0.0, 86400.0, 30.0)
         zen, az = sun_position(t, s.latitude_deg, s.longitude_deg)
         ours, _ = tracker_angles(zen, az, s)
-        pos = pvlib.solarposition.get_solarposition(
-            pd.to_datetime(t, unit="s", utc=True), s.latitude_deg, s.longitude_deg
-        )
-        ref = pvlib.tracking.singleaxis(
-            pos["apparent_zenith"],
-            pos["azimuth"],
-            axis_azimuth=180.0,
-            max_angle=55.0,
-            backtrack=True,
-            gcr=s.gcr,
-        )["tracker_theta"].to_numpy()
+        ref = pvlib_angles(t, s)[0]
         ok = np.isfinite(ref) & np.isfinite(ours)
         out[day] = round(float(np.max(np.abs(ours[ok] - ref[ok]))), 4)
     return {"max_target_diff_deg": out, "pvlib": pvlib.__version__}

@@ -17,7 +17,14 @@ from gatewayd.profiles.leveling import (
     height_corrections,
 )
 from gatewayd.profiles.rollover import EVENTS_FILE, Rollover, RolloverSettings
-from gatewayd.profiles.solar import SolarSettings, SolarTracker, parse_utc, sun_position, tracker_angles
+from gatewayd.profiles.solar import (
+    SolarSettings,
+    SolarTracker,
+    parse_utc,
+    pvlib_angles,
+    sun_position,
+    tracker_angles,
+)
 
 
 def run(alarm: Alarm, samples: list[tuple[float, float]]) -> list[AlarmLevel]:
@@ -180,8 +187,7 @@ def test_rollover_bump_does_not_trip_sustained_slope_does(tmp_path) -> None:
 
 def test_solar_target_matches_pvlib_for_a_full_day() -> None:
     """Golden, Colorado (NREL), 21 June and 21 December 2026, every minute, backtracking on."""
-    pvlib = pytest.importorskip("pvlib")  # in the [test] extra; skipped only on a bare install
-    import pandas as pd
+    pytest.importorskip("pvlib")  # in the [test] extra; skipped only on a bare install
 
     for day in ("2026-06-21", "2026-12-21"):
         s = SolarSettings(
@@ -190,18 +196,7 @@ def test_solar_target_matches_pvlib_for_a_full_day() -> None:
         t = parse_utc(f"{day}T00:00:00Z") + np.arange(0.0, 86400.0, 60.0)
         zen, az = sun_position(t, s.latitude_deg, s.longitude_deg)
         ours, _ = tracker_angles(zen, az, s)
-        pos = pvlib.solarposition.get_solarposition(
-            pd.to_datetime(t, unit="s", utc=True), s.latitude_deg, s.longitude_deg
-        )
-        ref = pvlib.tracking.singleaxis(
-            pos["apparent_zenith"],
-            pos["azimuth"],
-            axis_tilt=2.0,
-            axis_azimuth=180.0,
-            max_angle=55.0,
-            backtrack=True,
-            gcr=0.4,
-        )["tracker_theta"].to_numpy()
+        ref = pvlib_angles(t, s)[0]  # pvlib's own sun position (SPA) and singleaxis backtracking
         assert np.array_equal(np.isnan(ours), np.isnan(ref))  # same sunrise/sunset minute
         day_rows = ~np.isnan(ref)
         assert day_rows.sum() > 500
