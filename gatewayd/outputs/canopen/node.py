@@ -242,6 +242,19 @@ def _rounded(x: float, scale: float, na: int) -> int:
     return na if not math.isfinite(x) else round(x * scale)
 
 
+
+def _mapped_bits(mapping: int) -> int:
+    """The bit length a PDO mapping entry (index << 16 | sub << 8 | bits) declares, after checking that the
+    object is mappable (abort 0x06040041) and that the length is its type's (abort 0x06040042)."""
+    index, sub, bits = mapping >> 16, (mapping >> 8) & 0xFF, mapping & 0xFF
+    try:
+        entry = mappable(index, sub)
+    except ValueError:
+        raise SdoAbortedError(ABORT_NOT_MAPPABLE) from None
+    if bits != TYPE_BITS[entry.type]:
+        raise SdoAbortedError(ABORT_PDO_LENGTH)
+    return bits
+
 class CanOpenDevice:
     """One CiA 410 node on a `SharedBus`; `update` feeds it results, `close` parks it."""
 
@@ -878,14 +891,7 @@ class CanOpenDevice:
                 raise SdoAbortedError(ABORT_STATE)
             total = 0
             for m in t.mapping[:value]:
-                index, sub, bits = m >> 16, (m >> 8) & 0xFF, m & 0xFF
-                try:
-                    entry = mappable(index, sub)
-                except ValueError:
-                    raise SdoAbortedError(ABORT_NOT_MAPPABLE) from None
-                if bits != TYPE_BITS[entry.type]:
-                    raise SdoAbortedError(ABORT_PDO_LENGTH)
-                total += bits
+                total += _mapped_bits(m)
             if total > 64:
                 raise SdoAbortedError(ABORT_PDO_LENGTH)
             t.count = value
@@ -895,17 +901,11 @@ class CanOpenDevice:
                 raise SdoAbortedError(ABORT_STATE)
             if t.count != 0:
                 raise SdoAbortedError(ABORT_STATE)  # CiA 301: set sub 0 to 0 before changing entries
-            index, sub, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
             if value:
-                obj = BY_INDEX.get(index)
-                if obj is None or obj.entry(sub) is None:
+                obj = BY_INDEX.get(value >> 16)
+                if obj is None or obj.entry((value >> 8) & 0xFF) is None:
                     raise SdoAbortedError(ABORT_NO_OBJECT)
-                try:
-                    entry = mappable(index, sub)
-                except ValueError:
-                    raise SdoAbortedError(ABORT_NOT_MAPPABLE) from None
-                if bits != TYPE_BITS[entry.type]:
-                    raise SdoAbortedError(ABORT_PDO_LENGTH)
+                _mapped_bits(value)
             t.mapping[int(what[3:]) - 1] = value
 
     def _save(self, communication: bool) -> None:
