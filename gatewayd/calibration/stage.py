@@ -36,8 +36,10 @@ import numpy as np
 
 from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.config.fields import setting
+from gatewayd.estimators.an5551 import noise_rms_g
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.sensors.base import SampleBatch, SensorInfo
+from gatewayd.sensors.datasheet import gyro_noise_density_dps
 
 if TYPE_CHECKING:
     from gatewayd.calibration.runtime2d import FitResult
@@ -54,7 +56,6 @@ MATRIX_DIAGONAL_RANGE = (0.5, 2.0)
 MATRIX_OFF_DIAGONAL_MAX = 0.5
 ACCEL_BIAS_MAX_G = 0.5
 GYRO_BIAS_MAX_DPS = 100.0
-GYRO_NOISE_DENSITY_MDPS = 5.0  # ISM330DHCX typical, mdps/√Hz (sets the at-rest uncertainty)
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
 # Least uncertainty handed to the EKF with a seed: a stored bias is from another day (turn-on
 # repeatability, ageing) and a learnt model is a line through bins, so never trust it below this.
@@ -199,7 +200,8 @@ class CalibrationStage:
         from gatewayd.calibration.windows import Windower
 
         bw = self.info.bandwidth_hz
-        noise = GYRO_NOISE_DENSITY_MDPS * 1e-3 * math.sqrt(1.6 * bw)
+        # the at-rest uncertainty: gyro noise density (parameter file) at the bandwidth, AN5551 eq. 13
+        noise = noise_rms_g(gyro_noise_density_dps(self.info.chip), bw)  # same law, in dps
         self._gyro = GyroBias(self.config.gyro, noise_dps=noise)
         self._gyro_windower = Windower(round(self.config.gyro.window_s * self.info.odr_hz))
 

@@ -12,15 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Accelerometer noise density, µg/√Hz: IIS2ICLX AN5551 §4.1 / Table 2; ISM330DHCX datasheet typical
-# (high-performance mode). Used only to scale the still thresholds.
-NOISE_DENSITY_UG = {"iis2iclx": 15.0, "ism330dhcx": 60.0}
-NOISE_BANDWIDTH_FACTOR = 1.6  # AN5551 eq. 13
+from gatewayd.estimators.an5551 import noise_rms_g
+from gatewayd.sensors.datasheet import accel_noise_density_g
 
 
 def accel_noise_sigma_g(chip: str, bandwidth_hz: float) -> float:
-    """Per-sample RMS noise, g (AN5551 eq. 13: density * sqrt(1.6 BW))."""
-    return NOISE_DENSITY_UG.get(chip, 60.0) * 1e-6 * math.sqrt(NOISE_BANDWIDTH_FACTOR * bandwidth_hz)
+    """Per-sample RMS noise, g (AN5551 eq. 13) from the parameter file: it scales the still thresholds."""
+    return noise_rms_g(accel_noise_density_g(chip), bandwidth_hz)
 
 
 @dataclass(frozen=True, slots=True)
