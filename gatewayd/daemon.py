@@ -790,8 +790,9 @@ class Daemon:
         while True:
             poll, timeout = self._timing()
             await asyncio.sleep(max(poll, MIN_POLL_S))
+            # not while stopping: the sensor task has left on purpose, that is no fault
             if (self.ready.is_set() and self.fault is None and not self._stale_flagged
-                    and time.monotonic() - self._last_sample_wall > timeout):
+                    and not self._stop.is_set() and time.monotonic() - self._last_sample_wall > timeout):
                 self._stale_flagged = True
                 self._stale_since = self._last_sample_wall
                 self.stats.count_fault("stale")
