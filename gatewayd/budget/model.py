@@ -25,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from gatewayd.emulator.errors import AccelErrors, SensorFile, load_sensor_file
+from gatewayd.emulator.errors import AccelErrors
 from gatewayd.estimators import an5551
 from gatewayd.sensors import registers as regs
+from gatewayd.sensors.datasheet import SensorFile, load_sensor_file
 
 FORMULAS = ("atan", "asin")
 CALIBRATIONS = ("none", "tumble", "runtime")

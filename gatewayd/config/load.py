@@ -29,6 +29,7 @@ from typing import Any, Union, get_args, get_origin, get_type_hints
 from gatewayd.config.schema import Config
 from gatewayd.profiles.rules import profile_rules
 from gatewayd.sensors import registers as regs
+from gatewayd.sensors.datasheet import GYRO_CHIPS, accel_axes, has_gyro
 
 SYSTEM_CONFIG_PATH = Path("/etc/gatewayd/gatewayd.toml")
 CONFIG_ENV = "GATEWAYD_CONFIG"  # replaces SYSTEM_CONFIG_PATH (tests, non-standard installs)
@@ -531,12 +532,6 @@ class Rule:
     check: Callable[[Config], str | None]
 
 
-def _has_gyro(chip: str) -> bool:
-    """From the register table: a chip has a gyro when it implements CTRL2_G."""
-    return chip in regs.BY_ADDRESS[regs.REG["CTRL2_G"]].chips
-
-
-GYRO_CHIPS = tuple(c for c in regs.CHIPS if _has_gyro(c))
 GYRO_KEYS = ("sensor.gyro_full_scale_dps",)  # settings with no effect on a chip without a gyro
 
 _ID = re.compile(r"[A-Za-z0-9_-]+")
@@ -561,7 +556,7 @@ def _gyro_rule(key: str) -> Callable[[Config], str | None]:
     default = get_value(Config(), key)
 
     def check(c: Config) -> str | None:
-        if _has_gyro(c.sensor.chip) or get_value(c, key) == default:
+        if has_gyro(c.sensor.chip) or get_value(c, key) == default:
             return None
         return (f"no gyro setting (leave it out or at {format_value(default, key)}): chip {c.sensor.chip} "
                 f"has no gyro; gyro settings apply to {', '.join(GYRO_CHIPS)} only")
@@ -569,7 +564,7 @@ def _gyro_rule(key: str) -> Callable[[Config], str | None]:
 
 
 def _mode_rule(c: Config) -> str | None:
-    if c.estimator.mode != "dynamic" or _has_gyro(c.sensor.chip):
+    if c.estimator.mode != "dynamic" or has_gyro(c.sensor.chip):
         return None
     return (f'"static" for chip {c.sensor.chip}: dynamic tilt fuses the gyro '
             f"(sensor.chip = {', '.join(_toml_string(g) for g in GYRO_CHIPS)})")
@@ -651,7 +646,7 @@ def _mounting_rule(c: Config) -> str | None:
     from gatewayd.calibration.mounting import mounting_matrix
 
     try:
-        mounting_matrix(c.calibration.mounting, 2 if c.sensor.chip == regs.IIS2ICLX else 3)
+        mounting_matrix(c.calibration.mounting, accel_axes(c.sensor.chip))
     except ValueError as exc:
         return str(exc).partition(": ")[2]
     return None

@@ -1,7 +1,7 @@
 """Sensor error models: what the sensing element adds to the true motion, per axis, with sources.
 
 Every typical number lives once, in the sensor parameter files gatewayd/data/sensors/<chip>.toml
-(read into `SPECS` with where it comes from; `load_sensor_file` reads any such file);
+(read by `gatewayd.sensors.datasheet`, the one reader, into `SPECS` with where it comes from);
 `ErrorModel.typical` draws a device from them (1 sigma = typical, AN5551 Table 2 footnote: "Typical
 values are 1-sigma values"), `ErrorModel.ideal` keeps only the white noise, `ErrorModel.none`
 nothing. Tests pin exact errors by keyword (``accel_bias_mg=(8, -8, 0)``, ``gyro_bias_dps=...``).
@@ -21,38 +21,33 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from importlib import resources
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gatewayd.sensors.registers import CHIPS, IIS2ICLX, ISM330DHCX
+from gatewayd.sensors.datasheet import (  # noqa: F401  (re-exported: the file reader lives in datasheet)
+    ACCEL_SPEC_FIELDS,
+    EXTRA_SPEC_KEYS,
+    GYRO_SPEC_FIELDS,
+    NONLINEARITY_REFERENCE_FS_G,
+    REFERENCE_TEMPERATURE_C,
+    SensorFile,
+    Spec,
+    chip_file,
+    has_gyro,
+    load_sensor_file,
+    packaged_sensors,
+    parse_sensor_file,
+)
+from gatewayd.sensors.registers import CHIPS
 
-REFERENCE_TEMPERATURE_C = 25.0
 NOISE_BANDWIDTH_FACTOR = 1.6  # AN5551 eq. 13: RMS noise = density * sqrt(1.6 * BW)
-HAS_GYRO = {IIS2ICLX: False, ISM330DHCX: True}
-NONLINEARITY_REFERENCE_FS_G = 2.0
+HAS_GYRO = {chip: has_gyro(chip) for chip in CHIPS}  # derived from the register table (datasheet.py)
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
-
-
-@dataclass(frozen=True, slots=True)
-class Spec:
-    """One typical figure and where it comes from (``inferred`` = not read in a primary source)."""
-
-    value: float
-    unit: str
-    source: str
-    inferred: bool = False
-    maximum: float | None = None  # a datasheet maximum where one is known
-
-
 
 
 def _vec(name: str, v: Any) -> Vec3:
@@ -159,182 +154,9 @@ class GyroErrors:
         return np.asarray(self.noise_density_mdps) * 1e-3 * math.sqrt(NOISE_BANDWIDTH_FACTOR * odr_hz / 2.0)
 
 
-SENSOR_DATA_PACKAGE = "gatewayd"
-SENSOR_DATA_DIR = ("data", "sensors")  # gatewayd/data/sensors/<name>.toml: one file per part
-
-# Spec keys a sensor file may carry besides the AccelErrors / GyroErrors fields: changes over life,
-# which the emulator does not draw (they are years-long; tests apply them as bias/sensitivity overrides).
-EXTRA_SPEC_KEYS = frozenset({"accel.bias_life_mg", "accel.sensitivity_life"})
-_PART_KEYS = frozenset({"name", "chip", "axes", "full_scales_g", "operating_temperature_c",
-                        "reference_temperature_c", "nonlinearity_reference_fs_g"})
-_SPEC_ENTRY_KEYS = frozenset({"value", "unit", "source", "inferred", "max"})
-
-
-@dataclass(frozen=True, slots=True)
-class SensorFile:
-    """A sensor parameter file (TOML): the part, and its typical figures with sources.
-
-    ``chip`` names the emulator chip model the file feeds (None for a part with no register model,
-    e.g. a user's file for another accelerometer: the budget still runs on `AccelErrors`).
-    """
-
-    name: str
-    chip: str | None
-    axes: int
-    full_scales_g: tuple[float, ...]
-    operating_temperature_c: tuple[float, float]
-    reference_temperature_c: float
-    nonlinearity_reference_fs_g: float
-    specs: dict[str, Spec]
-    path: str
-
-    def value(self, key: str) -> float | None:
-        """The typical value of ``key``, or None when the file does not give it."""
-        s = self.specs.get(key)
-        return None if s is None else s.value
-
-    @property
-    def has_gyro(self) -> bool:
-        return any(k.startswith("gyro.") for k in self.specs)
-
-
-def _spec_keys() -> frozenset[str]:
-    acc = {f"accel.{f.name}" for f in dataclasses.fields(AccelErrors) if f.name not in
-           ("nonlinearity_ref_fs_g", "reference_temp_c")}
-    gyr = {f"gyro.{f.name}" for f in dataclasses.fields(GyroErrors) if f.name != "reference_temp_c"}
-    return frozenset(acc | gyr | EXTRA_SPEC_KEYS)
-
-
-def parse_sensor_file(data: Mapping[str, Any], path: str) -> SensorFile:
-    """Check and convert a parsed sensor file; ValueError names the file, the key and the value."""
-    def bad(key: str, msg: str) -> ValueError:
-        return ValueError(f"{path}: {key}: {msg}")
-
-    unknown = set(data) - {"part", "accel", "gyro"}
-    if unknown:
-        raise bad(sorted(unknown)[0], "unknown table (expected [part], [accel.<field>], [gyro.<field>])")
-    part = data.get("part")
-    if not isinstance(part, Mapping):
-        raise bad("part", "missing [part] table (name, axes, full_scales_g, operating_temperature_c)")
-    for k in part:
-        if k not in _PART_KEYS:
-            raise bad(f"part.{k}", f"unknown key (known: {', '.join(sorted(_PART_KEYS))})")
-
-    def num(key: str, v: Any, positive: bool = False) -> float:
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or (
-                positive and v <= 0):
-            raise bad(key, f"must be a finite {'positive ' if positive else ''}number, got {v!r}")
-        return float(v)
-
-    name = part.get("name")
-    if not isinstance(name, str) or not name:
-        raise bad("part.name", f"must be a non-empty string, got {name!r}")
-    chip = part.get("chip")
-    if chip is not None and chip not in CHIPS:
-        raise bad("part.chip", f"unknown emulator chip {chip!r} (known: {', '.join(CHIPS)}; omit for "
-                  "another part)")
-    axes = part.get("axes")
-    if axes not in (1, 2, 3) or isinstance(axes, bool):
-        raise bad("part.axes", f"must be 1, 2 or 3, got {axes!r}")
-    fs = part.get("full_scales_g")
-    if not isinstance(fs, list) or not fs:
-        raise bad("part.full_scales_g", f"must be a non-empty list of g, got {fs!r}")
-    full_scales = tuple(sorted(num("part.full_scales_g", v, positive=True) for v in fs))
-    tr = part.get("operating_temperature_c")
-    if not isinstance(tr, list) or len(tr) != 2:
-        raise bad("part.operating_temperature_c", f"must be [low, high] in °C, got {tr!r}")
-    lo, hi = (num("part.operating_temperature_c", v) for v in tr)
-    if lo >= hi:
-        raise bad("part.operating_temperature_c", f"low must be below high, got {tr!r}")
-    tref = num("part.reference_temperature_c", part.get("reference_temperature_c", REFERENCE_TEMPERATURE_C))
-    nl_fs = num("part.nonlinearity_reference_fs_g",
-                part.get("nonlinearity_reference_fs_g", NONLINEARITY_REFERENCE_FS_G), positive=True)
-
-    known = _spec_keys()
-    specs: dict[str, Spec] = {}
-    for group in ("accel", "gyro"):
-        table = data.get(group, {})
-        if not isinstance(table, Mapping):
-            raise bad(group, "must be a table of [group.<field>] entries")
-        for field, entry in table.items():
-            key = f"{group}.{field}"
-            if key not in known:
-                raise bad(key, "unknown figure (known: " + ", ".join(sorted(known)) + ")")
-            if not isinstance(entry, Mapping):
-                raise bad(key, f"must be a table with value, unit, source, got {entry!r}")
-            extra = set(entry) - _SPEC_ENTRY_KEYS
-            if extra:
-                known_keys = ", ".join(sorted(_SPEC_ENTRY_KEYS))
-                raise bad(f"{key}.{sorted(extra)[0]}", f"unknown key (known: {known_keys})")
-            for need in ("value", "unit", "source"):
-                if need not in entry:
-                    raise bad(key, f"missing {need!r}")
-            value = num(f"{key}.value", entry["value"])
-            if value < 0:
-                raise bad(f"{key}.value", f"a typical (1-sigma) figure must be >= 0, got {value!r}")
-            unit, source = entry["unit"], entry["source"]
-            if not isinstance(unit, str) or not isinstance(source, str) or not source:
-                raise bad(key, "unit and source must be strings (source non-empty: say where it comes from)")
-            inferred = entry.get("inferred", False)
-            if not isinstance(inferred, bool):
-                raise bad(f"{key}.inferred", f"must be true or false, got {inferred!r}")
-            mx = entry.get("max")
-            maximum = None if mx is None else num(f"{key}.max", mx, positive=True)
-            if maximum is not None and maximum < value:
-                raise bad(f"{key}.max", f"maximum {maximum!r} is below the typical value {value!r}")
-            specs[key] = Spec(value, unit, source, inferred, maximum)
-    if chip is not None and specs and any(k.startswith("gyro.") for k in specs) != HAS_GYRO[chip]:
-        raise bad("gyro", f"{chip} {'has' if HAS_GYRO[chip] else 'has no'} gyroscope: the [gyro] figures "
-                  "do not match")
-    return SensorFile(name, chip, int(axes), full_scales, (lo, hi), tref, nl_fs, specs, path)
-
-
-def load_sensor_file(name_or_path: str | os.PathLike[str]) -> SensorFile:
-    """A packaged part by name (``iis2iclx``) or a TOML file by path; errors name the file."""
-    text = str(name_or_path)
-    if os.sep not in text and "/" not in text and not text.endswith(".toml"):
-        res = _data_dir().joinpath(f"{text}.toml")
-        if not res.is_file():
-            raise ValueError(f"unknown sensor {text!r} (packaged: {', '.join(packaged_sensors())}; or give "
-                             "a path to a .toml parameter file)")
-        label = f"gatewayd/data/sensors/{text}.toml"
-        raw = res.read_bytes()
-    else:
-        p = Path(text)
-        label = text
-        try:
-            raw = p.read_bytes()
-        except OSError as exc:
-            raise ValueError(f"{label}: cannot read: {exc.strerror or exc}") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ValueError(f"{label}: not valid TOML: {exc}") from None
-    return parse_sensor_file(data, label)
-
-
-def _data_dir() -> Any:
-    d = resources.files(SENSOR_DATA_PACKAGE)
-    for part in SENSOR_DATA_DIR:
-        d = d.joinpath(part)
-    return d
-
-
-def packaged_sensors() -> tuple[str, ...]:
-    """Names of the parameter files shipped in gatewayd/data/sensors/."""
-    return tuple(sorted(f.name[:-5] for f in _data_dir().iterdir() if f.name.endswith(".toml")))
-
-
-def _chip_file(chip: str) -> SensorFile:
-    sf = load_sensor_file(chip)
-    if sf.chip != chip:
-        raise ValueError(f"{sf.path}: part.chip must be {chip!r}, got {sf.chip!r}")
-    return sf
-
-
 # Typical (1-sigma) figures per chip, read from gatewayd/data/sensors/<chip>.toml (the one place they
 # are defined). Key names are the `AccelErrors` / `GyroErrors` fields they feed.
-SENSOR_FILES: dict[str, SensorFile] = {chip: _chip_file(chip) for chip in (IIS2ICLX, ISM330DHCX)}
+SENSOR_FILES: dict[str, SensorFile] = {chip: chip_file(chip) for chip in CHIPS}
 SPECS: dict[str, dict[str, Spec]] = {chip: sf.specs for chip, sf in SENSOR_FILES.items()}
 # The offset tempco draws of `typical` are clipped at the datasheet maximum (AN5551 Fig. 10, IIS2ICLX).
 BIAS_TEMPCO_MAX_MG_PER_C = {
@@ -343,6 +165,11 @@ BIAS_TEMPCO_MAX_MG_PER_C = {
 
 ACCEL_FIELDS = tuple(f.name for f in dataclasses.fields(AccelErrors))
 GYRO_FIELDS = tuple(f.name for f in dataclasses.fields(GyroErrors))
+# The parameter files' figure keys (datasheet.py) are these fields, without the per-file constants.
+_FILE_CONSTANTS = ("nonlinearity_ref_fs_g", "reference_temp_c")
+if (tuple(f for f in ACCEL_FIELDS if f not in _FILE_CONSTANTS) != ACCEL_SPEC_FIELDS
+        or tuple(f for f in GYRO_FIELDS if f not in _FILE_CONSTANTS) != GYRO_SPEC_FIELDS):
+    raise ImportError("datasheet.{ACCEL,GYRO}_SPEC_FIELDS differ from AccelErrors/GyroErrors")
 
 
 def _check_chip(chip: str) -> None:
