@@ -15,6 +15,7 @@ import pytest
 from gatewayd.cli import main as cli_main
 from gatewayd.commands import GatewayStatus
 from gatewayd.estimators.result import ResultFlag, TiltResult
+from gatewayd.outputs.modbus import docs
 from gatewayd.outputs.modbus import map as M
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +141,7 @@ def test_write_decoding() -> None:
     for name, word in (("mode", 2), ("long_invert", 2), ("long_offset", 0x8000), ("rtu_parity", 3)):
         with pytest.raises(M.DecodeError, match=f"holding register {hr[name].address}"):
             M.decode_write(hr[name], [word])
-    # 40-49: alarm limits and profile inputs (gatewayd/profiles/modbus_block.py), all writable
+    # 40-49: alarm limits and profile inputs (gatewayd/outputs/modbus/profile_block.py), all writable
     assert all(M.HOLDING_AT[a].writable for a in range(40, 50))
 
 
@@ -158,13 +159,13 @@ def test_holding_reads_show_the_config() -> None:
 
 def test_generated_doc_is_current() -> None:
     current = (ROOT / "docs" / "modbus.md").read_text(encoding="utf-8")
-    assert current == M.render_markdown(), f"docs/modbus.md is stale: run `{M.MARKDOWN_COMMAND}`"
+    assert current == docs.render_markdown(), f"docs/modbus.md is stale: run `{docs.MARKDOWN_COMMAND}`"
 
 
 def test_cli_formats(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert cli_main(["modbus-map", "--format", "json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["unlock_key"] == M.UNLOCK_KEY and len(doc["registers"]) == len(M.rows())
+    assert doc["unlock_key"] == M.UNLOCK_KEY and len(doc["registers"]) == len(docs.rows())
     assert cli_main(["modbus-map", "--format", "csv"]) == 0
     table = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
     first = table[0]
@@ -177,3 +178,24 @@ def test_cli_formats(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None
     out.write_text("old", encoding="utf-8")
     assert cli_main(["modbus-map", "--output", str(out), "--check"]) == 1
     assert "is not current" in capsys.readouterr().err
+
+
+def test_shared_tables_are_the_ones_the_map_shows() -> None:
+    """Flags, quality, enum and command codes come from their one table (nothing typed twice)."""
+    from gatewayd.calibration.quality import CalibrationQuality
+    from gatewayd.codes import ENUM_CODES, MODBUS_COMMANDS
+
+    flags = M.BY_NAME[(M.INPUT, "result_flags")].doc
+    for f in ResultFlag:
+        if f:
+            assert f"{f.name} 0x{int(f):X}" in flags  # every flag, with its mask
+    assert M.BY_NAME[(M.INPUT, "calibration_quality")].codes == tuple(q.name for q in CalibrationQuality)
+    for name, key in (("mode", "estimator.mode"), ("slope_source", "slope.source"),
+                      ("leveling_state", "profiles.leveling.state")):
+        assert M.BY_NAME[(M.HOLDING, name)].codes == ENUM_CODES[key], name
+    assert M.COMMANDS is MODBUS_COMMANDS and sorted(M.COMMANDS) == list(range(1, 11))
+    quality = M.BY_NAME[(M.INPUT, "calibration_quality")]
+    for q in CalibrationQuality:
+        frame = M.Frame(None, GatewayStatus("g", "s", "iis2iclx", "0", 0.0, 0, 0, None, True, None,
+                                            calibration={"quality": q.name.lower()}), None)
+        assert M.encode_value(quality, quality.get(frame)) == [int(q)]  # case-insensitive name -> code

@@ -42,6 +42,41 @@ class ResultFlag(IntFlag):
     AT_REST = 0x2000  # dynamic mode: rest detected (gyro bias being learnt); informational
 
 
+# The short label of every flag, defined once beside the flags: the protocol docs (Modbus input
+# register 5, CANopen 2100h.6, zenoh) are generated from `ResultFlag` and this table.
+FLAG_LABELS: dict[ResultFlag, str] = {
+    ResultFlag.SENSOR_FAULT: "sensor fault",
+    ResultFlag.SATURATED: "saturated",
+    ResultFlag.FIFO_OVERRUN: "FIFO overrun",
+    ResultFlag.SETTLING: "settling",
+    ResultFlag.STALE: "stale",
+    ResultFlag.NOT_AT_REST: "not at rest",
+    ResultFlag.CALIBRATING: "calibrating",
+    ResultFlag.CALIBRATION_INVALID: "calibration invalid",
+    ResultFlag.TEMPERATURE_RANGE: "temperature range",
+    ResultFlag.DYNAMIC: "dynamic",
+    ResultFlag.TIMESTAMP_GAP: "timestamp gap",
+    ResultFlag.STUCK: "stuck",
+    ResultFlag.EXTERNAL_ACCEL: "external acceleration",
+    ResultFlag.AT_REST: "at rest",
+}
+
+
+def flag_items() -> tuple[ResultFlag, ...]:
+    """Every single flag, lowest bit first (NONE left out)."""
+    return tuple(f for f in ResultFlag if f)
+
+
+def flag_names_text() -> str:
+    """``"SENSOR_FAULT 0x1, SATURATED 0x2, ..."``: flag names with masks, for register docs."""
+    return ", ".join(f"{f.name} 0x{int(f):X}" for f in flag_items())
+
+
+def flag_labels_text() -> str:
+    """``"0x0001 sensor fault, 0x0002 saturated, ..."``: masks with labels, for object docs."""
+    return ", ".join(f"0x{int(f):04X} {FLAG_LABELS[f]}" for f in flag_items())
+
+
 INVALIDATING = (
     ResultFlag.SENSOR_FAULT
     | ResultFlag.SATURATED

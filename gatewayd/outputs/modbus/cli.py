@@ -6,9 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from gatewayd.outputs.modbus import map as M
+from gatewayd.outputs.modbus import docs
 
-RENDER = {"md": M.render_markdown, "csv": M.render_csv, "json": M.render_json}
+RENDER = {"md": docs.render_markdown, "csv": docs.render_csv, "json": docs.render_json}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
