@@ -22,17 +22,15 @@ import math
 import time
 import tomllib
 from collections.abc import Awaitable, Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 from gatewayd import __version__
 from gatewayd.config.load import ConfigError, apply_overrides, dumps_toml
 from gatewayd.config.schema import Config
+from gatewayd.outputs.snapshot import GatewayStatus  # re-exported: defined with the Snapshot it rides in
 from gatewayd.persist import atomic_write_text
-
-if TYPE_CHECKING:
-    from gatewayd.estimators.result import TiltResult
 
 log = logging.getLogger("gatewayd.commands")
 
@@ -125,32 +123,11 @@ def register_command(spec: CommandSpec) -> CommandSpec:
     return spec
 
 
-@dataclass(slots=True)
-class GatewayStatus:
-    """A snapshot for status registers, objects and keys (protocol-neutral)."""
-
-    gateway_id: str
-    sensor_id: str
-    chip: str
-    firmware_version: str
-    uptime_s: float
-    samples: int
-    faults: int  # fault episodes since start
-    fault: str | None  # the current fault's reason, None when healthy
-    ready: bool
-    last_result: TiltResult | None
-    outputs: dict[str, str] = field(default_factory=dict)  # name -> health text
-    calibration: dict[str, Any] = field(default_factory=dict)  # filled by the calibration stage
-    saved_parameters: bool = False  # parameters.toml holds saved protocol writes
-    counters: dict[str, Any] = field(default_factory=dict)  # faults by kind, latency... (gatewayd.status)
-
-
 class Gateway(Protocol):
-    """What an output may ask of the daemon."""
+    """What an output may ask of the daemon: the configuration and validated changes. The status is
+    not asked for: the daemon pushes it with every result (`gatewayd.outputs.base.Snapshot`)."""
 
     def config(self) -> Config: ...
-
-    def status(self) -> GatewayStatus: ...
 
     async def set_config(self, changes: Mapping[str, Any], *, source: str) -> list[str]: ...
 
@@ -195,6 +172,7 @@ class CommandLayer:
         return self.host.config
 
     def status(self) -> GatewayStatus:
+        """The daemon's status with the saved-parameters bit (pushed to outputs, and for tools/tests)."""
         s = self.host.status_snapshot()
         s.saved_parameters = self.parameters_path().exists()
         return s

@@ -51,7 +51,7 @@ from gatewayd.commands import CommandLayer, GatewayStatus, firmware_version, loa
 from gatewayd.config.schema import Config, SensorSettings
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.outputs import REGISTRY, build_outputs
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.profiles.stage import ProfileStage
 from gatewayd.sensors.base import (
     BatchFlag,
@@ -148,7 +148,7 @@ def _settle(fut: asyncio.Future[Any], res: Any, exc: BaseException | None) -> No
 
 
 class Mailbox:
-    """The newest ``capacity`` results for one output; older ones are dropped and counted.
+    """The newest ``capacity`` snapshots for one output; older ones are dropped and counted.
 
     Capacity 1 is the classic latest-value mailbox. An output that publishes several results per
     FIFO batch (a high rate, or every sample) gets room for one batch's worth (the newest batch
@@ -157,15 +157,15 @@ class Mailbox:
     """
 
     def __init__(self, capacity: int = 1) -> None:
-        self._items: deque[TiltResult] = deque()
+        self._items: deque[Snapshot] = deque()
         self.capacity = max(1, capacity)
         self.dropped = 0
         self._event = asyncio.Event()
 
-    def put(self, item: TiltResult) -> None:
+    def put(self, item: Snapshot) -> None:
         self.put_many((item,))
 
-    def put_many(self, items: Iterable[TiltResult]) -> None:
+    def put_many(self, items: Iterable[Snapshot]) -> None:
         """Add one batch's results; the room grows to the batch when a batch is bigger than usual."""
         n = 0
         for item in items:
@@ -178,7 +178,7 @@ class Mailbox:
         if n:
             self._event.set()
 
-    def take(self) -> TiltResult | None:
+    def take(self) -> Snapshot | None:
         if not self._items:
             self._event.clear()
             return None
@@ -214,7 +214,8 @@ class OutputRunner:
         per_s = odr_hz if self.rate_hz <= 0 else min(self.rate_hz, odr_hz)
         self.mailbox.capacity = max(1, math.ceil(per_s * batch_samples / odr_hz))
 
-    def offer_batch(self, tb: TiltBatch) -> None:
+    def offer_batch(self, tb: TiltBatch, status: GatewayStatus) -> None:
+        """The due results of one batch, each with the status the daemon computed for this push."""
         n = len(tb)
         if n == 0:
             return
@@ -227,12 +228,12 @@ class OutputRunner:
             prev[1:] = buckets[:-1]
             idx = np.flatnonzero(buckets != prev).tolist()  # != also restarts after a timestamp reset
             self._last_bucket = int(buckets[-1])
-        self.mailbox.put_many(tb.at(i) for i in idx)
+        self.mailbox.put_many(Snapshot(tb.at(i), status) for i in idx)
         self.output.health().dropped = self.mailbox.dropped
 
-    def offer(self, result: TiltResult) -> None:
-        """An urgent result (fault, stale): delivered next, whatever the rate."""
-        self.mailbox.put(result)
+    def offer(self, snapshot: Snapshot) -> None:
+        """An urgent snapshot (fault, stale): delivered next, whatever the rate."""
+        self.mailbox.put(snapshot)
         self.output.health().dropped = self.mailbox.dropped
 
     def health_text(self) -> str:
@@ -516,21 +517,26 @@ class Daemon:
         return build_outputs(config.outputs)
 
     def _start_outputs(self, specs: list[tuple[str, Output, float]]) -> None:
+        last = None if self.last_result is None else Snapshot(self.last_result, self.push_status())
         for name, output, rate in specs:
-            output.bind(self.commands)
+            output.bind(self.commands, last)
             runner = OutputRunner(name, output, rate)
             runner.configure(self.config.sensor.odr_hz, self.config.sensor.fifo_watermark)
             runner.run()
             self.runners.append(runner)
 
     def _publish_batch(self, tb: TiltBatch) -> None:
+        """One push per batch: the newest result and one status computed for it, to every output."""
+        self.last_result = tb.latest()
+        status = self.push_status()
         for r in self.runners:
-            r.offer_batch(tb)
+            r.offer_batch(tb, status)
 
     def _publish_urgent(self, result: TiltResult) -> None:
         self.last_result = result
+        snapshot = Snapshot(result, self.push_status())
         for r in self.runners:
-            r.offer(result)
+            r.offer(snapshot)
 
     # --- sensor ------------------------------------------------------------------------------------
 
@@ -708,7 +714,6 @@ class Daemon:
                 self.stats.samples += len(batch)
                 self.stats.batches += 1
                 self._publish_batch(tb)
-                self.last_result = tb.latest()
                 lat = (time.monotonic() - t0) * 1e3
                 st = self.stats
                 st.loop_latency_ms = lat
@@ -883,8 +888,18 @@ class Daemon:
             ready=self.ready.is_set(), last_result=self.last_result,
             outputs={r.name: r.health_text() for r in self.runners},
             calibration=calibration_status(self.pipeline),
-            counters=self.counters(),
+            counters=self.counters(), stale=self.stale(),
         )
+
+    def stale(self) -> bool:
+        """No new sample within the read timeout (wall s at the emulator's speed): the STALE status."""
+        _, timeout = self._timing()
+        return self._stale_flagged or time.monotonic() - self._last_sample_wall > timeout
+
+    def push_status(self) -> GatewayStatus:
+        """The status pushed with results: `status_snapshot` plus what only the command layer knows
+        (saved parameters), computed once per push and shared by every output."""
+        return self.commands.status()
 
     def counters(self) -> dict[str, Any]:
         """Every counter `gatewayd status` and the status outputs show (see gatewayd.status)."""

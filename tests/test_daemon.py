@@ -26,7 +26,7 @@ from gatewayd.config.load import loads_config
 from gatewayd.config.schema import Config
 from gatewayd.daemon import Daemon, Mailbox, OutputRunner
 from gatewayd.estimators.result import ResultFlag, TiltResult
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
 from gatewayd.pipeline import fault_result
 from gatewayd.systemd import Notifier
 from tests.helpers import KeepBus
@@ -244,20 +244,21 @@ class Collect(Output):
 
     async def start(self) -> None: ...
 
-    async def publish(self, result: TiltResult) -> None:
-        self.results.append(result)
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
+        self.results.append(snapshot.result)
 
     async def stop(self) -> None: ...
 
 
 class Slow(Collect):
-    async def publish(self, result: TiltResult) -> None:
+    async def publish(self, snapshot: Snapshot) -> None:
         await asyncio.sleep(0.25)
-        self.results.append(result)
+        self.results.append(snapshot.result)
 
 
 class Boom(Collect):
-    async def publish(self, result: TiltResult) -> None:
+    async def publish(self, snapshot: Snapshot) -> None:
         raise RuntimeError("output on fire")
 
 
@@ -299,6 +300,10 @@ async def test_slow_and_raising_outputs_block_nothing(tmp_path: Path) -> None:
     assert h.errors > 100 and not h.ok and "output on fire" in h.last_error
 
 
+STATUS = GatewayStatus(gateway_id="gw1", sensor_id="s1", chip="iis2iclx", firmware_version="0", uptime_s=0.0,
+                       samples=0, faults=0, fault=None, ready=True, last_result=None)
+
+
 def test_rate_is_applied_in_sensor_time() -> None:
     runner = OutputRunner("x", Collect(), rate_hz=10.0)
     runner.configure(odr_hz=833.0, batch_samples=16)
@@ -306,9 +311,10 @@ def test_rate_is_applied_in_sensor_time() -> None:
     t = 5.0 + 0.0003 + 0.4 + (1 / 833.0) * __import__("numpy").arange(833 * 2)  # 2 s of 833 Hz samples
     due = []
     for i in range(0, len(t), 16):
-        runner.offer_batch(fault_result(t[i:i + 16], i))
+        runner.offer_batch(fault_result(t[i:i + 16], i), STATUS)
         while (r := runner.mailbox.take()) is not None:
-            due.append(r.t)
+            assert r.status is STATUS  # one status per push, shared by its results
+            due.append(r.result.t)
     assert len(due) == 20  # 10 Hz for 2 s
     assert all(abs(b - a - 0.1) < 1 / 833 for a, b in itertools.pairwise(due))
     every = OutputRunner("y", Collect(), rate_hz=0.0)
@@ -319,9 +325,9 @@ def test_rate_is_applied_in_sensor_time() -> None:
 def test_mailbox_keeps_the_newest() -> None:
     box = Mailbox(3)
     for i in range(5):
-        box.put(fault_result(float(i), i).latest())
+        box.put(Snapshot(fault_result(float(i), i).latest(), STATUS))
     assert box.dropped == 2 and len(box) == 3
-    assert [box.take().sample_count for _ in range(3)] == [2, 3, 4]  # type: ignore[union-attr]
+    assert [box.take().result.sample_count for _ in range(3)] == [2, 3, 4]  # type: ignore[union-attr]
     assert box.take() is None
 
 

@@ -15,7 +15,7 @@ import pytest
 
 from gatewayd.config.schema import JsonLinesSettings
 from gatewayd.estimators.result import ResultFlag, TiltResult
-from gatewayd.outputs import REGISTRY, build_outputs, output_class
+from gatewayd.outputs import REGISTRY, GatewayStatus, Snapshot, build_outputs, output_class
 from gatewayd.outputs.jsonlines import JsonLinesOutput, encode_line
 
 
@@ -26,6 +26,14 @@ def result(count: int = 7, pitch: float = 1.25, flags: ResultFlag = ResultFlag.N
         up=(0.02, -0.06, math.nan), temperature_c=25.0, error_deg=0.01, valid=not flags,
         flags=flags, sample_count=count,
     )
+
+
+def snap(r: TiltResult) -> Snapshot:
+    """The daemon's push around one result (the status is not part of the line)."""
+    status = GatewayStatus(gateway_id="gw1", sensor_id="s1", chip="iis2iclx", firmware_version="0",
+                           uptime_s=1.0, samples=r.sample_count, faults=0, fault=None, ready=True,
+                           last_result=r)
+    return Snapshot(r, status)
 
 
 def test_line_is_compact_json_with_nan_as_null() -> None:
@@ -47,7 +55,7 @@ async def test_file_is_appended_one_line_per_result(tmp_path: Path) -> None:
     out = JsonLinesOutput(JsonLinesSettings(path=str(path)))
     await out.start()
     for i in range(3):
-        await out.publish(result(count=i, pitch=float(i)))
+        await out.publish(snap(result(count=i, pitch=float(i))))
         # flushed per line: the file holds the line as soon as publish returns
         assert path.read_text().count("\n") == 2 + i
     await out.stop()
@@ -60,7 +68,7 @@ async def test_file_is_appended_one_line_per_result(tmp_path: Path) -> None:
 async def test_stdout(capfd: pytest.CaptureFixture[str]) -> None:
     out = JsonLinesOutput(JsonLinesSettings(path="-"))
     await out.start()
-    await out.publish(result(count=42))
+    await out.publish(snap(result(count=42)))
     await out.stop()
     captured = capfd.readouterr().out.splitlines()
     assert [json.loads(x)["sample_count"] for x in captured] == [42]
@@ -77,8 +85,8 @@ async def test_start_names_the_file_it_cannot_open(tmp_path: Path) -> None:
 async def test_full_disk_is_health_not_exception() -> None:
     out = JsonLinesOutput(JsonLinesSettings(path="/dev/full"))  # every write fails with ENOSPC
     await out.start()
-    await out.publish(result())
-    await out.publish(result())
+    await out.publish(snap(result()))
+    await out.publish(snap(result()))
     await out.stop()
     h = out.health()
     assert not h.ok and h.errors == 2
@@ -102,10 +110,10 @@ async def test_broken_pipe_is_health_not_exception(tmp_path: Path) -> None:
     with fifo(tmp_path) as (path, rfd):
         out = JsonLinesOutput(JsonLinesSettings(path=str(path)))
         await out.start()
-        await out.publish(result(count=1))
+        await out.publish(snap(result(count=1)))
         assert json.loads(os.read(rfd, 65536))["sample_count"] == 1
         os.close(rfd)  # the reader goes away (e.g. `gatewayd run | head -1` after one line)
-        await out.publish(result(count=2))
+        await out.publish(snap(result(count=2)))
         await out.stop()
     h = out.health()
     assert not h.ok and h.errors == 1 and "Broken pipe" in h.last_error
@@ -134,7 +142,7 @@ async def test_stalled_reader_does_not_block_the_event_loop(tmp_path: Path) -> N
                 ticks += 1
 
         tick_task = asyncio.create_task(ticker())
-        publish = asyncio.create_task(out.publish(result(count=99)))
+        publish = asyncio.create_task(out.publish(snap(result(count=99))))
         await asyncio.sleep(0.2)
         assert not publish.done()  # the write is waiting for the reader ...
         assert ticks >= 10  # ... and the loop kept running (0.2 s / 5 ms = 40 ticks if idle; 10 is slack)

@@ -27,7 +27,7 @@ from gatewayd.daemon import Daemon
 from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature, pose_matrix
 from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs import build_outputs, can_bus
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.profiles.rollover import EVENTS_FILE
 from gatewayd.profiles.solar import parse_utc
 from gatewayd.systemd import Notifier
@@ -49,8 +49,9 @@ class Collect(Output):
     async def start(self) -> None:
         return None
 
-    async def publish(self, result: TiltResult) -> None:
-        self.results.append(result)
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
+        self.results.append(snapshot.result)
 
     async def stop(self) -> None:
         return None

@@ -15,7 +15,7 @@ import importlib
 from collections.abc import Collection
 from typing import Any
 
-from gatewayd.outputs.base import Output, OutputHealth
+from gatewayd.outputs.base import GatewayStatus, Output, OutputHealth, Snapshot
 
 REGISTRY: dict[str, str] = {
     "jsonlines": "gatewayd.outputs.jsonlines:JsonLinesOutput",
@@ -49,4 +49,4 @@ def build_outputs(outputs_settings: Any, only: Collection[str] | None = None
     return built
 
 
-__all__ = ["REGISTRY", "Output", "OutputHealth", "build_outputs", "output_class"]
+__all__ = ["REGISTRY", "GatewayStatus", "Output", "OutputHealth", "Snapshot", "build_outputs", "output_class"]

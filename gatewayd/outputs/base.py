@@ -1,6 +1,8 @@
 """The output seam: one small interface every protocol implements (JSON lines, CANopen, J1939, Modbus, zenoh).
 
-An output reads `TiltResult` records and never reaches back into a driver. The daemon gives each
+An output is pushed `Snapshot` records (the newest `TiltResult` and the `GatewayStatus` the daemon
+computed for that push) and never reaches back into a driver or polls the daemon: status registers,
+objects and keys show the newest snapshot's status (`Output.last_snapshot`). The daemon gives each
 output its own task and a latest-value mailbox, so a slow or failing output never blocks the sensor
 loop or the other outputs.
 """
@@ -11,7 +13,7 @@ import abc
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from gatewayd.estimators.result import TiltResult
+from gatewayd.outputs.snapshot import GatewayStatus, Snapshot
 
 if TYPE_CHECKING:
     from gatewayd.commands import Gateway
@@ -36,18 +38,22 @@ class Output(abc.ABC):
     def __init__(self) -> None:
         self._health = OutputHealth()
         self.gateway: Gateway | None = None
+        self.last_snapshot: Snapshot | None = None  # the newest push (set by `publish`)
 
-    def bind(self, gateway: Gateway) -> None:
-        """Called by the daemon before `start`: the handle for status and validated commands."""
+    def bind(self, gateway: Gateway, last: Snapshot | None = None) -> None:
+        """Called by the daemon before `start`: the handle for config and validated commands, and the
+        newest snapshot so far (an output rebuilt by a settings write serves it at once)."""
         self.gateway = gateway
+        self.last_snapshot = last
 
     @abc.abstractmethod
     async def start(self) -> None:
         """Open sockets or files. Raising here is reported and retried by the daemon."""
 
     @abc.abstractmethod
-    async def publish(self, result: TiltResult) -> None:
-        """Deliver one result (the newest available when the output is ready)."""
+    async def publish(self, snapshot: Snapshot) -> None:
+        """Deliver one snapshot (the newest available when the output is ready); implementations
+        keep it in ``self.last_snapshot`` for their status views."""
 
     @abc.abstractmethod
     async def stop(self) -> None:
@@ -55,3 +61,11 @@ class Output(abc.ABC):
 
     def health(self) -> OutputHealth:
         return self._health
+
+    @property
+    def last_status(self) -> GatewayStatus | None:
+        """The status of the newest snapshot, None before the first push."""
+        return None if self.last_snapshot is None else self.last_snapshot.status
+
+
+__all__ = ["GatewayStatus", "Output", "OutputHealth", "Snapshot"]

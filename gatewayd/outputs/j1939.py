@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 from gatewayd.config.fields import setting
 from gatewayd.estimators.result import ResultFlag, TiltResult
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.outputs.can_bus import BITRATES
 
 log = logging.getLogger("gatewayd.j1939")
@@ -406,16 +406,15 @@ class J1939Output(Output):
             can_bus.release(shared, linger_s=0)
             raise
         self.shared = shared
-        if self.gateway is not None:
-            last = self.gateway.status().last_result
-            if last is not None:
-                self.node.update(last)
+        if self.last_snapshot is not None:  # a rebuild keeps sending the newest result at once
+            self.node.update(self.last_snapshot.result)
         self._health.ok = True
 
-    async def publish(self, result: TiltResult) -> None:
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
         if self.node is None:
             return
-        self.node.update(result)
+        self.node.update(snapshot.result)
         h = self._health
         h.errors = self.node.stats.errors
         h.ok = not self.node.stats.failing and not self.node.lost

@@ -24,7 +24,7 @@ import threading
 
 from gatewayd.config.schema import JsonLinesSettings
 from gatewayd.estimators.result import TiltResult
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import Output, Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,9 @@ class JsonLinesOutput(Output):
             self._own_fd = True
         self._health.ok = True
 
-    async def publish(self, result: TiltResult) -> None:
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
+        result = snapshot.result
         if self._fd is None:
             self._error("not started")
             return

@@ -34,10 +34,11 @@ from typing import Any
 
 import zenoh
 
+from gatewayd import __version__
 from gatewayd.config.load import config_to_dict
 from gatewayd.estimators.result import ANGLE_FIELDS, TiltResult
 from gatewayd.outputs import zenoh_codec as codec
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
 from gatewayd.outputs.zenoh_settings import ZenohSettings, expand_key
 
 log = logging.getLogger("gatewayd.outputs.zenoh")
@@ -269,7 +270,9 @@ class ZenohOutput(Output):
 
     # --- tilt (event loop) -------------------------------------------------------------------------
 
-    async def publish(self, result: TiltResult) -> None:
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
+        result = snapshot.result
         seen = (result.valid, int(result.flags))
         if seen != self._last_seen:
             self._last_seen = seen
@@ -328,10 +331,18 @@ class ZenohOutput(Output):
 
     # --- status and calibration (event loop -> sender thread) -------------------------------------
 
+    def _status(self) -> GatewayStatus:
+        """The newest pushed status; before the first push, a not-ready one with the configured ids."""
+        if self.last_snapshot is not None:
+            return self.last_snapshot.status
+        gid, sid = self._ids()
+        chip = self.gateway.config().sensor.chip if self.gateway is not None else ""
+        return GatewayStatus(gateway_id=gid, sensor_id=sid, chip=chip, firmware_version=__version__,
+                             uptime_s=0.0, samples=0, faults=0, fault=None, ready=False, last_result=None)
+
     def status_dict(self) -> dict[str, Any]:
         """The status key's payload (and the status queryable's reply). Call on the loop."""
-        assert self.gateway is not None
-        st = self.gateway.status()
+        st = self._status()
         r = st.last_result
         live = self._live
         routers = peers = 0
@@ -474,8 +485,7 @@ class ZenohOutput(Output):
         return codec.dumps(config_to_dict(self.gateway.config()))
 
     async def _calibration_coro(self) -> bytes:
-        assert self.gateway is not None
-        return codec.dumps(self.gateway.status().calibration)
+        return codec.dumps(self._status().calibration)
 
     def _command(self, q: zenoh.Query, name: str) -> None:
         from gatewayd.commands import COMMANDS, CommandError

@@ -45,7 +45,7 @@ from gatewayd import __version__
 from gatewayd.commands import COMMANDS, CommandError, CommandErrorKind, Gateway
 from gatewayd.estimators.result import ResultFlag, TiltResult
 from gatewayd.outputs import can_bus
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
 from gatewayd.outputs.canopen.od import (
     BY_INDEX,
     ENUM_KEYS,
@@ -92,7 +92,6 @@ EMCY_BITS = {EMCY_SENSOR: ERR_MANUFACTURER, EMCY_CALIBRATION: ERR_MANUFACTURER,
 EMCY_BITS[EMCY_PROFILE_TRIP] = ERR_PROFILE  # any [profiles] alarm at trip (docs/profiles.md)
 
 PARK_S = 2.0  # s a stopped node's state waits for its replacement (an output rebuild)
-STATUS_REFRESH_S = 0.5  # s between calibration status reads for 2200h
 INT16_NA, INT32_NA = 0x7FFF, 0x7FFFFFFF  # slope objects when the angle is not available (NaN)
 
 
@@ -259,8 +258,10 @@ class CanOpenDevice:
     """One CiA 410 node on a `SharedBus`; `update` feeds it results, `close` parks it."""
 
     def __init__(self, settings: CanOpenSettings, shared: can_bus.SharedBus,
-                 gateway: Gateway | None, *, adopt: bool = True) -> None:
+                 gateway: Gateway | None, *, adopt: bool = True,
+                 status: GatewayStatus | None = None) -> None:
         self.settings = settings
+        self.status = status  # the newest pushed status (set by CanOpenOutput.publish)
         self.shared = shared
         self.gateway = gateway
         self.call = CommandCall(gateway)
@@ -278,7 +279,6 @@ class CanOpenDevice:
         self._raw: dict[tuple[int, int], int] = {}
         self._fresh = False
         self._last_result: TiltResult | None = None
-        self._status_at = -math.inf
         self._calib: dict[str, Any] = {}
         self._heartbeat_next = math.inf
         self.received_sync = 0
@@ -373,11 +373,8 @@ class CanOpenDevice:
     # --- data --------------------------------------------------------------------------------------
 
     def _seed_from_status(self) -> None:
-        if self.gateway is None:
-            return
-        try:
-            status = self.gateway.status()
-        except Exception:
+        status = self.status
+        if status is None:
             return
         self._calib = dict(status.calibration)
         if status.last_result is not None:
@@ -399,13 +396,8 @@ class CanOpenDevice:
             (0x2100, 6): int(r.flags) & 0xFFFFFFFF,
             (0x2100, 7): r.sample_count & 0xFFFFFFFF,
         }
-        now = time.monotonic()
-        if self.gateway is not None and now - self._status_at > STATUS_REFRESH_S:
-            self._status_at = now
-            try:
-                self._calib = dict(self.gateway.status().calibration)
-            except Exception:
-                self._calib = {}
+        if self.status is not None:  # the daemon's status pushed with this result
+            self._calib = self.status.calibration
         quality = ("UNKNOWN", "POOR", "OK", "GOOD")
         q = str(self._calib.get("quality", "UNKNOWN")).upper()
         raw[(0x2200, 3)] = quality.index(q) if q in quality else 0
@@ -663,10 +655,10 @@ class CanOpenDevice:
         return None  # measured values: the data store
 
     def _status_text(self, f: Callable[[Any], Any], default: Any = "") -> Any:
-        if self.gateway is None:
+        if self.status is None:
             return default
         try:
-            return f(self.gateway.status())
+            return f(self.status)
         except Exception:
             return default
 
@@ -821,7 +813,6 @@ class CanOpenDevice:
                     self._preset(axis, 0.0)
             return
         self._run_command(lambda g: g.command(name, args, source="CANopen SDO 2200h"))
-        self._status_at = -math.inf
 
     def _write_comm(self, name: str, value: int) -> None:
         if name.startswith("store."):
@@ -989,7 +980,7 @@ class CanOpenOutput(Output):
         s = self.settings
         self.shared = can_bus.acquire(s.interface, s.channel, s.bitrate, s.open_delay_s)
         try:
-            self.device = CanOpenDevice(s, self.shared, self.gateway)
+            self.device = CanOpenDevice(s, self.shared, self.gateway, status=self.last_status)
         except Exception:
             can_bus.release(self.shared, linger_s=0)
             self.shared = None
@@ -997,10 +988,12 @@ class CanOpenOutput(Output):
         self._health.ok = True
         log.info("CANopen node %d on %s (EDS: docs/gatewayd.eds)", s.node_id, self.shared.describe())
 
-    async def publish(self, result: TiltResult) -> None:
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
         if self.device is None:
             return
-        self.device.update(result)
+        self.device.status = snapshot.status
+        self.device.update(snapshot.result)
         problem = self.device.problem()
         h = self._health
         h.errors = self.device.stats.errors

@@ -39,19 +39,19 @@ from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from gatewayd import __version__
 from gatewayd.commands import CommandError, CommandErrorKind
 from gatewayd.estimators.result import TiltResult
-from gatewayd.outputs.base import Output
+from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.outputs.modbus import map as M
 from gatewayd.outputs.modbus.settings import PARITY_CODE, ModbusSettings
 
 if TYPE_CHECKING:
-    from gatewayd.commands import Gateway, GatewayStatus
+    from gatewayd.commands import Gateway
+    from gatewayd.outputs.base import GatewayStatus
 
 log = logging.getLogger("gatewayd.modbus")
 
 READ_FCS = {4: M.INPUT, 3: M.HOLDING, 23: M.HOLDING}
 WRITE_FCS = (6, 16, 23)
 TCP_DIRECT_IDS = (0, 255)  # Modbus Messaging on TCP/IP: the unit id is not used by a direct server
-STATUS_REFRESH_S = 0.5  # uptime, fault count and calibration are re-read at most this often
 RTU_RETRY_S = (1.0, 30.0)  # a missing serial adapter is retried with this backoff (TCP keeps serving)
 
 ERROR_CODE = {
@@ -67,12 +67,6 @@ _ECHO: contextvars.ContextVar[tuple[int, list[int]] | None] = contextvars.Contex
                                                                                         default=None)
 
 
-def time_scale(config: Any) -> float:
-    """Sensor seconds per wall second (the emulator's speed), as the daemon reckons it."""
-    s = config.sensor
-    return float(s.emulator.speed) if s.bus.kind == "emulator" else 1.0
-
-
 class LiveRegisters:
     """The live map of one output: the newest result, the write window, reads and validated writes."""
 
@@ -80,12 +74,10 @@ class LiveRegisters:
         self.settings = settings
         self._gateway = gateway
         self.result: TiltResult | None = None
-        self._seq = 0  # bumped by every published result
-        self._last_publish = time.monotonic()
+        self._seq = 0  # bumped by every published snapshot
         self._unlock_until = 0.0
         self.last_write_code = 0
         self._status: GatewayStatus | None = None
-        self._status_at = -math.inf
         self._key: tuple[Any, ...] | None = None
         self._snapshot: list[int] = []
         self.reads = 0
@@ -93,39 +85,26 @@ class LiveRegisters:
 
     # --- the data side -----------------------------------------------------------------------------
 
-    def publish(self, result: TiltResult) -> None:
-        self.result = result
+    def publish(self, snapshot: Snapshot) -> None:
+        """The daemon's push: the result and the status (staleness included) the registers show."""
+        self.result = snapshot.result
+        self._status = snapshot.status
         self._seq += 1
-        self._last_publish = time.monotonic()
-
-    def stale_timeout_s(self) -> float:
-        """Wall seconds without a new result before status bit 6: the sensor's read timeout, at least
-        two FIFO batches (results arrive a batch at a time) and two output periods."""
-        gw = self._gateway()
-        if gw is None:
-            return 1.0
-        cfg = gw.config()
-        s = cfg.sensor
-        sensor_s = max(s.read_timeout_s, 2.0 * s.fifo_watermark / s.odr_hz,
-                       2.0 / self.settings.rate_hz if self.settings.rate_hz > 0 else 0.0)
-        return sensor_s / time_scale(cfg)
 
     def frame(self, now: float | None = None) -> M.Frame:
         now = time.monotonic() if now is None else now
         gw = self._gateway()
-        if gw is not None and now - self._status_at >= STATUS_REFRESH_S:
-            self._status, self._status_at = gw.status(), now
+        status = self._status
         remaining = max(0.0, self._unlock_until - now)
-        return M.Frame(result=self.result, status=self._status, config=gw.config() if gw else None,
-                       stale=now - self._last_publish > self.stale_timeout_s(), unlocked=remaining > 0,
+        return M.Frame(result=self.result, status=status, config=gw.config() if gw else None,
+                       stale=status is not None and status.stale, unlocked=remaining > 0,
                        unlock_remaining_s=remaining, last_write_code=self.last_write_code)
 
     def inputs(self) -> list[int]:
         """The whole input table from one result (cached until something it shows changes)."""
         now = time.monotonic()
         remaining = max(0.0, self._unlock_until - now)
-        key = (self._seq, now - self._last_publish > self.stale_timeout_s(), math.ceil(remaining),
-               self.last_write_code, int(now / STATUS_REFRESH_S), self.settings.word_order)
+        key = (self._seq, math.ceil(remaining), self.last_write_code, self.settings.word_order)
         if key != self._key:
             self._snapshot = M.encode_inputs(self.frame(now), self.settings.word_order)
             self._key = key
@@ -308,8 +287,8 @@ class ModbusOutput(Output):
 
     async def _start(self) -> None:
         cfg = self.gateway.config() if self.gateway is not None else None
-        if self.gateway is not None and (last := self.gateway.status().last_result) is not None:
-            self.registers.publish(last)  # a restart (own settings written) keeps serving at once
+        if self.last_snapshot is not None:
+            self.registers.publish(self.last_snapshot)  # rebuilt by a settings write: serves at once
         ident = identity(cfg)
         t = self.settings.tcp
         if t.enabled:
@@ -393,8 +372,9 @@ class ModbusOutput(Output):
         if self._errors:
             h.last_error = "; ".join(self._errors.values())
 
-    async def publish(self, result: TiltResult) -> None:
-        self.registers.publish(result)
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
+        self.registers.publish(snapshot)
 
     async def stop(self) -> None:
         if self._rtu_task is not None:

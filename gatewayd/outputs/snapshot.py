@@ -1,0 +1,48 @@
+"""What the daemon pushes to every output: one `Snapshot` (the newest result and the status with it).
+
+Outputs never ask the daemon for its status on their own clocks: the daemon computes one
+`GatewayStatus` per push (per FIFO batch, or per fault/stale event) and every output gets the same
+one with the results it takes. Staleness is decided there too (`GatewayStatus.stale`), so no output
+reckons sensor time or emulator speed itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from gatewayd.estimators.result import TiltResult
+
+
+@dataclass(slots=True)
+class GatewayStatus:
+    """The daemon's state for status registers, objects and keys (protocol-neutral)."""
+
+    gateway_id: str
+    sensor_id: str
+    chip: str
+    firmware_version: str
+    uptime_s: float
+    samples: int
+    faults: int  # fault episodes since start
+    fault: str | None  # the current fault's reason, None when healthy
+    ready: bool
+    last_result: TiltResult | None
+    outputs: dict[str, str] = field(default_factory=dict)  # name -> health text
+    calibration: dict[str, Any] = field(default_factory=dict)  # filled by the calibration stage
+    saved_parameters: bool = False  # parameters.toml holds saved protocol writes
+    counters: dict[str, Any] = field(default_factory=dict)  # faults by kind, latency... (runtime.status)
+    # no new sample within sensor.read_timeout_s (the daemon's stale watchdog decided it, in wall
+    # seconds at the emulator's speed): Modbus status bit 6, the STALE meaning on every protocol
+    stale: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """One push to an output: a result and the status the daemon computed for this push."""
+
+    result: TiltResult  # the newest result
+    status: GatewayStatus  # computed once by the daemon for this push
+
+
+__all__ = ["GatewayStatus", "Snapshot"]
