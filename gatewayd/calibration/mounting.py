@@ -9,10 +9,13 @@ the chip does not have.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
 from gatewayd.calibration.settings import MountingSettings
+from gatewayd.config.fields import Rule
+from gatewayd.sensors.datasheet import accel_axes
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
 
@@ -54,3 +57,19 @@ def mounting_matrix(m: MountingSettings, accel_axes: int = 3) -> np.ndarray:
 
 def is_identity(m: MountingSettings) -> bool:
     return (m.x, m.y, m.z) == ("x", "y", "z") and m.roll_deg == m.pitch_deg == m.yaw_deg == 0.0
+
+
+def _mounting_rule(c: Any) -> str | None:
+    try:
+        mounting_matrix(c.calibration.mounting, accel_axes(c.sensor.chip))
+    except ValueError as exc:
+        return str(exc).partition(": ")[2]
+    return None
+
+
+def rules() -> list[Rule]:
+    """Cross-key rule of [calibration.mounting] (collected by gatewayd.config.rules)."""
+    reads = ("calibration.mounting.y", "calibration.mounting.z", "sensor.chip")
+    return [Rule("calibration.mounting.x", reads,
+                 "With y and z: a right-handed axis remap; on a 2-axis chip only x/y remaps and yaw "
+                 "alignment.", _mounting_rule)]

@@ -29,8 +29,9 @@ import threading
 import time
 import zlib
 from dataclasses import dataclass
+from typing import Any
 
-from gatewayd.config.fields import setting
+from gatewayd.config.fields import Rule, setting
 from gatewayd.estimators.result import ResultFlag, TiltResult
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.outputs.can_bus import BITRATES
@@ -448,3 +449,34 @@ def main(args: object) -> int:
         with open(out, "w", encoding="utf-8") as f:
             f.write(text)
     return 0
+
+
+# --- cross-key rules of [outputs.j1939] (collected by gatewayd.config.rules) ----------------------
+
+
+def _j1939_range_rule(c: Any) -> str | None:
+    j = c.outputs.j1939
+    return None if j.address_min <= j.address_max else \
+        f"at most outputs.j1939.address_max = {j.address_max}"
+
+
+def _can_bitrate_rule(c: Any) -> str | None:
+    co, j = c.outputs.canopen, c.outputs.j1939
+    if not (co.enabled and j.enabled) or (co.interface, co.channel) != (j.interface, j.channel) \
+            or co.bitrate == j.bitrate:
+        return None
+    return (f"{co.bitrate} as outputs.canopen.bitrate: both use {co.interface} {co.channel!r}, "
+            "one bus has one bit rate")
+
+
+def rules() -> list[Rule]:
+    """Cross-key rules of [outputs.j1939] (the bit rate it shares with CANopen on one bus)."""
+    return [
+        Rule("outputs.j1939.address_min", ("outputs.j1939.address_max",),
+             "At most outputs.j1939.address_max.", _j1939_range_rule),
+        Rule("outputs.j1939.bitrate", ("outputs.j1939.interface", "outputs.j1939.channel",
+                                       "outputs.canopen.bitrate", "outputs.canopen.interface",
+                                       "outputs.canopen.channel"),
+             "The same as outputs.canopen.bitrate when both use the same interface and channel.",
+             _can_bitrate_rule),
+    ]

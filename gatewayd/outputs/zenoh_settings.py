@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import re
 import string
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from gatewayd.config.fields import setting
+from gatewayd.config.fields import Rule, get_value, setting
 
 PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low",
               "background")
@@ -82,7 +83,7 @@ class ZenohSettings:
                                  min=0.05, max=600.0)
 
 
-# --- checks used by the config RULES (gatewayd.config.load) ------------------------------------
+# --- checks used by the config rules (`rules` below) ------------------------------------------
 
 
 def expand_key(template: str, gateway_id: str, sensor_id: str) -> str:
@@ -116,3 +117,26 @@ def client_problem(s: Any) -> str | None:
     if s.mode != "client" or s.connect:
         return None
     return 'at least one endpoint (e.g. ["tcp/127.0.0.1:7447"], the router) for mode = "client"'
+
+
+def _zenoh_rule(key: str) -> Callable[[Any], str | None]:
+    """[outputs.zenoh]: key templates, endpoints, a client's router."""
+    def check(c: Any) -> str | None:
+        if key.endswith((".key_prefix", ".alive_key")):
+            return key_template_problem(get_value(c, key))
+        if key.endswith((".listen", ".connect")):
+            return endpoints_problem(get_value(c, key))
+        return client_problem(c.outputs.zenoh)
+    return check
+
+
+def rules() -> list[Rule]:
+    """Cross-key rules of [outputs.zenoh] (collected by gatewayd.config.rules)."""
+    return [
+        *(Rule(f"outputs.zenoh.{k}", (), "A literal zenoh key expression; placeholders {gateway_id} and "
+               "{sensor_id} only.", _zenoh_rule(f"outputs.zenoh.{k}")) for k in ("key_prefix", "alive_key")),
+        *(Rule(f"outputs.zenoh.{k}", (), 'zenoh locators such as "tcp/127.0.0.1:7447".',
+               _zenoh_rule(f"outputs.zenoh.{k}")) for k in ("listen", "connect")),
+        Rule("outputs.zenoh.connect", ("outputs.zenoh.mode",), 'At least one endpoint (the router) when '
+             'mode = "client".', _zenoh_rule("outputs.zenoh.mode")),
+    ]

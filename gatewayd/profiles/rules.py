@@ -1,10 +1,11 @@
-"""Cross-key rules of [profiles] (added to gatewayd.config.load.RULES by one line)."""
+"""Cross-key rules of [profiles] (`rules()`, collected by gatewayd.config.rules)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
 
+from gatewayd.config.fields import Rule, get_value
 from gatewayd.profiles.alarms import threshold_order_problem
 from gatewayd.profiles.leveling import MACHINE_STATES, support_names_problem
 from gatewayd.profiles.settings import ALARM_SOURCES
@@ -54,3 +55,8 @@ def profile_rules(rule: Any, get_value: Callable[[Any, str], Any]) -> list[Any]:
         )
     )
     return out
+
+
+def rules() -> list[Rule]:
+    """The [profiles] rules."""
+    return profile_rules(Rule, get_value)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from gatewayd.config.fields import section, setting
+from gatewayd.config.fields import Rule, section, setting
 from gatewayd.outputs.can_bus import BITRATES
 
 TRANSMISSION_TYPES = (*range(0, 241), 254, 255)  # 252/253 (RTR) are not supported: RTR is not answered
@@ -116,3 +116,36 @@ class CanOpenSettings:
 
     def tpdos(self) -> tuple[TpdoSettings, ...]:
         return (self.tpdo1, self.tpdo2, self.tpdo3, self.tpdo4)
+
+
+# --- cross-key rules (collected by gatewayd.config.rules) ----------------------------------------
+# The PDO-mappable objects and their sizes are the object dictionary's table (od.py), read here so the
+# one check of a mapping entry serves the config file and the SDO writes of 1A00h+n alike.
+
+
+def tpdo_settings_problem(s: TpdoSettings) -> str | None:
+    """What is wrong with a [outputs.canopen.tpdoN] table, None if fine."""
+    from gatewayd.outputs.canopen.od import TYPE_BITS, mappable, parse_mapping
+
+    total = 0
+    if len(s.mapping) > 8:
+        return f"at most 8 mapped objects (got {len(s.mapping)})"
+    for text in s.mapping:
+        try:
+            index, sub = parse_mapping(text)
+            total += TYPE_BITS[mappable(index, sub).type]
+        except ValueError as exc:
+            return str(exc)
+    if total > 64:
+        return (f"mapped objects of at most 64 bits (8 bytes) in one PDO; {', '.join(s.mapping)} is "
+                f"{total} bits")
+    return None
+
+
+def rules() -> list[Rule]:
+    """Cross-key rules of [outputs.canopen]."""
+    def tpdo(n: int) -> Rule:
+        return Rule(f"outputs.canopen.tpdo{n + 1}.mapping", (), "Existing PDO-mappable objects "
+                    "(docs/canopen.md), at most 8 and 64 bits.",
+                    lambda c: tpdo_settings_problem(c.outputs.canopen.tpdos()[n]))
+    return [tpdo(n) for n in range(4)]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from gatewayd.config.fields import section, setting
+from gatewayd.config.fields import Rule, section, setting
 
 BAUD_RATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200)
 PARITIES = ("none", "even", "odd")
@@ -70,7 +70,14 @@ class ModbusSettings:
 
 
 def rtu_port_problem(m: ModbusSettings) -> str | None:
-    """Cross-key rule (gatewayd.config.load RULES): an enabled RTU server needs its serial port."""
+    """Cross-key rule (`rules` below): an enabled RTU server needs its serial port."""
     if m.enabled and m.rtu.enabled and not m.rtu.port.strip():
         return 'a serial device such as "/dev/ttyUSB0" when outputs.modbus.rtu.enabled = true'
     return None
+
+
+def rules() -> list[Rule]:
+    """Cross-key rules of [outputs.modbus] (collected by gatewayd.config.rules)."""
+    return [Rule("outputs.modbus.rtu.port", ("outputs.modbus.rtu.enabled", "outputs.modbus.enabled"),
+                 "Required when outputs.modbus.rtu.enabled = true.",
+                 lambda c: rtu_port_problem(c.outputs.modbus))]
