@@ -56,7 +56,6 @@ port = {port}
 
 def serve(port: int, records_path: str, state_dir: str) -> int:
     """The server process: the daemon with the Modbus output and a recorder, until SIGTERM."""
-    sys.path.insert(0, str(ROOT))
     from gatewayd.config.load import loads_config
     from gatewayd.daemon import Daemon
     from gatewayd.outputs.base import Output

@@ -203,7 +203,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     seconds = 3.0 if args.quick else args.seconds
 
-    sys.path.insert(0, str(HERE.parent))
     thr = bench_throughput(bursts=30 if args.quick else 300)
     cpu_default = bench_cpu(seconds, rate_hz=10.0)
     cpu_every = bench_cpu(seconds / 2, rate_hz=0.0)

@@ -30,8 +30,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-# run as a script, benchmarks/ is sys.path[0] and its can.py would shadow python-can
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != REPO / "benchmarks"]
 RSS_SLACK_MB = 8.0  # allocator and zenoh buffers wander by a few MB; a leak of 1 kB per sample is 50 MB/min
 
 

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 from gatewayd.config.fields import section, setting
 
-QUALITIES = ("UNKNOWN", "POOR", "OK", "GOOD")
 AXIS_NAMES = ("x", "-x", "y", "-y", "z", "-z")
 
 

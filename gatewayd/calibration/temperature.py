@@ -24,18 +24,6 @@ def linear_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tup
     return float(a), float(b)
 
 
-def two_point_slope(acc_t1: np.ndarray, t1: float, acc_t2: np.ndarray, t2: float) -> np.ndarray:
-    """AN5551 eq. 11 per axis; ValueError if the temperatures are less than 10 degC apart (step 2)."""
-    if abs(t2 - t1) < 10.0:
-        raise ValueError(f"temperature points {t1:g} and {t2:g} degC: AN5551 asks for at least 10 degC apart")
-    return (np.asarray(acc_t2, float) - np.asarray(acc_t1, float)) / (t2 - t1)
-
-
-def compensate(acc_t: np.ndarray, t: float, t1: float, slope: np.ndarray) -> np.ndarray:
-    """AN5551 eq. 12."""
-    return np.asarray(acc_t, float) - (t - t1) * np.asarray(slope, float)
-
-
 @dataclass(slots=True)
 class TemperaturePoint:
     temperature_c: float
