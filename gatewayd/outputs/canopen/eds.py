@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from gatewayd import __version__
 from gatewayd.outputs.can_bus import BITRATES
-from gatewayd.outputs.canopen.od import OBJECTS, TYPE_NAMES, Entry, Obj, group_of
+from gatewayd.outputs.canopen.doc_text import INTRO, OUTRO
+from gatewayd.outputs.canopen.entries import TYPE_NAMES, Entry, Obj
+from gatewayd.outputs.canopen.od import OBJECTS, group_of
 
 _OBJECT_TYPE = {"VAR": 0x7, "ARRAY": 0x8, "RECORD": 0x9}
 _BAUD_KEYS = {10_000: 10, 20_000: 20, 50_000: 50, 125_000: 125, 250_000: 250, 500_000: 500, 800_000: 800,
@@ -82,8 +84,6 @@ def _revision() -> int:
 
 def generate_markdown() -> str:
     """docs/canopen.md: the object table and the device behaviour, for PLC programmers."""
-    from gatewayd.outputs.canopen.doc_text import INTRO, OUTRO
-
     rows = ["| Index | Sub | Name | Type | Access | PDO | Default | Meaning |",
             "|---|---|---|---|---|---|---|---|"]
     for obj in OBJECTS:

@@ -17,7 +17,6 @@ docs/canopen.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import canopen
@@ -33,73 +32,25 @@ from canopen.objectdictionary import (
     ODVariable,
 )
 
-from gatewayd.profiles.canopen_objects import ENUM_KEYS as PROFILE_ENUM_KEYS
-from gatewayd.profiles.canopen_objects import objects as profile_objects
+from gatewayd.calibration.quality import codes_text as quality_codes_text
+from gatewayd.codes import CANOPEN_COMMANDS, ENUM_CODES
+from gatewayd.outputs.canopen.entries import RES, TYPE_BITS, TYPE_NAMES, TYPE_RANGE, Entry, Obj, count, var
+from gatewayd.outputs.canopen.profile_objects import objects as profile_objects
 
+# 2200h.1: the CANopen column of the one protocol command table
+COMMAND_DOC = ", ".join(f"{code} {c.canopen_doc}" for code, c in CANOPEN_COMMANDS.items()) + \
+    "; reads the last command"
 DEVICE_TYPE = 0x0004019A
 SAVE_SIGNATURE = 0x65766173  # "save", 's' in the least significant byte (CiA 301 1010h)
 LOAD_SIGNATURE = 0x64616F6C  # "load" (CiA 301 1011h)
 ERROR_HISTORY_LEN = 8  # 1003h entries kept (Baumer keeps 8)
-RES = "resolution"  # scale marker: the value is in units of 6000h
-
-TYPE_NAMES = {INTEGER16: "INTEGER16", INTEGER32: "INTEGER32", UNSIGNED8: "UNSIGNED8",
-              UNSIGNED16: "UNSIGNED16", UNSIGNED32: "UNSIGNED32", VISIBLE_STRING: "VISIBLE_STRING"}
-TYPES_BY_NAME = {v: k for k, v in TYPE_NAMES.items()}
-TYPE_BITS = {INTEGER16: 16, INTEGER32: 32, UNSIGNED8: 8, UNSIGNED16: 16, UNSIGNED32: 32}
-TYPE_RANGE = {INTEGER16: (-2**15, 2**15 - 1), INTEGER32: (-2**31, 2**31 - 1), UNSIGNED8: (0, 255),
-              UNSIGNED16: (0, 65535), UNSIGNED32: (0, 2**32 - 1)}
-
-
-@dataclass(frozen=True, slots=True)
-class Entry:
-    """One sub-index (sub 0 of a VAR)."""
-
-    sub: int
-    name: str
-    type: int
-    access: str  # "ro", "rw", "wo", "const"
-    default: int | str = 0  # a str for strings, or "$NODEID+0x..." for node-ID relative COB-IDs
-    pdo: bool = False
-    low: int | None = None
-    high: int | None = None
-    key: str = ""  # config key shown by this entry
-    scale: float | str = 1.0  # raw = config value * scale; RES = in 6000h units
-    source: str = ""  # measured value written into the data store
-    comm: str = ""  # communication parameter of the running node
-    doc: str = ""
-    choices: tuple[int, ...] = ()  # raw values allowed (in addition to low/high)
-
-
-@dataclass(frozen=True, slots=True)
-class Obj:
-    index: int
-    name: str
-    kind: str  # "VAR", "RECORD", "ARRAY"
-    entries: tuple[Entry, ...]
-    doc: str = ""
-    group: str = field(default="")
-
-    def entry(self, sub: int) -> Entry | None:
-        for e in self.entries:
-            if e.sub == sub:
-                return e
-        return None
-
-
-def _var(index: int, name: str, typ: int, access: str, default: int | str = 0, doc: str = "",
-         **kw: object) -> Obj:
-    return Obj(index, name, "VAR", (Entry(0, name, typ, access, default, doc=doc, **kw),), doc)  # type: ignore[arg-type]
-
-
-def _count(n: int, access: str = "ro") -> Entry:
-    return Entry(0, "Highest sub-index supported", UNSIGNED8, access, n)
 
 
 def _tpdo_comm(n: int) -> Obj:
     base = (0x180, 0x280, 0x380, 0x480)[n]
     base |= 0 if n == 0 else 0x80000000  # TPDO2-4 not valid by default
     return Obj(0x1800 + n, f"TPDO{n + 1} communication parameter", "RECORD", (
-        _count(5),
+        count(5),
         Entry(1, "COB-ID", UNSIGNED32, "rw", f"$NODEID+0x{base:X}", comm=f"tpdo{n}.cob_id",
               doc="bit 31 = PDO not valid, bit 30 = no RTR; bits 0-10 the CAN-ID"),
         Entry(2, "Transmission type", UNSIGNED8, "rw", 254, comm=f"tpdo{n}.transmission_type",
@@ -126,25 +77,25 @@ def _slope_block(base: int, axis: str, bits: int) -> list[Obj]:
     key = f"slope.{axis}"
     name = f"Slope {ax}{bits}"
     return [
-        _var(base, name, typ, "ro", 0, pdo=True, source=f"slope_{ax[:3]}{bits}",
+        var(base, name, typ, "ro", 0, pdo=True, source=f"slope_{ax[:3]}{bits}",
              doc=f"{axis} slope in units of 6000h (config [slope.{axis}] arithmetic applied)"),
-        _var(base + 1, f"{name} operating parameter", UNSIGNED8, "rw", 2, key=f"{key}.invert",
+        var(base + 1, f"{name} operating parameter", UNSIGNED8, "rw", 2, key=f"{key}.invert",
              low=0, high=3, doc="bit 0 = invert sign; bit 1 = scaling (offsets) on: always on, "
              "written value ignored"),
-        _var(base + 2, f"{name} preset value", typ, "rw", 0,
+        var(base + 2, f"{name} preset value", typ, "rw", 0,
              source=f"preset_{ax[:3]}", doc="write: the slope reads this value now (offset recomputed)"),
-        _var(base + 3, f"{name} offset", typ, "rw", 0, key=f"{key}.offset_deg", scale=RES,
+        var(base + 3, f"{name} offset", typ, "rw", 0, key=f"{key}.offset_deg", scale=RES,
              doc="offset in units of 6000h"),
-        _var(base + 4, f"Differential {name.lower()[0]}{name[1:]} offset", typ, "rw", 0,
+        var(base + 4, f"Differential {name.lower()[0]}{name[1:]} offset", typ, "rw", 0,
              key=f"{key}.differential_offset_deg", scale=RES, doc="added after the offset"),
     ]
 
 
 OBJECTS: tuple[Obj, ...] = (
     # --- CiA 301 communication profile -----------------------------------------------------------
-    _var(0x1000, "Device type", UNSIGNED32, "ro", DEVICE_TYPE, doc="0x0004019A: profile 410, two axes "
+    var(0x1000, "Device type", UNSIGNED32, "ro", DEVICE_TYPE, doc="0x0004019A: profile 410, two axes "
          "up to 32 bit"),
-    _var(0x1001, "Error register", UNSIGNED8, "ro", 0, pdo=True, source="error_register",
+    var(0x1001, "Error register", UNSIGNED8, "ro", 0, pdo=True, source="error_register",
          doc="bit 0 generic, 3 temperature, 4 communication, 5 profile, 7 manufacturer"),
     Obj(0x1003, "Pre-defined error field", "ARRAY", (
         Entry(0, "Number of errors", UNSIGNED8, "rw", 0, comm="errors.count", low=0, high=0,
@@ -153,15 +104,15 @@ OBJECTS: tuple[Obj, ...] = (
                 doc="newest first: low 16 bits EMCY code, high 16 bits extra info")
           for i in range(1, ERROR_HISTORY_LEN + 1)),
     ), group="communication"),
-    _var(0x1005, "COB-ID SYNC", UNSIGNED32, "rw", 0x80, comm="sync_cob_id",
+    var(0x1005, "COB-ID SYNC", UNSIGNED32, "rw", 0x80, comm="sync_cob_id",
          doc="bits 0-10 the CAN-ID; the node consumes SYNC (bit 30 generate = 0)"),
-    _var(0x1008, "Manufacturer device name", VISIBLE_STRING, "const", "gatewayd tilt gateway"),
-    _var(0x1009, "Manufacturer hardware version", VISIBLE_STRING, "const", "",
+    var(0x1008, "Manufacturer device name", VISIBLE_STRING, "const", "gatewayd tilt gateway"),
+    var(0x1009, "Manufacturer hardware version", VISIBLE_STRING, "const", "",
          source="hardware_version", doc="the sensor chip"),
-    _var(0x100A, "Manufacturer software version", VISIBLE_STRING, "const", "",
+    var(0x100A, "Manufacturer software version", VISIBLE_STRING, "const", "",
          source="software_version", doc="gatewayd version"),
     Obj(0x1010, "Store parameters", "ARRAY", (
-        _count(4),
+        count(4),
         Entry(1, "Save all parameters", UNSIGNED32, "rw", 1, comm="store.all",
               doc='write 0x65766173 "save"; reads 1 (saves on command)'),
         Entry(2, "Save communication parameters", UNSIGNED32, "rw", 1, comm="store.communication"),
@@ -169,7 +120,7 @@ OBJECTS: tuple[Obj, ...] = (
         Entry(4, "Save manufacturer parameters", UNSIGNED32, "rw", 1, comm="store.manufacturer"),
     ), group="communication"),
     Obj(0x1011, "Restore default parameters", "ARRAY", (
-        _count(4),
+        count(4),
         Entry(1, "Restore all default parameters", UNSIGNED32, "rw", 1, comm="restore.all",
               doc='write 0x64616F6C "load"; defaults = the config file, active after reset node'),
         Entry(2, "Restore communication default parameters", UNSIGNED32, "rw", 1,
@@ -178,12 +129,12 @@ OBJECTS: tuple[Obj, ...] = (
         Entry(4, "Restore manufacturer default parameters", UNSIGNED32, "rw", 1,
               comm="restore.manufacturer"),
     ), group="communication"),
-    _var(0x1014, "COB-ID EMCY", UNSIGNED32, "rw", "$NODEID+0x80", comm="emcy_cob_id",
+    var(0x1014, "COB-ID EMCY", UNSIGNED32, "rw", "$NODEID+0x80", comm="emcy_cob_id",
          doc="bit 31 = EMCY not valid"),
-    _var(0x1015, "Inhibit time EMCY", UNSIGNED16, "rw", 0, comm="emcy_inhibit", doc="100 us"),
-    _var(0x1017, "Producer heartbeat time", UNSIGNED16, "rw", 1000, comm="heartbeat", doc="ms; 0 = off"),
+    var(0x1015, "Inhibit time EMCY", UNSIGNED16, "rw", 0, comm="emcy_inhibit", doc="100 us"),
+    var(0x1017, "Producer heartbeat time", UNSIGNED16, "rw", 1000, comm="heartbeat", doc="ms; 0 = off"),
     Obj(0x1018, "Identity object", "RECORD", (
-        _count(4),
+        count(4),
         Entry(1, "Vendor-ID", UNSIGNED32, "ro", 0, source="vendor_id"),
         Entry(2, "Product code", UNSIGNED32, "ro", 0x410, source="product_code"),
         Entry(3, "Revision number", UNSIGNED32, "ro", 0, source="revision",
@@ -191,12 +142,12 @@ OBJECTS: tuple[Obj, ...] = (
         Entry(4, "Serial number", UNSIGNED32, "ro", 0, source="serial_number"),
     ), group="communication"),
     Obj(0x1029, "Error behavior", "ARRAY", (
-        _count(1),
+        count(1),
         Entry(1, "Communication error", UNSIGNED8, "rw", 0, comm="error_behaviour", low=0, high=2,
               doc="0 pre-operational, 1 no change, 2 stopped"),
     ), group="communication"),
     Obj(0x1200, "SDO server parameter", "RECORD", (
-        _count(2),
+        count(2),
         Entry(1, "COB-ID client to server", UNSIGNED32, "ro", "$NODEID+0x600"),
         Entry(2, "COB-ID server to client", UNSIGNED32, "ro", "$NODEID+0x580"),
     ), group="communication"),
@@ -207,7 +158,7 @@ OBJECTS: tuple[Obj, ...] = (
     _tpdo_map(3, (0x10010008, 0x21000408, 0x21000110, 0x21000510, 0x23000308)),
     # --- manufacturer objects --------------------------------------------------------------------
     Obj(0x2000, "Filter and mode", "RECORD", (
-        _count(4),
+        count(4),
         Entry(1, "Average samples", UNSIGNED16, "rw", 1, key="estimator.average_samples",
               doc="moving average over n samples"),
         Entry(2, "Low-pass cut-off", UNSIGNED32, "rw", 0, key="estimator.lowpass_hz", scale=100.0,
@@ -218,7 +169,7 @@ OBJECTS: tuple[Obj, ...] = (
               doc="0 AN5551 dual plane (theta/psi), 1 pitch/roll"),
     ), group="manufacturer"),
     Obj(0x2100, "Measurement", "RECORD", (
-        _count(7),
+        count(7),
         Entry(1, "Temperature", INTEGER16, "ro", 0, pdo=True, source="temperature", doc="0.01 degC"),
         Entry(2, "Euler pitch", INTEGER32, "ro", 0, pdo=True, source="pitch", doc="0.001 deg"),
         Entry(3, "Euler roll", INTEGER32, "ro", 0, pdo=True, source="roll", doc="0.001 deg"),
@@ -231,17 +182,16 @@ OBJECTS: tuple[Obj, ...] = (
               doc="samples since start, modulo 2^32"),
     ), group="manufacturer"),
     Obj(0x2200, "Calibration", "RECORD", (
-        _count(4),
-        Entry(1, "Command", UNSIGNED8, "rw", 0, source="calibration_command", low=0, high=6,
-              doc="1 start runtime calibration, 2 stop, 3 reset, 4 zero-set both axes, 5 zero-set "
-              "longitudinal, 6 zero-set lateral; reads the last command"),
+        count(4),
+        Entry(1, "Command", UNSIGNED8, "rw", 0, source="calibration_command", low=0,
+              high=max(CANOPEN_COMMANDS), doc=COMMAND_DOC),
         Entry(2, "State", VISIBLE_STRING, "ro", "", source="calibration_state"),
         Entry(3, "Quality", UNSIGNED8, "ro", 0, pdo=True, source="calibration_quality",
-              doc="0 unknown, 1 poor, 2 ok, 3 good"),
+              doc=quality_codes_text()),
         Entry(4, "Valid", UNSIGNED8, "ro", 0, pdo=True, source="calibration_valid"),
     ), group="manufacturer"),
     Obj(0x2300, "Alarm limits", "RECORD", (
-        _count(3),
+        count(3),
         Entry(1, "Longitudinal limit", UNSIGNED16, "rw", 0, key="outputs.canopen.alarm_long_deg",
               scale=100.0, doc="0.01 deg; |slope| above it raises EMCY 5010h; 0 = off"),
         Entry(2, "Lateral limit", UNSIGNED16, "rw", 0, key="outputs.canopen.alarm_lat_deg", scale=100.0,
@@ -249,9 +199,9 @@ OBJECTS: tuple[Obj, ...] = (
         Entry(3, "Alarm status", UNSIGNED8, "ro", 0, pdo=True, source="alarm",
               doc="bit 0 longitudinal, bit 1 lateral"),
     ), group="manufacturer"),
-    *profile_objects(Obj, Entry, _count, TYPES_BY_NAME),  # 2400h/2401h: [profiles] (docs/profiles.md)
+    *profile_objects(),  # 2400h/2401h: [profiles] (docs/profiles.md)
     # --- CiA 410 device profile ------------------------------------------------------------------
-    _var(0x6000, "Resolution", UNSIGNED16, "rw", 10, key="outputs.canopen.resolution",
+    var(0x6000, "Resolution", UNSIGNED16, "rw", 10, key="outputs.canopen.resolution",
          choices=(1, 10, 100, 1000),
          doc="unit of the slope objects in 0.001 deg: 1, 10, 100, 1000"),
     *_slope_block(0x6010, "longitudinal", 16),
@@ -261,11 +211,7 @@ OBJECTS: tuple[Obj, ...] = (
 )
 
 BY_INDEX: dict[int, Obj] = {o.index: o for o in OBJECTS}
-ENUM_KEYS: dict[str, tuple[Any, ...]] = {  # raw value = position in the tuple
-    "estimator.mode": ("static", "dynamic"),
-    "slope.source": ("dual_plane", "pitch_roll"),
-    **PROFILE_ENUM_KEYS,
-}
+ENUM_KEYS: dict[str, tuple[Any, ...]] = ENUM_CODES  # raw value = position in the tuple (gatewayd.codes)
 
 
 def group_of(index: int) -> str:
@@ -329,3 +275,10 @@ def _variable(e: Entry, index: int, node_id: int, name: str | None = None) -> OD
     v.min, v.max = e.low, e.high
     v.description = e.doc
     return v
+
+
+__all__ = [  # the records and types are re-exported: the table's users need no second import
+    "BY_INDEX", "COMMAND_DOC", "DEVICE_TYPE", "ENUM_KEYS", "ERROR_HISTORY_LEN", "LOAD_SIGNATURE", "OBJECTS",
+    "RES", "SAVE_SIGNATURE", "TYPE_BITS", "TYPE_NAMES", "TYPE_RANGE", "Entry", "Obj", "build_od", "group_of",
+    "mappable", "parse_mapping", "resolve_default",
+]

@@ -241,10 +241,6 @@ def _inputs() -> tuple[Register, ...]:
 # --- the holding registers (FC 03 / 06 / 16) --------------------------------------------------
 
 COMMANDS: dict[int, ProtocolCommand] = MODBUS_COMMANDS  # holding register 1 (gatewayd.codes)
-# the old (code, doc, command, args) rows, for the server until it reads COMMANDS (removed then)
-COMMAND_CODES: tuple[tuple[int, str, str, Mapping[str, Any]], ...] = tuple(
-    (c, p.modbus_doc, p.command, p.args) for c, p in MODBUS_COMMANDS.items())
-COMMANDS_BY_CODE = {c[0]: c for c in COMMAND_CODES}
 
 
 def _axis(prefix: str, axis: str, base: int) -> list[Register]:

@@ -37,6 +37,7 @@ from pymodbus.pdu.device import ModbusDeviceIdentification
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 
 from gatewayd import __version__
+from gatewayd.codes import RESTORE, SAVE
 from gatewayd.commands import CommandError, CommandErrorKind
 from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs.base import Output, Snapshot
@@ -185,9 +186,9 @@ class LiveRegisters:
                 else:
                     actions.append((reg, value))
             for reg, value in actions:
-                if reg.action == "command" and value not in M.COMMANDS_BY_CODE:
+                if reg.action == "command" and value not in M.COMMANDS:
                     raise M.DecodeError(f"holding register 1 (command) = {value}: expected one of "
-                                        + ", ".join(str(c) for c in M.COMMANDS_BY_CODE))
+                                        + ", ".join(str(c) for c in M.COMMANDS))
         except M.DecodeError as exc:
             log.info("%s: %s", source, exc)
             return ExcCodes.ILLEGAL_VALUE
@@ -206,13 +207,13 @@ class LiveRegisters:
             await gw.command("preset", {"axis": reg.action.partition(":")[2], "value_deg": float(value)},
                              source=source)
             return
-        _, _, name, args = M.COMMANDS_BY_CODE[value]
-        if name == "@save":
+        command = M.COMMANDS[value]  # the Modbus column of the one protocol command table (gatewayd.codes)
+        if command.command == SAVE:
             await gw.save_parameters(source=source)
-        elif name == "@restore":
+        elif command.command == RESTORE:
             await gw.restore_parameters(source=source)
         else:
-            await gw.command(name, dict(args), source=source)
+            await gw.command(command.command, dict(command.args), source=source)
 
 
 class LiveDatastore(ModbusServerContext):

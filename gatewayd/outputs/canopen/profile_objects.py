@@ -10,11 +10,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from gatewayd.profiles.leveling import MACHINE_STATES
-from gatewayd.profiles.solar import MODES as SOLAR_MODES
+from gatewayd.codes import SOLAR_MODE_CODES
+from gatewayd.outputs.canopen.entries import TYPES_BY_NAME, Entry, Obj, count
 
 EMCY_PROFILE_TRIP = 0x5030
-ENUM_KEYS = {"profiles.leveling.state": MACHINE_STATES, "profiles.solar.wind_stow": (False, True)}
 INT16_NA, INT32_NA = -0x8000, -0x8000_0000
 
 # (sub, name, type name, source attribute path on the ProfileReport, scale, doc)
@@ -52,15 +51,15 @@ _LIMIT = {"INTEGER16": (-0x7FFF, 0x7FFF), "INTEGER32": (-0x7FFF_FFFF, 0x7FFF_FFF
           "UNSIGNED16": (0, 0xFFFE)}
 
 
-def objects(obj: Any, entry: Any, count: Any, types: dict[str, int]) -> list[Any]:
-    """The two Obj records, built with od.py's own Obj/Entry/_count and its type codes."""
-    m = obj(0x2400, "Profile alarms and quantities", "RECORD", (
+def objects() -> list[Obj]:
+    """The two records 2400h and 2401h."""
+    m = Obj(0x2400, "Profile alarms and quantities", "RECORD", (
         count(len(MEASURED)),
-        *(entry(sub, name, types[t], "ro", 0, pdo=True, source=f"profile:{sub}", doc=doc)
+        *(Entry(sub, name, TYPES_BY_NAME[t], "ro", 0, pdo=True, source=f"profile:{sub}", doc=doc)
           for sub, name, t, _, _, doc in MEASURED)), group="manufacturer")
-    s = obj(0x2401, "Profile settings", "RECORD", (
+    s = Obj(0x2401, "Profile settings", "RECORD", (
         count(len(SETTINGS)),
-        *(entry(sub, name, types[t], "rw", 0, key=key, scale=float(scale), doc=doc)
+        *(Entry(sub, name, TYPES_BY_NAME[t], "rw", 0, key=key, scale=float(scale), doc=doc)
           for sub, name, t, key, scale, doc in SETTINGS)), group="manufacturer")
     return [m, s]
 
@@ -78,7 +77,7 @@ def _value(p: Any, path: str) -> Any:
         if v is None:
             return None
     if path == "solar.mode":
-        return SOLAR_MODES.index(v)
+        return SOLAR_MODE_CODES.index(v)
     return v
 
 
