@@ -58,3 +58,25 @@ def test_shared_bus_needs_one_bitrate() -> None:
         loads_config("[outputs.canopen]\nenabled = true\n[outputs.j1939]\nenabled = true\n"
                      "bitrate = 500000\n", "x.toml")
     assert "outputs.j1939.bitrate = 500000" in str(err.value)
+
+
+def test_shared_tables_feed_the_object_dictionary() -> None:
+    """2200h.1 command codes, 2200h.3 quality codes, enum codes and the 2100h.6 flag list each come
+    from their one table (gatewayd.codes, calibration.quality, estimators.result)."""
+    from gatewayd.calibration.quality import CalibrationQuality
+    from gatewayd.codes import CANOPEN_COMMANDS, ENUM_CODES
+    from gatewayd.estimators.result import ResultFlag
+    from gatewayd.outputs.canopen.od import BY_INDEX, ENUM_KEYS
+
+    command = BY_INDEX[0x2200].entry(1)
+    assert command is not None and command.high == max(CANOPEN_COMMANDS) == 6
+    for code, c in CANOPEN_COMMANDS.items():
+        assert f"{code} {c.canopen_doc}" in command.doc
+    quality = BY_INDEX[0x2200].entry(3)
+    assert quality is not None
+    assert quality.doc == ", ".join(f"{int(q)} {q.name.lower()}" for q in CalibrationQuality)
+    assert ENUM_KEYS is ENUM_CODES
+    text = " ".join(generate_markdown().split())
+    for f in ResultFlag:
+        if f:
+            assert f"0x{int(f):04X} " in text, f.name
