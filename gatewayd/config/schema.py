@@ -19,6 +19,7 @@ from gatewayd.estimators.settings import EstimatorSettings, SlopeAxisSettings, S
 from gatewayd.outputs.canopen.settings import CanOpenSettings
 from gatewayd.outputs.j1939 import J1939Settings
 from gatewayd.outputs.modbus.settings import ModbusSettings
+from gatewayd.outputs.web.settings import WebSettings
 from gatewayd.outputs.zenoh_settings import ZenohSettings
 from gatewayd.profiles.settings import ProfileSettings
 from gatewayd.sensors.settings import BusSettings, EmulatorSettings, SensorSettings
@@ -58,6 +59,7 @@ class OutputsSettings:
     modbus: ModbusSettings = section(ModbusSettings, "Modbus TCP/RTU server for PLCs (map: docs/modbus.md).")
     canopen: CanOpenSettings = section(CanOpenSettings, "CANopen CiA 410 inclinometer (docs/canopen.md).")
     j1939: J1939Settings = section(J1939Settings, "SAE J1939 slope sensor messages SSI2/SSI.")
+    web: WebSettings = section(WebSettings, "Commissioning page and Prometheus /metrics (docs/web.md).")
 
 
 @dataclass(frozen=True, slots=True)

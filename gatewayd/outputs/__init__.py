@@ -23,6 +23,7 @@ REGISTRY: dict[str, str] = {
     "modbus": "gatewayd.outputs.modbus.server:ModbusOutput",
     "canopen": "gatewayd.outputs.canopen.node:CanOpenOutput",
     "j1939": "gatewayd.outputs.j1939:J1939Output",
+    "web": "gatewayd.outputs.web.server:WebOutput",
 }
 
 

@@ -1,0 +1,1 @@
+"""The commissioning page and Prometheus metrics (``[outputs.web]``): see docs/web.md."""

@@ -1,0 +1,137 @@
+"""What the page is sent: the live event, the status document, the command list, the tumble guide.
+
+Everything is plain JSON made from the daemon's own records (`TiltResult.as_dict`, `GatewayStatus`
+through `gatewayd.status.jsonable`, the command layer's `COMMANDS`), so the page shows the same
+numbers and names as every protocol. Flags are also spelt out in words (`FLAG_WORDS`) for installers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+from gatewayd.commands import COMMANDS
+from gatewayd.estimators.result import INVALIDATING, ResultFlag, TiltResult
+
+# One line per ResultFlag for the page (tests check that every flag has one).
+FLAG_WORDS: dict[str, str] = {
+    "SENSOR_FAULT": "sensor fault: no fresh data from the chip",
+    "SATURATED": "an axis hit the accelerometer's full scale",
+    "FIFO_OVERRUN": "samples were lost in the chip's FIFO",
+    "SETTLING": "filters still settling after start",
+    "STALE": "no new sample within the read timeout",
+    "NOT_AT_REST": "moving or shaken: static tilt disturbed",
+    "CALIBRATING": "calibration collecting",
+    "CALIBRATION_INVALID": "stored calibration refused",
+    "TEMPERATURE_RANGE": "die temperature out of range",
+    "DYNAMIC": "dynamic (gyro + accelerometer) estimate",
+    "TIMESTAMP_GAP": "gap in the chip's timestamps",
+    "STUCK": "output stuck: same reading repeated",
+    "EXTERNAL_ACCEL": "external acceleration detected",
+    "AT_REST": "at rest (gyro bias learning)",
+}
+TUMBLE_COMMANDS = ("tumble_start", "tumble_step", "tumble_cancel")  # daemon side: see docs/web.md
+STILL_STD_G = 0.002  # the tumble's stillness threshold (gatewayd.calibration.cli.STILL_STD_G)
+
+
+def _num(x: Any) -> float | None:
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def live(result: TiltResult | None, status: Any, wall_s: float) -> dict[str, Any]:
+    """The live event: the newest result (as every protocol sees it) and the fault state."""
+    doc: dict[str, Any] = {"wall_s": wall_s}
+    if result is not None:
+        d = result.as_dict()
+        d["profile"] = d.get("profile")
+        doc["result"] = d
+        doc["invalidating"] = [f.name for f in ResultFlag if f and f & INVALIDATING and f in result.flags]
+    else:
+        doc["result"] = None
+    if status is not None:
+        doc["fault"] = status.fault
+        doc["ready"] = bool(status.ready)
+        doc["stale"] = bool(getattr(status, "stale", False))
+        doc["samples"] = int(status.samples)
+    return doc
+
+
+def status_doc(status: Any) -> dict[str, Any] | None:
+    """The status block: outputs, counters, calibration (the newest result travels in `live`)."""
+    if status is None:
+        return None
+    from gatewayd.status import jsonable
+
+    d = jsonable(status)
+    d.pop("last_result", None)
+    return d
+
+
+def commands_doc() -> list[dict[str, Any]]:
+    """Every named command with its typed arguments, for the page's forms."""
+    out = []
+    for spec in COMMANDS.values():
+        args = [{"name": a.name, "type": a.type.__name__, "doc": a.doc, "unit": a.unit,
+                 "min": _num(a.min), "max": _num(a.max),
+                 "choices": list(a.choices) if a.choices is not None else None,
+                 "default": a.default} for a in spec.args]
+        out.append({"name": spec.name, "doc": spec.doc, "writes": spec.writes, "args": args})
+    return sorted(out, key=lambda c: c["name"])
+
+
+def tumble_doc(chip: str) -> dict[str, Any]:
+    """The guided tumble's positions for this chip: name, gravity direction (the reading), words."""
+    from gatewayd.calibration.tumble import DESCRIPTIONS, positions
+    from gatewayd.sensors.datasheet import accel_axes
+
+    axes = accel_axes(chip)
+    return {
+        "accel_axes": axes,
+        "positions": [{"name": n, "up": list(u), "description": DESCRIPTIONS[n]}
+                      for n, u in positions(axes).items()],
+        "still_std_g": STILL_STD_G,
+        "available": all(c in COMMANDS for c in TUMBLE_COMMANDS),
+        "commands": list(TUMBLE_COMMANDS),
+    }
+
+
+def sse(event: str, data: Any) -> bytes:
+    """One Server-Sent Event (a single data line: JSON has no raw newlines)."""
+    from gatewayd.status import jsonable
+
+    text = json.dumps(jsonable(data), separators=(",", ":"), allow_nan=False)
+    return f"event: {event}\ndata: {text}\n\n".encode()
+
+
+def endpoints(cfg: Any) -> dict[str, str]:
+    """Where each enabled output can be reached, from the config (what `check-config` could list too)."""
+    o = cfg.outputs
+    out: dict[str, str] = {}
+
+    def on(name: str) -> Any:
+        s = getattr(o, name, None)
+        return s if s is not None and getattr(s, "enabled", True) else None
+
+    if (s := on("jsonlines")) is not None:
+        out["jsonlines"] = "stdout" if s.path == "-" else s.path
+    if (s := on("modbus")) is not None:
+        parts = [f"tcp {s.tcp.host}:{s.tcp.port} unit {s.tcp.unit_id}"] if s.tcp.enabled else []
+        if s.rtu.enabled:
+            parts.append(f"rtu {s.rtu.port} {s.rtu.baudrate} unit {s.rtu.unit_id}")
+        out["modbus"] = ", ".join(parts) or "no transport"
+    if (s := on("zenoh")) is not None:
+        out["zenoh"] = f"{s.mode} " + ", ".join((*s.listen, *(f"-> {c}" for c in s.connect)))
+    if (s := on("canopen")) is not None:
+        out["canopen"] = f"{s.interface} {s.channel} node {s.node_id}"
+    if (s := on("j1939")) is not None:
+        out["j1939"] = f"{s.interface} {s.channel} address {s.source_address}"
+    if (s := on("web")) is not None:
+        from gatewayd.outputs.web.server import page_url
+
+        out["web"] = page_url(s.host, s.port)
+    return out
