@@ -51,8 +51,9 @@ def run(clock: ManualClock, drv: Iis2iclxDriver, seconds: float, step: float = 0
 def test_open_writes_the_reference_bytes_and_no_reserved_register() -> None:
     clock, _, chip, drv = setup()
     info = drv.open()
-    # hand-computed from sensors.md for 52 Hz, 2 g, LPF2 off, watermark 16 samples, temp 1.6 Hz
-    assert chip.writes == [(0x12, 0x05), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
+    # hand-computed from sensors.md for 52 Hz, 2 g, LPF2 off, watermark 16 samples, temp 1.6 Hz;
+    # SW_RESET (0x05) then BOOT (0x84 = BOOT | IF_INC) as the kernel's st_lsm6dsx_reset_device
+    assert chip.writes == [(0x12, 0x05), (0x12, 0x84), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
                            (0x07, 0x12), (0x08, 0x00), (0x09, 0x03), (0x0A, 0x96), (0x17, 0x00),
                            (0x42, 0xAA), (0x10, 0x3C)]
     assert info.accel_axes == 2 and not info.has_gyro and info.accel_sensitivity_g_per_lsb == LSB
@@ -70,7 +71,7 @@ def test_batches_decode_to_the_pose_and_z_is_nan() -> None:
     a = np.concatenate([b.accel_g for b in batches])
     truth = np.array([np.sin(np.radians(10)), np.sin(np.radians(-20)) * np.cos(np.radians(10))])
     n = a.shape[0]
-    assert n == pytest.approx(4.0 * 52 - 2, abs=2)  # all samples but the 2 settling ones
+    assert n == pytest.approx(4.0 * 52 - 3, abs=2)  # all samples but ST's 3 start-up discards
     # mean error: 5 sigma of the mean (noise dithers the quantiser, bias << 0.1 LSB)
     assert np.all(np.abs(a[:, :2].mean(0) - truth) < 5 * SIGMA / np.sqrt(n) + 0.1 * LSB)
     # every sample: 6 sigma of white noise plus one LSB of quantisation
@@ -84,20 +85,21 @@ def test_settling_samples_dropped_by_count_and_marker() -> None:
     clock, _, chip, drv = setup(PoseSource(accel_g=(0.2, 0.1, 0.97)), lpf2_divisor=20)
     drv.open()
     first = run(clock, drv, 1.0, step=1.0)[0]
-    assert first.flags & BatchFlag.SETTLING and first.dropped == 19  # LPF2 ODR/20 table value
-    assert np.all(np.abs(first.accel_g[:, 0]) < 0.25)  # no 0x7FFE marker (=2 g) got through
-    # the first kept sample is grid sample 19 after the start: time = 20 periods after the first sample
+    # ST IIO: base 3 + LPF2 ODR/20 table value 19 = 22 discarded, none of them a loss
+    assert first.flags & BatchFlag.SETTLING and first.discarded == 22 and first.dropped == 0
+    assert np.all(np.abs(first.accel_g[:, 0]) < 0.25)  # no 0x7FFD marker (=2 g) got through
+    # the first kept sample is grid sample 22 after the start
     k0 = math.floor((chip.timestamp_reset_at - chip._t0) * chip._xl.f) + 1
-    t_true = chip.sample_instant(k0 + 19) - chip.timestamp_reset_at
+    t_true = chip.sample_instant(k0 + 22) - chip.timestamp_reset_at
     assert first.t[0] == pytest.approx(t_true, abs=2 * 25e-6)  # two timestamp ticks
-    # residual of the first-order step from 0 after 20 samples: 0.2 g * exp(-2 pi) = 0.37 mg
-    assert first.accel_g[0, 0] == pytest.approx(0.2, abs=0.2 * np.exp(-2 * np.pi) + LSB)
+    # residual of the first-order step from 0 after 23 samples: 0.2 g * exp(-2 pi 23/20) = 0.15 mg
+    assert first.accel_g[0, 0] == pytest.approx(0.2, abs=0.2 * np.exp(-2 * np.pi * 23 / 20) + LSB)
 
 
 def test_overrun_reported_with_dropped_from_the_timestamp_gap() -> None:
     clock, _, chip, drv = setup()
     drv.open()
-    got = sum(len(b) + b.dropped for b in run(clock, drv, 1.0))
+    got = sum(len(b) + b.dropped + b.discarded for b in run(clock, drv, 1.0))
     clock.advance(15.0)  # 780 samples into a 416-word FIFO
     b = drv.read_batch()
     assert b.flags & BatchFlag.FIFO_OVERRUN and b.flags & BatchFlag.TIMESTAMP_GAP
@@ -111,13 +113,13 @@ def test_overrun_reported_with_dropped_from_the_timestamp_gap() -> None:
 def test_timestamps_use_the_freq_fine_trim() -> None:
     clock, _, chip, drv = setup(freq_fine=-20)
     info = drv.open()
-    assert info.timestamp_tick_s == pytest.approx(25.75e-6)
+    assert info.timestamp_tick_s == pytest.approx(25e-6 / 0.97, rel=1e-12)  # exact: 25.7732 us
     batches = run(clock, drv, 3.0)
     t = np.concatenate([b.t for b in batches])
     # actual ODR 52 * (1 - 0.03) = 50.44 Hz; times within 2 ticks of the chip's own grid
-    assert np.allclose(np.diff(t), 1 / 50.44, atol=2 * 25.75e-6)
+    assert np.allclose(np.diff(t), 1 / 50.44, atol=2 * 25.78e-6)
     k = (t + chip.timestamp_reset_at - chip._t0) * chip._xl.f
-    assert np.all(np.abs(k - np.rint(k)) * (1 / 50.44) < 2 * 25.75e-6)
+    assert np.all(np.abs(k - np.rint(k)) * (1 / 50.44) < 2 * 25.78e-6)
 
 
 def test_timestamps_unwrap_across_the_32_bit_wrap() -> None:
@@ -136,7 +138,9 @@ def test_saturation_flagged_not_mistaken_for_settling() -> None:
     drv.open()
     batches = run(clock, drv, 1.0)
     a = np.concatenate([b.accel_g for b in batches])
-    assert a.shape[0] == pytest.approx(52 - 2, abs=2)  # saturated samples kept, only settling dropped
+    # saturated samples kept, only settling dropped: the +rail (>= 0x7FFD in X) looks like a DRDY_MASK
+    # marker, honoured for the marker window (3 + max(3, 3 // 2) = 6 samples), then kept as saturated
+    assert a.shape[0] == pytest.approx(52 - 6, abs=2)
     assert np.all(a[:, 0] == pytest.approx(32767 * 0.015e-3))  # +rail at 0.5 g full scale
     assert all(b.flags & BatchFlag.ACCEL_SATURATED for b in batches if len(b))
 
@@ -214,5 +218,5 @@ def test_block_read_fallback_gives_the_same_samples() -> None:
     drv = Iis2iclxDriver(SensorSettings(chip="iis2iclx"), BlockOnlyBus(bus), clock, "emulator")
     drv.open()
     a = np.concatenate([b.accel_g for b in run(clock, drv, 2.0)])
-    assert a.shape[0] == pytest.approx(2 * 52 - 2, abs=2)
+    assert a.shape[0] == pytest.approx(2 * 52 - 3, abs=2)
     assert np.all(a[:, 0] == round(0.1 / LSB) * LSB) and np.all(a[:, 1] == round(0.2 / LSB) * LSB)

@@ -43,7 +43,7 @@ def test_open_writes_the_reference_bytes() -> None:
     clock, chip, drv = setup()
     drv.open()
     # 104 Hz (4), 4 g (10), 500 dps (0x4), watermark 16 * 2.125 = 34 = 0x22, BDR 104 Hz both
-    assert chip.writes == [(0x12, 0x05), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
+    assert chip.writes == [(0x12, 0x05), (0x12, 0x84), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
                            (0x07, 0x22), (0x08, 0x00), (0x09, 0x44), (0x0A, 0x96), (0x17, 0x00),
                            (0x11, 0x44), (0x42, 0xAA), (0x10, 0x48)]
     run(clock, drv, 0.4)
@@ -62,7 +62,7 @@ def test_pairs_decode_to_pose_and_rate() -> None:
     p, r = math.radians(-15.0), math.radians(30.0)
     truth = np.array([math.sin(p), math.sin(r) * math.cos(p), math.cos(r) * math.cos(p)])
     n = a.shape[0]
-    assert n == g.shape[0] == pytest.approx(3 * 104 - 2, abs=2)  # one row per gyro+accel tick
+    assert n == g.shape[0] == pytest.approx(3 * 104 - 3, abs=2)  # one row per gyro+accel tick
     # mean within 5 sigma of the mean plus 0.1 LSB (noise dithers the quantiser)
     assert np.all(np.abs(a.mean(0) - truth) < 5 * SIGMA_G / math.sqrt(n) + 0.1 * LSB_G)
     assert np.all(np.abs(g.mean(0) - RATE) < 5 * SIGMA_DPS / math.sqrt(n) + 0.1 * LSB_DPS)
@@ -77,10 +77,12 @@ def test_settling_overrun_and_gyro_saturation() -> None:
     clock, chip, drv = setup(PoseSource(gyro_dps=(600.0, 0.0, 0.0)), lpf2_divisor=45)
     drv.open()
     first = run(clock, drv, 1.0, step=1.0)[0]
-    assert first.dropped == 38 and first.flags & BatchFlag.SETTLING  # ODR/45 settling table
+    # base 3 + ODR/45 settling 38 = 41; the gyro X sits on the +rail (>= 0x7FFD) from the start, which
+    # reads as a DRDY_MASK marker for the marker window: 41 + max(3, 41 // 2) = 61 ticks, then saturated
+    assert first.discarded == 61 and first.dropped == 0 and first.flags & BatchFlag.SETTLING
     assert first.flags & BatchFlag.GYRO_SATURATED and not first.flags & BatchFlag.ACCEL_SATURATED
     assert np.all(first.gyro_dps[:, 0] == pytest.approx(32767 * LSB_DPS))
-    got = len(first) + first.dropped
+    got = len(first) + first.discarded
     clock.advance(10.0)
     b = drv.read_batch()
     assert b.flags & BatchFlag.FIFO_OVERRUN and b.flags & BatchFlag.TIMESTAMP_GAP
@@ -97,7 +99,8 @@ def test_split_tick_is_carried_to_the_next_batch() -> None:
     tags = np.frombuffer(data, np.uint8)[::7] >> 3
     cut = int(np.flatnonzero(tags == 1)[-3]) + 1  # end the first read right after a gyro word
     b1, b2 = drv.decode(data[: cut * 7]), drv.decode(data[cut * 7:])
-    assert len(b1) + len(b2) + b1.dropped + b2.dropped == int(np.count_nonzero(tags == 2))
+    assert len(b1) + len(b2) + b1.dropped + b2.dropped + b1.discarded + b2.discarded == \
+        int(np.count_nonzero(tags == 2))
     t = np.concatenate([b1.t, b2.t])
     assert np.allclose(np.diff(t), 1 / 104, atol=2 * 25e-6)  # no tick lost or duplicated at the split
     gx = np.concatenate([b1.gyro_dps, b2.gyro_dps])[:, 0]

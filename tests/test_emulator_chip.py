@@ -9,16 +9,17 @@ import pytest
 from smbus2 import i2c_msg
 
 from gatewayd.emulator.bus import EmulatedBus
-from gatewayd.emulator.chip import Lsm6dsxChip, PoseSource, lowpass1
+from gatewayd.emulator.chip import ChipModes, Lsm6dsxChip, PoseSource, lowpass1
 from gatewayd.sensors import registers as R
 from gatewayd.sensors.clock import ManualClock
 
 A = 0x6A
 
 
-def make(chip: str = "iis2iclx", source: PoseSource | None = None, freq_fine: int = 0):
+def make(chip: str = "iis2iclx", source: PoseSource | None = None, freq_fine: int = 0,
+         modes: ChipModes | None = None):
     clock = ManualClock()
-    model = Lsm6dsxChip(chip, source or PoseSource(), clock, freq_fine=freq_fine)
+    model = Lsm6dsxChip(chip, source or PoseSource(), clock, freq_fine=freq_fine, modes=modes)
     return clock, model, EmulatedBus({A: model})
 
 
@@ -79,8 +80,8 @@ def test_freq_fine_register_trims_odr_and_tick() -> None:
     # actual ODR = 52 * (1 - 0.0015*20) = 50.44 Hz -> 100 or 101 samples in 2 s; 2 words each
     n = chip.fifo_level // 2
     assert n in (100, 101)
-    # timestamp counter after 2 s at 25.75 us/tick
-    assert abs(chip.timestamp_now() - 2.0 / 25.75e-6) <= 1
+    # timestamp counter after 2 s at 25 us / (1 - 0.03) = 25.773 us/tick (exact, the ODR's oscillator)
+    assert abs(chip.timestamp_now() - 2.0 * 0.97 / 25e-6) <= 1
 
 
 def test_fifo_burst_wraps_and_status_burst() -> None:
@@ -131,10 +132,12 @@ def test_lpf2_settling_markers_and_step_response() -> None:
     clock.advance(1.0)
     tags, vals = words(_drain(bus, chip))
     acc = vals[tags == 2]
-    assert np.all(acc[:10, 0] == 0x7FFE)  # 10 settling samples for ODR/10 carry the marker
-    # sample 11 (index 10) of a first-order filter from 0: 0.3 g * (1 - beta^11), beta = exp(-2 pi/10)
+    # ST IIO's count for ODR/10: base 3 + 10 settling samples; the default marker is 0x7FFD in X only
+    # (what the kernel looks at), Y keeps its measured value (0 g here)
+    assert np.all(acc[:13, 0] == 0x7FFD) and np.all(acc[:13, 1] == 0) and acc[13, 0] < 0x7FFD
+    # sample 14 (index 13) of a first-order filter from 0: 0.3 g * (1 - beta^14), beta = exp(-2 pi/10)
     beta = np.exp(-2 * np.pi / 10)
-    assert acc[10, 0] == round(0.3 * (1 - beta ** 11) / 0.061e-3)
+    assert acc[13, 0] == round(0.3 * (1 - beta ** 14) / 0.061e-3)
     x = np.ones((50, 1))
     y = lowpass1(x, np.zeros(1), beta)
     assert np.allclose(y[:, 0], 1 - beta ** np.arange(1, 51), rtol=1e-12)
@@ -214,3 +217,53 @@ def _drain(bus: EmulatedBus, chip: Lsm6dsxChip) -> bytes:
     wr, rd = i2c_msg.write(A, [0x78]), i2c_msg.read(A, 7 * chip.fifo_level)
     bus.i2c_rdwr(wr, rd)
     return bytes(rd)
+
+
+def test_marker_mode_all_marks_every_axis() -> None:
+    clock, chip, bus = make(source=PoseSource(accel_g=(0.3, 0.1, 1.0)), modes=ChipModes(marker="all"))
+    bus.write_byte_data(A, 0x13, 0x08)  # DRDY_MASK
+    start_fifo(bus)  # LPF2 off: base 3 samples
+    clock.advance(0.5)
+    tags, vals = words(_drain(bus, chip))
+    acc = vals[tags == 2]
+    assert np.all(acc[:3, :2] == 0x7FFE) and np.all(acc[3:, 0] < 0x7FFD)
+
+
+@pytest.mark.parametrize(("order", "first_tag"), [("gyro_first", 1), ("accel_first", 2)])
+def test_word_order_modes_share_tag_cnt_per_tick(order: str, first_tag: int) -> None:
+    clock, chip, bus = make("ism330dhcx", PoseSource(gyro_dps=(1.0, 0, 0)), modes=ChipModes(word_order=order))
+    bus.write_byte_data(A, 0x19, 0x20)
+    bus.write_byte_data(A, 0x09, 0x33)  # BDR 52 Hz gyro and accel
+    bus.write_byte_data(A, 0x0A, 0x46)  # continuous, timestamp every batch
+    bus.write_byte_data(A, 0x11, 0x30)
+    bus.write_byte_data(A, 0x10, 0x30)
+    clock.advance(0.5)
+    raw = np.frombuffer(bytes(_drain(bus, chip)), dtype=np.uint8).reshape(-1, 7)
+    tag, cnt = raw[:, 0] >> 3, (raw[:, 0] >> 1) & 3
+    data = np.flatnonzero((tag == 1) | (tag == 2))
+    assert tag[data[0]] == first_tag and tag[data[1]] == 3 - first_tag
+    pairs = data.reshape(-1, 2)  # every tick: two words with one TAG_CNT, the next tick's count + 1
+    assert np.all(cnt[pairs[:, 0]] == cnt[pairs[:, 1]])
+    assert np.all(np.diff(cnt[pairs[:, 0]].astype(int)) % 4 == 1)
+    ts = np.flatnonzero(tag == 4)  # a timestamp word is in the slot of the tick after it
+    assert np.all(cnt[ts] == cnt[ts + 1])
+
+
+def test_needs_boot_mode_loses_the_trim_until_boot() -> None:
+    clock, chip, bus = make(freq_fine=40, modes=ChipModes(needs_boot=True))
+    assert bus.read_byte_data(A, 0x63) == 40 and chip.trimmed  # power-on loads the trim
+    bus.write_byte_data(A, 0x12, 0x05)  # SW_RESET
+    clock.advance(0.001)
+    assert bus.read_byte_data(A, 0x63) == 0 and not chip.trimmed
+    bus.write_byte_data(A, 0x12, 0x84)  # BOOT: back 10 ms later
+    clock.advance(0.005)
+    assert bus.read_byte_data(A, 0x12) & 0x80 and bus.read_byte_data(A, 0x63) == 0
+    clock.advance(0.006)
+    assert bus.read_byte_data(A, 0x12) & 0x80 == 0 and bus.read_byte_data(A, 0x63) == 40 and chip.trimmed
+
+
+def test_chip_modes_validated() -> None:
+    with pytest.raises(ValueError, match="marker 'y'"):
+        ChipModes(marker="y")
+    with pytest.raises(ValueError, match="word_order"):
+        ChipModes(word_order="random")

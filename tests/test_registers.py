@@ -62,9 +62,9 @@ def test_odr_codes_tags_and_timing() -> None:
     assert R.TEMP_BATCH_CODE_HZ == {0: 0.0, 1: 1.6, 2: 12.5, 3: 52.0}
     assert R.LPF2_DIVISORS == (4, 10, 20, 45, 100, 200, 400, 800)
     assert R.LPF2_SETTLING_SAMPLES == {4: 0, 10: 10, 20: 19, 45: 38, 100: 75, 200: 150, 400: 296, 800: 595}
-    # 25000 - 37.5 * FREQ_FINE ns: FREQ_FINE = -10 -> 25.375 us, +20 -> 24.25 us
-    assert R.timestamp_tick_s(-10) == pytest.approx(25.375e-6, rel=1e-12)
-    assert R.timestamp_tick_s(20) == pytest.approx(24.25e-6, rel=1e-12)
+    # 1 / (40000 * (1 + 0.0015 * FREQ_FINE)) s: -10 -> 25.380711 us, +20 -> 24.271845 us (hand-computed)
+    assert R.timestamp_tick_s(-10) == pytest.approx(25.380711e-6, rel=1e-7)
+    assert R.timestamp_tick_s(20) == pytest.approx(24.271845e-6, rel=1e-7)
     assert R.signed8(0xF6) == -10
 
 

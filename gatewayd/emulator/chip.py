@@ -14,11 +14,14 @@ Modelling choices where the reference is silent (sensors.md "Not confirmed"):
 * LPF2 is a first-order digital low-pass, cut-off ODR/divisor, ``y += a (x - y)`` with
   ``a = 1 - exp(-2 pi fc / ODR)``, started from 0 when the accelerometer powers up. ST's settling
   table (LPF2_SETTLING_SAMPLES) is ~4.7 time constants of exactly this filter (a step settled to 1 %).
-  With DRDY_MASK=1 the settling samples are written as 0x7FFE on all axes and do not update OUT.
-  The gyro settles in NO_LPF2_SETTLING_SAMPLES samples (its LPF1 is not modelled).
+  After an ODR/filter change START_DISCARD_SAMPLES + that count samples are settling (ST IIO's
+  discard count). With DRDY_MASK=1 they are marked as the kernel detects them (first int16 >= 0x7FFD)
+  and do not update OUT: `ChipModes.marker` "x" (default) writes 0x7FFD into X only and leaves Y/Z as
+  measured, "all" writes 0x7FFE on every axis. The gyro settles in START_DISCARD_SAMPLES samples.
 * FIFO: depth 416 words (ST IIO cap for both parts). A word is popped when its last byte (0x7E) is
   read; reading an empty FIFO returns zeros. Per time slot the order is timestamp, gyro, accel,
-  temperature; TAG_CNT counts time slots mod 4; TAG_PARITY makes the tag byte's parity even.
+  temperature (`ChipModes.word_order` "accel_first": timestamp, accel, gyro); TAG_CNT counts time slots
+  mod 4 and all words of a slot share it; TAG_PARITY makes the tag byte's parity even.
   Timestamp words follow the fastest batched sensor: one per DEC_TS_BATCH batch events.
   Modes 0 bypass, 1 FIFO (stops when full), 6 continuous (overwrites oldest); 3 behaves as 6 and
   4/7 as bypass because no trigger events are modelled. FIFO_FULL_IA = level >= depth.
@@ -26,7 +29,11 @@ Modelling choices where the reference is silent (sensors.md "Not confirmed"):
 * STATUS_REG XLDA/GDA/TDA clear when any byte of that sensor's OUT registers is read. With BDU=1 an
   OUT pair is frozen from the read of its low byte until its high byte is read.
 * SW_RESET self-clears 50 us after it is written, BOOT after 10 ms; ODR codes a chip does not have
-  power the sensor down. HP filter paths, sensor hub, compression and interrupts are not modelled.
+  power the sensor down. Power-on loads the factory trim. `ChipModes.needs_boot`: SW_RESET loses the
+  trim until a BOOT completes (INTERNAL_FREQ_FINE reads 0, the accelerometer gain is off by
+  UNTRIMMED_GAIN_ERROR), the behaviour the kernel's "reload trimming parameter" step guards against.
+* Timestamp tick: exactly 25 us / (1 + 0.0015 * FREQ_FINE), the oscillator of the ODR trim.
+* HP filter paths, sensor hub, compression and interrupts are not modelled.
 """
 
 from __future__ import annotations
@@ -45,12 +52,35 @@ from gatewayd.sensors.clock import Clock
 
 SW_RESET_DURATION_S = 50e-6
 BOOT_DURATION_S = 0.010
-SETTLING_MARKER = 0x7FFE  # >= DRDY_MASK_INVALID_MIN, written on every axis of a settling sample
+SETTLING_MARKER = 0x7FFE  # >= DRDY_MASK_INVALID_MIN, written on every axis of a settling sample ("all")
+SETTLING_MARKER_X = R.DRDY_MASK_INVALID_MIN  # 0x7FFD in X only ("x"): not the int16 rail, ~+2 g at 2 g
+UNTRIMMED_GAIN_ERROR = 0.05  # accelerometer gain without its factory trim (needs_boot mode)
 CHUNK_SAMPLES = 4096  # samples per stream generated per vectorised step
 FIFO_FIFO_MODES = (R.FifoMode.FIFO,)
 FIFO_CONTINUOUS_MODES = (R.FifoMode.CONTINUOUS, R.FifoMode.CONTINUOUS_TO_FIFO)
 
-_PRIO_TS, _PRIO_G, _PRIO_XL, _PRIO_T, _PRIO_CFG = 0, 1, 2, 3, 4
+_PRIO_TS, _PRIO_DATA1, _PRIO_DATA2, _PRIO_T, _PRIO_CFG = 0, 1, 2, 3, 4
+MARKER_MODES = ("x", "all")
+WORD_ORDERS = ("gyro_first", "accel_first")
+
+
+@dataclass
+class ChipModes:
+    """Ways a chip may behave where ST's sources do not pin the silicon down; the driver must cope with each.
+
+    Mutable at run time like `ChipFaults`, but these are not faults: each is a plausible real chip.
+    """
+
+    marker: str = "x"  # DRDY_MASK settling marker: "x" = 0x7FFD in X only, "all" = 0x7FFE on every axis
+    word_order: str = "gyro_first"  # order of a tick's words: "gyro_first" or "accel_first"
+    needs_boot: bool = False  # SW_RESET drops the factory trim until BOOT reloads it
+    settling_extra: int = 0  # the filters settle (and are marked) this many samples longer than ST's count
+
+    def __post_init__(self) -> None:
+        if self.marker not in MARKER_MODES:
+            raise ValueError(f"marker {self.marker!r}: expected one of {MARKER_MODES}")
+        if self.word_order not in WORD_ORDERS:
+            raise ValueError(f"word_order {self.word_order!r}: expected one of {WORD_ORDERS}")
 _PARITY = np.array([bin(i).count("1") & 1 for i in range(256)], dtype=np.uint8)
 # tag byte by tag and TAG_CNT: TAG_SENSOR << 3 | TAG_CNT << 1 | TAG_PARITY (even parity overall)
 _TAG_BYTE = {int(tag): np.array([(tag << 3 | c << 1) | _PARITY[tag << 3 | c << 1] for c in range(4)],
@@ -139,7 +169,7 @@ class Lsm6dsxChip:
     """An IIS2ICLX or ISM330DHCX behind its I2C interface: `read`/`write` are register transfers."""
 
     def __init__(self, chip: str, source: AnalogSource, clock: Clock, *, freq_fine: int = 0,
-                 faults: ChipFaults | None = None) -> None:
+                 faults: ChipFaults | None = None, modes: ChipModes | None = None) -> None:
         if chip not in R.CHIPS:
             raise ValueError(f"unknown chip {chip!r} (known: {', '.join(R.CHIPS)})")
         if not -128 <= freq_fine <= 127:
@@ -149,6 +179,7 @@ class Lsm6dsxChip:
         self.clock = clock
         self.freq_fine = freq_fine
         self.faults = faults or ChipFaults()
+        self.modes = modes or ChipModes()
         self.has_gyro = chip == R.ISM330DHCX
         self.accel_axes = 3 if self.has_gyro else 2
         implemented = R.registers_of(chip)
@@ -194,6 +225,7 @@ class Lsm6dsxChip:
         self._last_source_t = -math.inf
         self._sw_reset_until: float | None = None
         self._boot_until: float | None = None
+        self._trimmed = True  # power-on loads the factory trim
         self._next_due = math.inf
 
     def preset_timestamp(self, value: int) -> None:
@@ -382,6 +414,9 @@ class Lsm6dsxChip:
             if value & R.CTRL3_SW_RESET:
                 self._power_on_reset(now)
                 self._regs[addr] = self._defaults[addr] | R.CTRL3_SW_RESET
+                if self.modes.needs_boot:
+                    self._trimmed = False
+                    self._regs[R.REG["INTERNAL_FREQ_FINE"]] = 0
                 self._sw_reset_until = now + SW_RESET_DURATION_S
                 self._update_next_due()
                 return
@@ -406,6 +441,16 @@ class Lsm6dsxChip:
             self._config_change_word(now)
         self._update_next_due()
 
+    def _load_trim(self) -> None:
+        """BOOT done: the factory trim (INTERNAL_FREQ_FINE, gains) is back."""
+        self._trimmed = True
+        self._regs[R.REG["INTERNAL_FREQ_FINE"]] = self._defaults[R.REG["INTERNAL_FREQ_FINE"]]
+
+    @property
+    def trimmed(self) -> bool:
+        """Whether the factory trim is loaded (False after SW_RESET in needs_boot mode, until BOOT)."""
+        return self._trimmed
+
     # ------------------------------------------------------------------ configuration
     def _odr_for(self, code: int) -> float:
         if code == 0 or (code > R.ODR_MAX_CODE[self.chip] and code != 11):
@@ -429,9 +474,8 @@ class Lsm6dsxChip:
 
     def _xl_settling(self) -> int:
         c1 = self._regs[0x10]
-        if c1 & R.CTRL1_LPF2_XL_EN:
-            return R.LPF2_SETTLING_SAMPLES[self._lpf2_divisor()]
-        return R.NO_LPF2_SETTLING_SAMPLES
+        div = self._lpf2_divisor() if c1 & R.CTRL1_LPF2_XL_EN else 0
+        return R.startup_discard_samples(div) + self.modes.settling_extra
 
     def _lpf2_divisor(self) -> int:
         return R.LPF2_DIVISORS[self._regs[0x17] >> R.CTRL8_HPCF_SHIFT]
@@ -451,7 +495,7 @@ class Lsm6dsxChip:
     def _configure_g(self, now: float) -> None:
         code = self._regs[0x11] >> 4
         if code != self._g.code:
-            self._restart(self._g, code, now, R.NO_LPF2_SETTLING_SAMPLES)
+            self._restart(self._g, code, now, R.START_DISCARD_SAMPLES + self.modes.settling_extra)
             self._config_change_word(now)
 
     def _configure_temp(self, now: float) -> None:
@@ -499,6 +543,7 @@ class Lsm6dsxChip:
         if self._boot_until is not None and now >= self._boot_until:
             self._regs[0x12] &= ~R.CTRL3_BOOT & 0xFF
             self._boot_until = None
+            self._load_trim()
         while True:
             spans = []
             t_lim = now
@@ -572,7 +617,7 @@ class Lsm6dsxChip:
             t_sel = t[sel]
             if not t_sel.shape[0]:
                 continue
-            parts.append((t_sel, _PRIO_XL if is_xl else _PRIO_G,
+            parts.append((t_sel, self._data_prio(is_xl),
                           R.FifoTag.ACCEL if is_xl else R.FifoTag.GYRO, raw[sel].view(np.uint16)))
             rate = s.nominal_hz / dec
             if ts_source is None or rate > ts_source[2]:
@@ -619,6 +664,8 @@ class Lsm6dsxChip:
                 x = lowpass1(x, prev, beta)
             s.lpf = x[-1].copy()
             sens = R.ACCEL_FS[self.chip][(c1 >> 2) & 0x3][1] * 1e-3
+            if not self._trimmed:
+                sens /= 1.0 + UNTRIMMED_GAIN_ERROR
         else:
             x = analog.gyro_dps[idx]
             sens = self._gyro_sensitivity() * 1e-3
@@ -635,7 +682,10 @@ class Lsm6dsxChip:
         if self.faults.stuck:
             raw[:] = s.last_raw
         elif masked and n_settle:
-            raw[:n_settle] = SETTLING_MARKER
+            if self.modes.marker == "x":
+                raw[:n_settle, 0] = SETTLING_MARKER_X
+            else:
+                raw[:n_settle] = SETTLING_MARKER
         s.last_raw = raw[-1].copy()
         if not (masked and n_settle == m):
             if is_xl:
@@ -645,6 +695,11 @@ class Lsm6dsxChip:
                 self._out[1:4] = raw[-1]
                 self._status |= R.STATUS_GDA
         return raw, settling
+
+    def _data_prio(self, is_xl: bool) -> int:
+        """Position of a sensor's word within its time slot (after the timestamp word)."""
+        first_is_xl = self.modes.word_order == "accel_first"
+        return _PRIO_DATA1 if is_xl == first_is_xl else _PRIO_DATA2
 
     def _gyro_sensitivity(self) -> float:
         # CTRL2_G[3:0]: b0 FS_4000 and b1 FS_125 override FS_G (b3:2), as on the chip
@@ -668,7 +723,7 @@ class Lsm6dsxChip:
 
     def _push_same_grid(self, parts: list[tuple[np.ndarray, int, int, np.ndarray]]) -> bool:
         """Fast path: gyro/accel words on one time grid, timestamps on a subset; no sort needed."""
-        data_parts = {p[1]: p for p in parts if p[1] in (_PRIO_G, _PRIO_XL)}
+        data_parts = {p[1]: p for p in parts if p[1] in (_PRIO_DATA1, _PRIO_DATA2)}
         if not data_parts:
             return False
         t = next(iter(data_parts.values()))[0]
@@ -692,12 +747,11 @@ class Lsm6dsxChip:
             words[pos, 0] = _TAG_BYTE[R.FifoTag.TIMESTAMP][cnt[ts_mask]]
             words[pos, 1:] = ts_part[3].astype("<u2").view(np.uint8).reshape(-1, 6)
             p = start + ts_mask
-        for prio, tag in ((_PRIO_G, R.FifoTag.GYRO), (_PRIO_XL, R.FifoTag.ACCEL)):
-            part = data_parts.get(prio)
-            if part is not None:
-                words[p, 0] = _TAG_BYTE[tag][cnt]
-                words[p, 1:] = part[3].astype("<u2").view(np.uint8).reshape(-1, 6)
-                p = p + 1
+        for prio in sorted(data_parts):
+            part = data_parts[prio]
+            words[p, 0] = _TAG_BYTE[int(part[2])][cnt]
+            words[p, 1:] = part[3].astype("<u2").view(np.uint8).reshape(-1, 6)
+            p = p + 1
         self._push(words)
         return True
 

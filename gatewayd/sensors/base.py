@@ -64,7 +64,12 @@ class SampleBatch:
     temperature_c: float = math.nan  # latest temperature reading in or before this batch
     flags: BatchFlag = BatchFlag.NONE
     accel_axes: int = 3
-    dropped: int = 0  # samples lost (overrun) or discarded (settling) before this batch
+    # samples LOST before or inside this batch (FIFO overrun, timestamp gap, a tick missing a word):
+    # data the chip measured and nobody will see. Estimators treat it as a hole in the stream.
+    dropped: int = 0
+    # samples DISCARDED on purpose: filter settling after start or reconfiguration (ST's count and the
+    # DRDY_MASK markers) and words that carry no complete sample yet. Not a fault: the stream starts.
+    discarded: int = 0
     extra: dict[str, float] = field(default_factory=dict)
 
     def __len__(self) -> int:

@@ -1,6 +1,7 @@
 """ST ISM330DHCX: 3-axis accelerometer + 3-axis gyro; gyro and accel run (and are batched) at one ODR.
 
-The FIFO holds a gyro word then an accel word per tick; the family driver pairs them.
+The FIFO holds a gyro and an accel word per tick, sharing the tag byte's TAG_CNT; no ST source fixes
+their order, so the family driver pairs them by TAG_CNT.
 """
 
 from __future__ import annotations

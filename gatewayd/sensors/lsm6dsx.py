@@ -3,12 +3,16 @@
 It runs unchanged on a real ``/dev/i2c-N`` (smbus2), on the emulator or on a user factory bus. The
 chip subclasses (`gatewayd.sensors.iis2iclx`, `gatewayd.sensors.ism330dhcx`) only supply tables.
 
-Timing: the FIFO carries a timestamp word every `TS_DECIMATION_CODE` batch events (8 samples), written
-before the data of its tick. Samples are equally spaced in chip time, so each sample's time is the
-latest timestamp word before it plus whole sample periods (the period measured from consecutive
-timestamp words, starting from the nominal ODR), in the trimmed tick of INTERNAL_FREQ_FINE, unwrapped
-across the 32-bit wrap. A timestamp jump bigger than the samples in between gives `dropped` and
-TIMESTAMP_GAP (with FIFO_OVERRUN when the chip reported an overrun).
+Pairing (ISM330DHCX): the gyro and accel words of one ODR tick share the tag byte's TAG_CNT (time-slot
+counter); they are paired by it, in whichever order the chip writes them.
+
+Timing: the FIFO carries a timestamp word every `TS_DECIMATION_CODE` batch events (8 samples), in the
+time slot of the tick it dates (same TAG_CNT). Samples are equally spaced in chip time, so each
+sample's time is the latest timestamp word before it plus whole sample periods (the period measured
+from consecutive timestamp words, starting from the nominal ODR), in the trimmed tick of
+INTERNAL_FREQ_FINE, unwrapped across the 32-bit wrap. A timestamp jump bigger than the samples in
+between gives `dropped` and TIMESTAMP_GAP (with FIFO_OVERRUN when the chip reported an overrun).
+Settling discards go to `discarded`, never to `dropped` (they are no loss).
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ except ImportError:  # pragma: no cover - smbus2 is a runtime dependency
     i2c_msg = None
 
 TS_DECIMATION_CODE = 2  # FIFO_CTRL4 DEC_TS_BATCH: a timestamp word every 8 batch events
-SW_RESET_POLL_S = 0.001
+SW_RESET_POLL_S = 0.001  # poll step for SW_RESET and BOOT
 BLOCK_READ_WORDS = 4  # 28 bytes per read_i2c_block_data (SMBus limit 32)
 RDWR_MAX_BYTES = 8190 // R.FIFO_WORD_BYTES * R.FIFO_WORD_BYTES  # Linux I2C_RDWR message limit
 TEMP_RANGE_C = (-40.0, 105.0)
@@ -105,7 +109,8 @@ class Lsm6dsxDriver(SensorDriver):
         self._accel_sens = R.ACCEL_FS[self.CHIP][fs_code][1] * 1e-3
         self._gyro_sens = R.GYRO_FS[float(settings.gyro_full_scale_dps)][1] * 1e-3 if self.HAS_GYRO else 0.0
         div = int(settings.lpf2_divisor)
-        self._settle_known = R.LPF2_SETTLING_SAMPLES[div] if div else R.NO_LPF2_SETTLING_SAMPLES
+        self._settle_known = R.startup_discard_samples(div)
+        self._marker_window = self._settle_known + max(R.START_DISCARD_SAMPLES, self._settle_known // 2)
         self._has_rdwr = i2c_msg is not None and callable(getattr(bus, "i2c_rdwr", None))
         self.info = SensorInfo(
             chip=self.CHIP, bus=self.bus_name, address=self.address, accel_axes=self.ACCEL_AXES,
@@ -230,7 +235,7 @@ class Lsm6dsxDriver(SensorDriver):
 
     # ------------------------------------------------------------------ open / verify / close
     def open(self) -> SensorInfo:
-        """Power-up wait, identity, SW_RESET, configure, read back, start the FIFO (sensors.md section 5)."""
+        """Power-up wait, identity, SW_RESET, BOOT, configure, read back, start the FIFO (sensors.md §5)."""
         self.clock.sleep(R.POWER_UP_WAIT_S)
         wai_reg = R.REG["WHO_AM_I"]
         try:
@@ -244,14 +249,7 @@ class Lsm6dsxDriver(SensorDriver):
             raise self._err(SensorIdentityError, f"WHO_AM_I reads 0x{who:02X}, expected "
                             f"0x{R.WHO_AM_I_VALUE:02X} for {self.CHIP}: another part answers at this address",
                             wai_reg)
-        ctrl3 = R.REG["CTRL3_C"]
-        self._write(ctrl3, R.CTRL3_IF_INC | R.CTRL3_SW_RESET)
-        deadline = self.clock.now() + R.SW_RESET_POLL_TIMEOUT_S
-        while self._read(ctrl3) & R.CTRL3_SW_RESET:
-            if self.clock.now() >= deadline:
-                raise self._err(SensorConfigError, f"SW_RESET did not clear within "
-                                f"{R.SW_RESET_POLL_TIMEOUT_S * 1e3:.0f} ms", ctrl3)
-            self.clock.sleep(SW_RESET_POLL_S)
+        self._reset_and_boot()
         ctrl9 = R.REG["CTRL9_XL"]
         self._ctrl9 = self._read(ctrl9) | R.CTRL9_DEVICE_CONF
         self._write(ctrl9, self._ctrl9)
@@ -267,6 +265,25 @@ class Lsm6dsxDriver(SensorDriver):
         self.info = dataclasses.replace(self.info, timestamp_tick_s=self.tick_s)
         self._reset_stream()
         return self.info
+
+    def _reset_and_boot(self) -> None:
+        """SW_RESET (poll until it clears), then BOOT: reload the trimming parameters, wait, poll.
+
+        As K st_lsm6dsx_reset_device ("reload trimming parameter", 50 ms each) and the ST IIO drivers
+        (I1, I2) do on every (re)open: a chip that browned out or was reset by us reads its factory trim
+        (INTERNAL_FREQ_FINE, gains) back only after BOOT, so INTERNAL_FREQ_FINE is read after it.
+        """
+        ctrl3 = R.REG["CTRL3_C"]
+        for bit, name, wait, timeout in ((R.CTRL3_SW_RESET, "SW_RESET", 0.0, R.SW_RESET_POLL_TIMEOUT_S),
+                                         (R.CTRL3_BOOT, "BOOT", R.BOOT_WAIT_S, R.BOOT_POLL_TIMEOUT_S)):
+            self._write(ctrl3, R.CTRL3_IF_INC | bit)
+            self.clock.sleep(wait)
+            deadline = self.clock.now() + timeout
+            while self._read(ctrl3) & bit:
+                if self.clock.now() >= deadline:
+                    raise self._err(SensorConfigError, f"{name} did not clear within "
+                                    f"{(wait + timeout) * 1e3:.0f} ms", ctrl3)
+                self.clock.sleep(SW_RESET_POLL_S)
 
     def verify_configuration(self) -> None:
         """Read back every configuration register (two bursts); SensorConfigError names the first mismatch."""
@@ -287,7 +304,8 @@ class Lsm6dsxDriver(SensorDriver):
             for a in run:
                 got, want = data[a - run[0]], expected[a]
                 if got != want:
-                    name = R.BY_ADDRESS[a].name
+                    reg = R.register_at(self.CHIP, a)
+                    name = reg.name if reg else f"0x{a:02X}"
                     raise self._err(SensorConfigError, f"{name} reads back 0x{got:02X}, wrote 0x{want:02X} "
                                     "(chip reset or write not accepted)", a)
 
@@ -333,8 +351,8 @@ class Lsm6dsxDriver(SensorDriver):
     def decode(self, data: bytes, status2: int = 0) -> SampleBatch:
         """Turn FIFO words into a SampleBatch (vectorised; keeps the timing/settling state of the stream).
 
-        Words left over from the previous call (a gyro word whose accel partner was not yet in the
-        FIFO) are prepended here.
+        Words left over from the previous call (a tick whose partner word was not yet in the FIFO)
+        are prepended here.
         """
         if self._carry:
             data = self._carry + data
@@ -343,46 +361,43 @@ class Lsm6dsxDriver(SensorDriver):
             flags |= BatchFlag.FIFO_OVERRUN
         words = np.frombuffer(data, dtype=np.uint8)
         words = words[: words.shape[0] - words.shape[0] % R.FIFO_WORD_BYTES].reshape(-1, R.FIFO_WORD_BYTES)
-        tags = words[:, 0] >> 3
+        tags = words[:, 0] >> R.FIFO_TAG_SENSOR_SHIFT
+        cnts = (words[:, 0] >> R.FIFO_TAG_CNT_SHIFT) & R.FIFO_TAG_CNT_MASK
         payload = np.ascontiguousarray(words[:, 1:])
         vals = payload.view("<i2")  # (n, 3)
-        extra: dict[str, float] = {"fifo_words": float(words.shape[0])}
-        cfg = int(np.count_nonzero(tags == _TAG_CFG))
+
+        # data ticks: one accel word (ICLX), or a gyro and an accel word sharing TAG_CNT (DHCX)
+        is_data = (tags == _TAG_XL) | (tags == _TAG_G) if self.HAS_GYRO else tags == _TAG_XL
+        d_idx = np.flatnonzero(is_data)
+        d_tag, d_cnt = tags[d_idx], cnts[d_idx]
+        words_end = words.shape[0]
+        self._carry = b""
+        if self.HAS_GYRO and d_idx.size:
+            new_tick = _tick_starts(d_tag, d_cnt)
+            last = int(np.flatnonzero(new_tick)[-1])
+            if d_idx.size - last < 2:  # the chip was mid-tick: keep the lone word for the next batch
+                cut = int(d_idx[last])
+                if cut > 0 and tags[cut - 1] == _TAG_TS and cnts[cut - 1] == d_cnt[last]:
+                    cut -= 1  # its timestamp word (same time slot) goes with it
+                self._carry = data[cut * R.FIFO_WORD_BYTES:words_end * R.FIFO_WORD_BYTES]
+                d_idx, d_tag, d_cnt, new_tick = d_idx[:last], d_tag[:last], d_cnt[:last], new_tick[:last]
+                words_end = cut
+        else:
+            new_tick = np.ones(d_idx.shape[0], dtype=bool)
+        tags_in = tags[:words_end]
+        extra: dict[str, float] = {"fifo_words": float(words_end)}
+        cfg = int(np.count_nonzero(tags_in == _TAG_CFG))
         if cfg:
             extra["config_change_words"] = float(cfg)
 
         # temperature: the latest word in the batch
-        t_idx = np.flatnonzero(tags == _TAG_T)
+        t_idx = np.flatnonzero(tags_in == _TAG_T)
         if t_idx.size:
             self._temperature = float(vals[t_idx[-1], 0]) / R.TEMP_LSB_PER_C + R.TEMP_OFFSET_C
         if not math.isnan(self._temperature) and not (
                 TEMP_RANGE_C[0] <= self._temperature <= TEMP_RANGE_C[1]):
             flags |= BatchFlag.TEMPERATURE_RANGE
 
-        # data ticks: one accel word (ICLX), or gyro then accel (DHCX)
-        is_data = (tags == _TAG_XL) | (tags == _TAG_G) if self.HAS_GYRO else tags == _TAG_XL
-        d_idx = np.flatnonzero(is_data)
-        d_tag = tags[d_idx]
-        if self.HAS_GYRO and d_idx.size:
-            prev = np.empty_like(d_tag)
-            prev[0] = _TAG_XL
-            prev[1:] = d_tag[:-1]
-            new_tick = (d_tag == _TAG_G) | (prev == _TAG_XL)
-            if d_tag[-1] == _TAG_G:  # the chip was mid-tick: keep the gyro word for the next batch
-                cut = int(d_idx[-1])
-                if cut > 0 and tags[cut - 1] == _TAG_TS:
-                    cut -= 1
-                self._carry = data[cut * R.FIFO_WORD_BYTES:]
-                keep = d_idx < cut
-                d_idx, d_tag, new_tick = d_idx[keep], d_tag[keep], new_tick[keep]
-                words_end = cut
-            else:
-                self._carry = b""
-                words_end = words.shape[0]
-        else:
-            new_tick = np.ones(d_idx.shape[0], dtype=bool)
-            self._carry = b""
-            words_end = words.shape[0]
         tick_of = np.cumsum(new_tick) - 1
         n_ticks = int(tick_of[-1]) + 1 if tick_of.size else 0
         xl = np.zeros((n_ticks, 3), dtype=np.int16)
@@ -392,6 +407,7 @@ class Lsm6dsxDriver(SensorDriver):
         has_xl[tick_of[is_xl_word]] = True
         complete = has_xl
         gy = None
+        has_g = has_xl
         if self.HAS_GYRO:
             gy = np.zeros((n_ticks, 3), dtype=np.int16)
             has_g = np.zeros(n_ticks, dtype=bool)
@@ -400,12 +416,19 @@ class Lsm6dsxDriver(SensorDriver):
             has_g[tick_of[is_g_word]] = True
             complete = has_xl & has_g
 
-        # timestamp anchors: a timestamp word dates the first tick after it
-        ts_idx = np.flatnonzero(tags[:words_end] == _TAG_TS)
+        # timestamp anchors: a timestamp word dates the tick of its time slot (same TAG_CNT as the data
+        # word just before it), else the first tick after it
+        ts_idx = np.flatnonzero(tags_in == _TAG_TS)
         starts = np.zeros(words_end + 1, dtype=np.int64)
         starts[d_idx[new_tick] + 1] = 1
         ticks_before = np.cumsum(starts)[:-1]
         a_pos = ticks_before[ts_idx]
+        if ts_idx.size and d_idx.size:
+            prev_word = np.searchsorted(d_idx, ts_idx) - 1  # index into d_idx of the data word before
+            has_prev = prev_word >= 0
+            same_slot = np.zeros(ts_idx.shape[0], dtype=bool)
+            same_slot[has_prev] = d_cnt[prev_word[has_prev]] == cnts[ts_idx[has_prev]]
+            a_pos = np.where(same_slot, a_pos - 1, a_pos)
         a_raw = payload[ts_idx, :4].copy().view("<u4")[:, 0].astype(np.int64)
         dropped_gap = 0
         if a_raw.size:
@@ -449,17 +472,19 @@ class Lsm6dsxDriver(SensorDriver):
         if dropped_gap:
             flags |= BatchFlag.TIMESTAMP_GAP
 
-        # settling: the known count after start (LPF2_SETTLING_SAMPLES), plus DRDY_MASK marker words
-        # Past the known count only a whole-word marker (every axis >= 0x7FFD) still counts as settling:
-        # a single axis at the +rail is a saturated reading (ACCEL_SATURATED), not a marker.
-        marker = (xl[:, : self.ACCEL_AXES] >= R.DRDY_MASK_INVALID_MIN).all(axis=1)
+        # Settling: ST's count after start (startup_discard_samples), then every tick holding an invalid
+        # word (K st_lsm6dsx_push_tagged_data, I1/I2 read_fifo: FIRST int16 >= 0x7FFD, the DRDY_MASK
+        # marker) until the first valid complete tick, within the marker window. Past it a first int16 >=
+        # 0x7FFD is the +X rail, kept and flagged saturated (the kernel drops it: here a tilted
+        # inclinometer would go stale instead of reporting saturation).
+        invalid = has_xl & (xl[:, 0] >= R.DRDY_MASK_INVALID_MIN)
         if gy is not None:
-            marker |= (gy >= R.DRDY_MASK_INVALID_MIN).all(axis=1)
+            invalid |= has_g & (gy[:, 0] >= R.DRDY_MASK_INVALID_MIN)
         keep = complete.copy()
         n_settle = 0
         if not self._settled and n_ticks:
             q = self._ticks_seen + pos
-            valid = (q >= self._settle_known) & ~marker & complete
+            valid = (q >= self._settle_known) & complete & (~invalid | (q >= self._marker_window))
             first_valid = int(np.argmax(valid)) if valid.any() else n_ticks
             keep[:first_valid] = False
             n_settle = first_valid
@@ -471,10 +496,11 @@ class Lsm6dsxDriver(SensorDriver):
 
         xl_k = xl[keep]
         axes = xl_k[:, : self.ACCEL_AXES]
-        if axes.shape[0] and ((axes >= 32767) | (axes <= -32768)).any():
+        if axes.shape[0] and ((axes >= R.DRDY_MASK_INVALID_MIN) | (axes <= -32768)).any():
             flags |= BatchFlag.ACCEL_SATURATED
         gy_k = gy[keep] if gy is not None else None
-        if gy_k is not None and gy_k.shape[0] and ((gy_k >= 32767) | (gy_k <= -32768)).any():
+        if gy_k is not None and gy_k.shape[0] and (
+                (gy_k >= R.DRDY_MASK_INVALID_MIN) | (gy_k <= -32768)).any():
             flags |= BatchFlag.GYRO_SATURATED
         if self._stuck(xl_k):
             flags |= BatchFlag.STUCK
@@ -485,7 +511,8 @@ class Lsm6dsxDriver(SensorDriver):
         gyro = gy_k.astype(float) * self._gyro_sens if gy_k is not None else None
         return SampleBatch(
             t=T[keep] * self.tick_s, accel_g=accel, gyro_dps=gyro, temperature_c=self._temperature,
-            flags=flags, accel_axes=self.ACCEL_AXES, dropped=dropped_gap + n_settle + incomplete, extra=extra)
+            flags=flags, accel_axes=self.ACCEL_AXES, dropped=dropped_gap + incomplete,
+            discarded=n_settle, extra=extra)
 
     def _stuck(self, xl: np.ndarray) -> bool:
         """Identical raw accel words for STUCK_RUN_SAMPLES samples in a row (across batches)."""
@@ -504,3 +531,24 @@ class Lsm6dsxDriver(SensorDriver):
             longest_inside = self._same_run
         self._last_raw = rows[-1].copy()
         return max(longest_inside, self._same_run) >= STUCK_RUN_SAMPLES
+
+
+def _tick_starts(tag: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+    """Where a new ODR tick starts among the gyro/accel words of a batch, from TAG_CNT.
+
+    Words of one tick share TAG_CNT (the time-slot counter, P2 fifo_data_out_tag_t), in either order.
+    A tick starts at the first word, where TAG_CNT changes, and where a sensor's word repeats (TAG_CNT
+    wrapped by 4 slots while the partner word was lost).
+    """
+    n = tag.shape[0]
+    start = np.ones(n, dtype=bool)
+    if n > 1:
+        start[1:] = (cnt[1:] != cnt[:-1]) | (tag[1:] == tag[:-1])
+    # a third word in one tick (same count, alternating tags) starts the next one
+    size = np.diff(np.concatenate((np.flatnonzero(start), [n])))
+    if (size > 2).any():
+        run = 0
+        for i in range(n):
+            run = 1 if start[i] or run == 2 else run + 1
+            start[i] = run == 1
+    return start

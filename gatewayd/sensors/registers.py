@@ -6,8 +6,12 @@ tests also pin the byte values from the reference sheet literally (tests/test_re
 entry here must not pass by agreeing with itself.
 
 Reset values other than WHO_AM_I are not in the reference (its "Not confirmed" list, item 3); the ones
-below are the LSM6DSx-family datasheet values (CTRL3_C = 0x04 with IF_INC set, CTRL9_XL = 0xE0 with
-the DEN axis bits set, PIN_CTRL = 0x3F), marked ``inferred`` in the table.
+below are the LSM6DSx-family datasheet values (CTRL3_C = 0x04 with IF_INC set, CTRL9_XL = 0xE0,
+PIN_CTRL = 0x3F), marked ``inferred`` in the table. CTRL9_XL 0xE0 sets b7:5: DEN_X, DEN_Y and, on the
+ISM330DHCX, DEN_Z; on the IIS2ICLX b5 is the top bit of the 3-bit DEN_EN field (P1 iis2iclx_ctrl9_xl_t:
+den_x b7, den_y b6, den_en b5:3), there is no DEN_Z.
+
+docs/sensors.md lists every fact checked against ST's own sources, with the file and symbol.
 """
 
 from __future__ import annotations
@@ -57,12 +61,15 @@ REGISTERS: tuple[Register, ...] = (
     Register("CTRL6_C", 0x15),
     Register("CTRL7", 0x16),  # CTRL7_XL on IIS2ICLX, CTRL7_G on ISM330DHCX
     Register("CTRL8_XL", 0x17),
-    Register("CTRL9_XL", 0x18, reset=0xE0, source="P1, P2; reset inferred (DEN_X/Y/Z)"),
+    Register("CTRL9_XL", 0x18, reset=0xE0,
+             source="P1, P2; reset inferred (b7:5 = DEN_X, DEN_Y, DEN_Z on DHCX / DEN_EN b2 on ICLX)"),
     Register("CTRL10_C", 0x19),
     Register("ALL_INT_SRC", 0x1A, access="r"),
     Register("WAKE_UP_SRC", 0x1B, access="r"),
     Register("TAP_SRC", 0x1C, access="r"),
-    Register("DEN_SRC", 0x1D, access="r"),
+    # 0x1D: DEN_SRC on the IIS2ICLX (P1 IIS2ICLX_DEN_SRC), D6D_SRC on the ISM330DHCX (P2 ISM330DHCX_D6D_SRC)
+    Register("DEN_SRC", 0x1D, access="r", chips=(IIS2ICLX,), source="P1"),
+    Register("D6D_SRC", 0x1D, access="r", chips=(ISM330DHCX,), source="P2"),
     Register("STATUS_REG", 0x1E, access="r"),
     Register("OUT_TEMP_L", 0x20, access="r"),
     Register("OUT_TEMP_H", 0x21, access="r"),
@@ -101,12 +108,21 @@ REGISTERS: tuple[Register, ...] = (
 )
 
 REG: dict[str, int] = {r.name: r.address for r in REGISTERS}
-BY_ADDRESS: dict[int, Register] = {r.address: r for r in REGISTERS}
+# One entry per address; where the two chips name an address differently (0x1D) the first row wins:
+# use `register_at` for the chip's own name.
+BY_ADDRESS: dict[int, Register] = {}
+for _r in REGISTERS:
+    BY_ADDRESS.setdefault(_r.address, _r)
 
 
 def registers_of(chip: str) -> tuple[Register, ...]:
     """The registers a chip implements; every other user-bank address is reserved on it."""
     return tuple(r for r in REGISTERS if chip in r.chips)
+
+
+def register_at(chip: str, address: int) -> Register | None:
+    """The register ``chip`` has at ``address`` (its own name), None where the address is reserved."""
+    return next((r for r in REGISTERS if r.address == address and chip in r.chips), None)
 
 
 # --- bit fields -------------------------------------------------------------------------------
@@ -168,6 +184,12 @@ class FifoTag(IntEnum):
     CONFIG_CHANGE = 0x05
 
 
+# FIFO_DATA_OUT_TAG bits (P2 ism330dhcx_fifo_data_out_tag_t: tag_parity b0, tag_cnt b2:1, tag_sensor
+# b7:3): TAG_CNT counts sensor time slots, so the gyro and accel words of one ODR tick share it.
+FIFO_TAG_SENSOR_SHIFT = 3
+FIFO_TAG_CNT_SHIFT = 1
+FIFO_TAG_CNT_MASK = 0x03
+FIFO_TAG_PARITY = 0x01
 FIFO_WORD_BYTES = 7  # TAG + 6 data bytes; a burst from 0x78 wraps 0x7E -> 0x78
 FIFO_DEPTH_WORDS = 416  # ST IIO cap for both parts (I1, I2); K allows 512 for DHCX
 FIFO_WATERMARK_MAX = 511  # 9 bits
@@ -226,8 +248,19 @@ GYRO_FS_BY_NIBBLE: dict[int, tuple[float, float]] = {nib: (rng, s) for rng, (nib
 # to discard after enabling or changing ODR (I1 settling table). With LPF2 off, BW = ODR/2.
 LPF2_DIVISORS: tuple[int, ...] = (4, 10, 20, 45, 100, 200, 400, 800)
 LPF2_SETTLING_SAMPLES: dict[int, int] = {4: 0, 10: 10, 20: 19, 45: 38, 100: 75, 200: 150, 400: 296, 800: 595}
-NO_LPF2_SETTLING_SAMPLES = 2  # "plus 1-2 samples with no LPF2" (I1)
-DRDY_MASK_INVALID_MIN = 0x7FFD  # with DRDY_MASK, settling samples read back a first int16 >= 0x7FFD
+# I1 st_iis2iclx_core.c (commit 0dbc5cae): st_iis2iclx_lpf_discard_table.samples_to_discard = 3 at
+# every ODR, and st_iis2iclx_update_decimator discards samples_to_discard + settling_samples[div][odr]
+# after an ODR/filter change (settling_samples row 0 = LPF2 off: 0).
+START_DISCARD_SAMPLES = 3
+# K st_lsm6dsx_buffer.c ST_LSM6DSX_INVALID_SAMPLE / st_lsm6dsx_push_tagged_data, I1/I2
+# ST_*_SAMPLE_DISCHARD: a gyro/accel FIFO word whose FIRST int16 (X) is >= 0x7FFD is invalid
+# (DRDY_MASK writes 0x7FFD..0x7FFF while the filters settle); the other axes are not looked at.
+DRDY_MASK_INVALID_MIN = 0x7FFD
+
+
+def startup_discard_samples(lpf2_divisor: int) -> int:
+    """Samples to drop after the ODR or filter is set (I1): the base 3 plus LPF2's settling count."""
+    return START_DISCARD_SAMPLES + (LPF2_SETTLING_SAMPLES[lpf2_divisor] if lpf2_divisor else 0)
 
 # Temperature (both): T = raw / 256 + 25 (P1, P2, I1, I2, Z1, Z2)
 TEMP_LSB_PER_C = 256.0
@@ -235,10 +268,12 @@ TEMP_OFFSET_C = 25.0
 # FIFO_CTRL4 ODR_T_BATCH code -> Hz
 TEMP_BATCH_CODE_HZ: dict[int, float] = {0: 0.0, 1: 1.6, 2: 12.5, 3: 52.0}
 
-# Timestamp: 25 us per LSB nominal; trimmed tick = 25000 - 37.5 * FREQ_FINE ns (K citing AN5192)
+# Timestamp: 25 us per LSB nominal (P1/P2 *_from_lsb_to_nsec: lsb * 25000). Trimmed:
+# TS_Res = 1 / (40000 + 0.0015 * INTERNAL_FREQ_FINE * 40000) s (IIS2ICLX datasheet DS13005 TIMESTAMP
+# register note; ST example asm330lhh_read_fifo_*: same formula), i.e. 25 us / (1 + 0.0015 * FREQ_FINE).
+# K and I1/I2 use the linearisation 25000 - 37.5 * FREQ_FINE ns (900 ppm off at FREQ_FINE 20).
 TIMESTAMP_TICK_S = 25e-6
-TIMESTAMP_TRIM_NS_PER_LSB = 37.5
-ODR_TRIM_PER_LSB = 0.0015  # actual ODR ~ nominal * (1 + 0.0015 * FREQ_FINE) (inferred, sensors.md)
+ODR_TRIM_PER_LSB = 0.0015  # actual ODR = nominal * (1 + 0.0015 * FREQ_FINE): the same oscillator
 # FIFO_CTRL4 b7:6 timestamp decimation: 0 none, 1 every batch, 2 every 8th, 3 every 32nd
 TS_DECIMATION: dict[int, int] = {0: 0, 1: 1, 2: 8, 3: 32}
 
@@ -246,15 +281,22 @@ TS_DECIMATION: dict[int, int] = {0: 0, 1: 1, 2: 8, 3: 32}
 SELF_TEST_XL_LSB = (737, 13934)
 SELF_TEST_G_LSB = (2142, 10000)
 
-# Boot timing (sensors.md section 5, "safe recipe")
+# Boot timing (sensors.md section 5, "safe recipe"; K st_lsm6dsx_reset_device: SW_RESET, msleep(50),
+# BOOT "reload trimming parameter", msleep(50))
 POWER_UP_WAIT_S = 0.035
 SW_RESET_POLL_TIMEOUT_S = 0.050
 BOOT_WAIT_S = 0.050
+BOOT_POLL_TIMEOUT_S = 0.050  # after BOOT_WAIT_S, how long BOOT may still read 1
 
 
 def timestamp_tick_s(freq_fine: int) -> float:
-    """Seconds per timestamp LSB after the INTERNAL_FREQ_FINE trim (freq_fine is the signed byte)."""
-    return (25000.0 - TIMESTAMP_TRIM_NS_PER_LSB * freq_fine) * 1e-9
+    """Seconds per timestamp LSB after the INTERNAL_FREQ_FINE trim (freq_fine is the signed byte).
+
+    Exact, not linearised: the counter runs on the oscillator whose ODR is nominal * (1 + 0.0015 FF).
+    """
+    if not -128 <= freq_fine <= 127:
+        raise ValueError(f"INTERNAL_FREQ_FINE {freq_fine} is outside the signed byte range -128..127")
+    return TIMESTAMP_TICK_S / (1.0 + ODR_TRIM_PER_LSB * freq_fine)
 
 
 def signed8(value: int) -> int:
