@@ -10,13 +10,13 @@ import numpy as np
 
 from gatewayd.calibration.fixture import Fixture, pose_rotation
 from gatewayd.calibration.tumble import Tumble
-from gatewayd.config.schema import EmulatorSettings, SensorSettings
 from gatewayd.emulator import make_emulated_bus
 from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.physics import SensorPhysics
 from gatewayd.sensors.base import SampleBatch, SensorDriver, SensorInfo
 from gatewayd.sensors.clock import ManualClock
 from gatewayd.sensors.open import make_driver
+from gatewayd.sensors.settings import EmulatorSettings, SensorSettings
 
 # The IIS2ICLX: AN5551 Table 2 typical errors pinned with opposite signs, 1 % cross-axis
 # (x sees 1 % of y, as in test_emulator_physics), 0.02 mg/degC offset drift.

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gatewayd.config.schema import EmulatorSettings, SensorSettings
 from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import SPECS, AccelErrors, ErrorModel, spec_table_markdown
 from gatewayd.emulator.physics import RandomWalk, SensorPhysics, counter_normals, make_physics, stream_key
+from gatewayd.sensors.settings import EmulatorSettings, SensorSettings
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "emulator.md"
 

@@ -13,7 +13,6 @@ import math
 import numpy as np
 import pytest
 
-from gatewayd.config.schema import EmulatorSettings, SensorSettings
 from gatewayd.emulator import make_emulated_bus
 from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
@@ -21,6 +20,7 @@ from gatewayd.emulator.physics import SensorPhysics
 from gatewayd.sensors.base import SampleBatch
 from gatewayd.sensors.clock import ManualClock
 from gatewayd.sensors.open import make_driver
+from gatewayd.sensors.settings import EmulatorSettings, SensorSettings
 
 LSB_G = {0.5: 0.015e-3, 2.0: 0.061e-3}  # IIS2ICLX mg/LSB at 0.5 g and 2 g (registers.ACCEL_FS)
 

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from gatewayd.config.schema import EstimatorSettings
 from gatewayd.estimators.result import ResultFlag
+from gatewayd.estimators.settings import EstimatorSettings
 from gatewayd.estimators.static import StaticTilt
 from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
 

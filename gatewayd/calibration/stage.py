@@ -29,87 +29,42 @@ import dataclasses
 import logging
 import math
 import threading
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from gatewayd.calibration import store
+from gatewayd.calibration.ellipsoid import Ellipsoid3D
+from gatewayd.calibration.gyro import GyroBias
+from gatewayd.calibration.mounting import is_identity, mounting_matrix
+from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers of the stage's record)
+    _IDENTITY,
+    ACCEL_BIAS_MAX_G,
+    GYRO_BIAS_MAX_DPS,
+    MATRIX_DIAGONAL_RANGE,
+    MATRIX_OFF_DIAGONAL_MAX,
+    CalibrationSettings,
+    validate,
+)
+from gatewayd.calibration.runtime2d import FitResult, Runtime2D
 from gatewayd.calibration.settings import CalibrationConfig
-from gatewayd.config.fields import setting
+from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, GyroCalibration, SensorIdentity
+from gatewayd.calibration.windows import Windower, accel_noise_sigma_g
 from gatewayd.estimators.an5551 import noise_rms_g
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 from gatewayd.sensors.datasheet import gyro_noise_density_dps
 
 if TYPE_CHECKING:
-    from gatewayd.calibration.runtime2d import FitResult
-    from gatewayd.calibration.store import CalibrationRecord, SensorIdentity
     from gatewayd.config.schema import Config
 
 log = logging.getLogger("gatewayd.calibration")
 
-_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-
-# A sensitivity/cross-axis matrix far from identity is a wrong calibration, not a real sensor: the
-# chips' sensitivity error is a few percent and cross-axis a few percent (AN5551 section 4.3-4.4).
-MATRIX_DIAGONAL_RANGE = (0.5, 2.0)
-MATRIX_OFF_DIAGONAL_MAX = 0.5
-ACCEL_BIAS_MAX_G = 0.5
-GYRO_BIAS_MAX_DPS = 100.0
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
 # Least uncertainty handed to the EKF with a seed: a stored bias is from another day (turn-on
 # repeatability, ageing) and a learnt model is a line through bins, so never trust it below this.
 GYRO_SEED_SIGMA_MIN_DPS = 0.005
 _REFUSALS: dict[str, str] = {}  # store path -> the refusal already logged (log it once)
-
-
-@dataclass(frozen=True, slots=True)
-class CalibrationSettings:
-    """The correction parameters (identity by default)."""
-
-    accel_bias_g: tuple[float, float, float] = setting(
-        (0.0, 0.0, 0.0), doc="Accelerometer bias subtracted before M.", unit="g"
-    )
-    accel_matrix: tuple[tuple[float, float, float], ...] = setting(
-        _IDENTITY, doc="Accelerometer sensitivity / cross-axis matrix M (3x3, rows), x_cal = M (x - b)."
-    )
-    gyro_bias_dps: tuple[float, float, float] = setting(
-        (0.0, 0.0, 0.0), doc="Gyro zero-rate bias subtracted.", unit="dps"
-    )
-    accel_reference_temp_c: float = setting(25.0, doc="Temperature the bias and M refer to.", unit="degC")
-    accel_bias_tempco_g_per_c: tuple[float, float, float] = setting(
-        (0.0, 0.0, 0.0), doc="Bias slope (AN5551 eq. 11).", unit="g/degC"
-    )
-    accel_sensitivity_tempco_per_c: tuple[float, float, float] = setting(
-        (0.0, 0.0, 0.0), doc="Sensitivity slope per axis.", unit="1/degC"
-    )
-
-
-def validate(settings: CalibrationSettings, source: str = "calibration") -> None:
-    """Raise ValueError naming the key and value of a correction no real sensor needs."""
-    b = np.asarray(settings.accel_bias_g, dtype=float)
-    m = np.asarray(settings.accel_matrix, dtype=float)
-    gb = np.asarray(settings.gyro_bias_dps, dtype=float)
-    if b.shape != (3,) or not np.all(np.isfinite(b)) or np.any(np.abs(b) > ACCEL_BIAS_MAX_G):
-        raise ValueError(
-            f"{source}: accel_bias_g = {settings.accel_bias_g!r}: need 3 finite values "
-            f"within +-{ACCEL_BIAS_MAX_G} g"
-        )
-    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        raise ValueError(f"{source}: accel_matrix = {settings.accel_matrix!r}: need a finite 3x3 matrix")
-    lo, hi = MATRIX_DIAGONAL_RANGE
-    d = np.diag(m)
-    off = m - np.diag(d)
-    if np.any(d < lo) or np.any(d > hi) or np.any(np.abs(off) > MATRIX_OFF_DIAGONAL_MAX):
-        raise ValueError(
-            f"{source}: accel_matrix = {settings.accel_matrix!r}: diagonal must lie in "
-            f"[{lo}, {hi}] and off-diagonal within +-{MATRIX_OFF_DIAGONAL_MAX}"
-        )
-    if gb.shape != (3,) or not np.all(np.isfinite(gb)) or np.any(np.abs(gb) > GYRO_BIAS_MAX_DPS):
-        raise ValueError(
-            f"{source}: gyro_bias_dps = {settings.gyro_bias_dps!r}: need 3 finite values "
-            f"within +-{GYRO_BIAS_MAX_DPS} dps"
-        )
 
 
 def settings_from_record(rec: CalibrationRecord) -> CalibrationSettings:
@@ -126,7 +81,6 @@ def settings_from_record(rec: CalibrationRecord) -> CalibrationSettings:
 
 
 def identity_of(info: SensorInfo) -> SensorIdentity:
-    from gatewayd.calibration.store import SensorIdentity
 
     return SensorIdentity(info.chip, info.bus, int(info.address))
 
@@ -186,7 +140,6 @@ class CalibrationStage:
         return stage
 
     def _setup_mounting(self) -> None:
-        from gatewayd.calibration.mounting import is_identity, mounting_matrix
 
         m = self.config.mounting
         axes = self.info.accel_axes if self.info else 3
@@ -196,8 +149,6 @@ class CalibrationStage:
     def _setup_gyro(self) -> None:
         if self.info is None or not self.info.has_gyro or not self.config.gyro.enabled:
             return
-        from gatewayd.calibration.gyro import GyroBias
-        from gatewayd.calibration.windows import Windower
 
         bw = self.info.bandwidth_hz
         # the at-rest uncertainty: gyro noise density (parameter file) at the bandwidth, AN5551 eq. 13
@@ -209,7 +160,6 @@ class CalibrationStage:
         """Apply the stored record; a record that cannot be used is logged and marks results invalid."""
         if self.state_dir is None or self.info is None:
             return
-        from gatewayd.calibration import store
 
         if not self.config.enabled:
             self.state = "disabled"
@@ -243,7 +193,6 @@ class CalibrationStage:
 
     def apply_record(self, rec: CalibrationRecord, *, save: bool = True) -> None:
         """Install a record (and write it to the store when ``save``)."""
-        from gatewayd.calibration import store
 
         store.check(rec)
         with self._lock:
@@ -295,9 +244,6 @@ class CalibrationStage:
         """Begin collecting for a runtime calibration (2-axis circle or 3-axis ellipsoid)."""
         if self.info is None:
             raise RuntimeError("no sensor information: the stage was built without a sensor")
-        from gatewayd.calibration.ellipsoid import Ellipsoid3D
-        from gatewayd.calibration.runtime2d import Runtime2D
-        from gatewayd.calibration.windows import Windower, accel_noise_sigma_g
 
         rs = self.config.runtime
         n_win = max(2, round(rs.window_s * self.info.odr_hz))
@@ -336,7 +282,6 @@ class CalibrationStage:
 
     def reset(self) -> dict[str, Any]:
         """Forget the calibration (identity correction), delete the stored record."""
-        from gatewayd.calibration import store
 
         with self._lock:
             self._runtime = None
@@ -356,7 +301,6 @@ class CalibrationStage:
 
     def _finish(self, why: str) -> bool:
         """Fit, then apply and save when at least config.min_apply_quality; returns whether applied."""
-        from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, GyroCalibration
 
         rt = self._runtime
         self._runtime = None
@@ -492,7 +436,6 @@ class CalibrationStage:
 
     def _feed_runtime(self, batch: SampleBatch) -> None:
         assert self.info is not None
-        from gatewayd.calibration.windows import accel_noise_sigma_g
 
         rs = self.config.runtime
         if self._runtime_t0 is None:
@@ -559,7 +502,6 @@ class CalibrationStage:
             self._save_gyro()
 
     def _gyro_record(self) -> Any:
-        from gatewayd.calibration.store import GyroCalibration
 
         g = self._gyro
         if g is None or g.weight_s <= 0:
@@ -579,8 +521,6 @@ class CalibrationStage:
         )
 
     def _save_gyro(self) -> None:
-        from gatewayd.calibration import store
-        from gatewayd.calibration.store import CalibrationRecord
 
         gr = self._gyro_record()
         if gr is None or self.state_dir is None or self.info is None:

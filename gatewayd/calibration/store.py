@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gatewayd.calibration.params import CalibrationSettings, validate
 from gatewayd.persist import atomic_write_text
 
 STORE_FILE = "calibration.json"
@@ -201,8 +202,6 @@ def loads(text: str, where: str = STORE_FILE, expect: SensorIdentity | None = No
 
 def check(rec: CalibrationRecord, where: str = STORE_FILE) -> None:
     """Plausibility of the numbers (same limits as the stage applies)."""
-    from gatewayd.calibration.stage import CalibrationSettings, validate
-
     try:
         validate(
             CalibrationSettings(

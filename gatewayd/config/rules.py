@@ -16,9 +16,10 @@ from gatewayd.config.fields import Rule, get_value, identifier_problem
 from gatewayd.config.parse import ConfigProblem, ProblemKind
 from gatewayd.config.toml import format_value
 from gatewayd.estimators import settings as estimator_settings
-from gatewayd.outputs import j1939, zenoh_settings
 from gatewayd.outputs.canopen import settings as canopen_settings
+from gatewayd.outputs.j1939 import rules as j1939_rules
 from gatewayd.outputs.modbus import settings as modbus_settings
+from gatewayd.outputs.zenoh_settings import rules as zenoh_rules
 from gatewayd.profiles import rules as profile_rules
 from gatewayd.sensors import rules as sensor_rules
 
@@ -48,8 +49,8 @@ RULE_SOURCES: tuple[Callable[[], list[Rule]], ...] = (
     sensor_rules.rules,
     _gateway_rules,
     canopen_settings.rules,
-    j1939.rules,
-    zenoh_settings.rules,
+    j1939_rules,
+    zenoh_rules,
     mounting.rules,
     modbus_settings.rules,
     profile_rules.rules,

@@ -10,10 +10,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from gatewayd.config.schema import SensorSettings
     from gatewayd.emulator.bus import EmulatedBus
     from gatewayd.emulator.source import AnalogSource
     from gatewayd.sensors.clock import Clock
+    from gatewayd.sensors.settings import SensorSettings
 
 
 def make_emulated_bus(sensor_settings: SensorSettings, clock: Clock,

@@ -35,7 +35,7 @@ import numpy as np
 from gatewayd.emulator.source import MotionTruth
 
 if TYPE_CHECKING:
-    from gatewayd.config.schema import EmulatorSettings
+    from gatewayd.sensors.settings import EmulatorSettings
 
 G0 = 9.80665  # m/s^2 per g (standard gravity)
 REFERENCE_TEMPERATURE_C = 25.0

@@ -29,7 +29,7 @@ from gatewayd.emulator.motion import PoseScenario, Replay, Scenario, WithTempera
 from gatewayd.emulator.source import AnalogSample, MotionTruth
 
 if TYPE_CHECKING:
-    from gatewayd.config.schema import SensorSettings
+    from gatewayd.sensors.settings import SensorSettings
 
 TICK_S = 1e-6  # noise is keyed by the sample instant quantised to 1 µs (ODR periods are >= 150 µs)
 WALK_STEP_S = 1.0  # random-walk grid; linear in between

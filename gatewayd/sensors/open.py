@@ -11,8 +11,8 @@ from gatewayd.sensors.bus import SensorBus
 from gatewayd.sensors.clock import Clock, ScaledClock, SystemClock
 
 if TYPE_CHECKING:
-    from gatewayd.config.schema import SensorSettings
     from gatewayd.sensors.lsm6dsx import Lsm6dsxDriver
+    from gatewayd.sensors.settings import SensorSettings
 
 REQUIRED_BUS_METHODS = ("read_byte_data", "write_byte_data", "read_i2c_block_data",
                         "write_i2c_block_data", "close")  # i2c_rdwr is optional (block reads instead)

@@ -1,0 +1,71 @@
+"""The calibration parameter record applied per sample, and its plausibility limits.
+
+Shared by the calibration stage (which applies it) and the calibration store (which checks a file
+before anything uses it): one definition of what a real sensor can need, below both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gatewayd.config.fields import setting
+
+_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+# A sensitivity/cross-axis matrix far from identity is a wrong calibration, not a real sensor: the
+# chips' sensitivity error is a few percent and cross-axis a few percent (AN5551 section 4.3-4.4).
+MATRIX_DIAGONAL_RANGE = (0.5, 2.0)
+MATRIX_OFF_DIAGONAL_MAX = 0.5
+ACCEL_BIAS_MAX_G = 0.5
+GYRO_BIAS_MAX_DPS = 100.0
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationSettings:
+    """The correction parameters (identity by default)."""
+
+    accel_bias_g: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Accelerometer bias subtracted before M.", unit="g"
+    )
+    accel_matrix: tuple[tuple[float, float, float], ...] = setting(
+        _IDENTITY, doc="Accelerometer sensitivity / cross-axis matrix M (3x3, rows), x_cal = M (x - b)."
+    )
+    gyro_bias_dps: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Gyro zero-rate bias subtracted.", unit="dps"
+    )
+    accel_reference_temp_c: float = setting(25.0, doc="Temperature the bias and M refer to.", unit="degC")
+    accel_bias_tempco_g_per_c: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Bias slope (AN5551 eq. 11).", unit="g/degC"
+    )
+    accel_sensitivity_tempco_per_c: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Sensitivity slope per axis.", unit="1/degC"
+    )
+
+
+def validate(settings: CalibrationSettings, source: str = "calibration") -> None:
+    """Raise ValueError naming the key and value of a correction no real sensor needs."""
+    b = np.asarray(settings.accel_bias_g, dtype=float)
+    m = np.asarray(settings.accel_matrix, dtype=float)
+    gb = np.asarray(settings.gyro_bias_dps, dtype=float)
+    if b.shape != (3,) or not np.all(np.isfinite(b)) or np.any(np.abs(b) > ACCEL_BIAS_MAX_G):
+        raise ValueError(
+            f"{source}: accel_bias_g = {settings.accel_bias_g!r}: need 3 finite values "
+            f"within +-{ACCEL_BIAS_MAX_G} g"
+        )
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+        raise ValueError(f"{source}: accel_matrix = {settings.accel_matrix!r}: need a finite 3x3 matrix")
+    lo, hi = MATRIX_DIAGONAL_RANGE
+    d = np.diag(m)
+    off = m - np.diag(d)
+    if np.any(d < lo) or np.any(d > hi) or np.any(np.abs(off) > MATRIX_OFF_DIAGONAL_MAX):
+        raise ValueError(
+            f"{source}: accel_matrix = {settings.accel_matrix!r}: diagonal must lie in "
+            f"[{lo}, {hi}] and off-diagonal within +-{MATRIX_OFF_DIAGONAL_MAX}"
+        )
+    if gb.shape != (3,) or not np.all(np.isfinite(gb)) or np.any(np.abs(gb) > GYRO_BIAS_MAX_DPS):
+        raise ValueError(
+            f"{source}: gyro_bias_dps = {settings.gyro_bias_dps!r}: need 3 finite values "
+            f"within +-{GYRO_BIAS_MAX_DPS} dps"
+        )
