@@ -65,7 +65,7 @@ def status_doc(status: Any) -> dict[str, Any] | None:
     """The status block: outputs, counters, calibration (the newest result travels in `live`)."""
     if status is None:
         return None
-    from gatewayd.status import jsonable
+    from gatewayd.outputs.snapshot import jsonable
 
     d = jsonable(status)
     d.pop("last_result", None)
@@ -102,7 +102,7 @@ def tumble_doc(chip: str) -> dict[str, Any]:
 
 def sse(event: str, data: Any) -> bytes:
     """One Server-Sent Event (a single data line: JSON has no raw newlines)."""
-    from gatewayd.status import jsonable
+    from gatewayd.outputs.snapshot import jsonable
 
     text = json.dumps(jsonable(data), separators=(",", ":"), allow_nan=False)
     return f"event: {event}\ndata: {text}\n\n".encode()

@@ -311,9 +311,9 @@ class WebOutput(Output):
 
             return dbc_text()
         if name == "modbus-map.csv":
-            from gatewayd.outputs.modbus import map as modbus_map
+            from gatewayd.outputs.modbus import docs as modbus_docs
 
-            return modbus_map.render_csv()
+            return modbus_docs.render_csv()
         from gatewayd.config.load import dumps_toml
 
         assert self.gateway is not None
@@ -368,7 +368,7 @@ class WebOutput(Output):
             return _json({"ok": False, "error": str(exc), "kind": exc.kind.name,
                           "problems": list(exc.problems)}, status=HTTP_STATUS[exc.kind])
         self.metrics.writes.labels(result="ok").inc()
-        from gatewayd.status import jsonable
+        from gatewayd.outputs.snapshot import jsonable
 
         return _json({"ok": True, "result": jsonable(result)})
 
