@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -45,12 +44,12 @@ PLUGIN_COMMANDS: tuple[PluginCommand, ...] = (
                   "gatewayd.calibration.cli"),
     PluginCommand("budget", "accuracy budget (AN5551) for a configuration", "gatewayd.budget"),
     PluginCommand("modbus-map", "print the Modbus register map", "gatewayd.outputs.modbus.cli"),
-    PluginCommand("status", "query a running gateway", "gatewayd.status"),
+    PluginCommand("status", "query a running gateway", "gatewayd.runtime.status"),
     PluginCommand("zenoh", "subscribe to, query and command gateways over zenoh",
-                  "gatewayd.outputs.zenoh_cli"),
+                  "gatewayd.outputs.zenoh.cli"),
     PluginCommand("canopen-docs", "write the CANopen EDS and object table (docs/gatewayd.eds, "
                   "docs/canopen.md)", "gatewayd.outputs.canopen.cli"),
-    PluginCommand("j1939-dbc", "print the DBC of the J1939 messages", "gatewayd.outputs.j1939"),
+    PluginCommand("j1939-dbc", "print the DBC of the J1939 messages", "gatewayd.outputs.j1939.messages"),
 )
 
 
@@ -69,13 +68,6 @@ def _print_problems(exc: Exception, out: TextIO | None = None) -> None:
         print(str(p), file=out)
     n = len(problems)
     print(f"{n} problem{'s' if n != 1 else ''} found", file=out)
-
-
-def _module_available(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(name) is not None
-    except (ImportError, ValueError):
-        return False
 
 
 # --- commands ----------------------------------------------------------------------------------
@@ -103,13 +95,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             _print_problems(exc)
             return EXIT_USAGE
-    try:  # the daemon sets up logging itself (journald priorities under systemd)
-        from gatewayd.daemon import run_daemon
-    except ModuleNotFoundError as exc:
-        if exc.name != "gatewayd.daemon":
-            raise
-        _err("gatewayd run: the daemon (gatewayd.daemon) is not part of this build")
-        return EXIT_FAILURE
+    # imported here, not at the top: the other commands need none of the daemon's stack; the
+    # daemon sets up logging itself (journald priorities under systemd)
+    from gatewayd.runtime.daemon import run_daemon
+
     try:
         return int(run_daemon(cfg, path))
     except KeyboardInterrupt:
@@ -269,8 +258,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(handler=cmd_replay)
 
     for plugin in PLUGIN_COMMANDS:
-        if not _module_available(plugin.module):
-            continue
         p = sub.add_parser(plugin.name, help=plugin.help)
         p.set_defaults(plugin=plugin)
         if plugin.name == command:

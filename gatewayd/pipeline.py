@@ -1,14 +1,14 @@
-"""The processing pipeline the daemon and `gatewayd replay` share: calibration -> estimator.
+"""The processing pipeline the daemon and `gatewayd replay` share: calibration -> estimator -> slope
+-> profiles, the same chain online and offline.
 
-Pure computation (no I/O, no asyncio): a `SampleBatch` in, a `TiltBatch` out. The daemon owns the
-driver and the outputs; when the sensor fails it publishes `fault_result(...)` instead.
+Pure computation (no I/O, no asyncio): a `SampleBatch` in, a `TiltBatch` out; data moves through
+arguments and return values. The daemon owns the driver and the outputs; when the sensor fails it
+publishes `faulted(...)` instead (a fault result through the same profile stage).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import importlib.util
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -18,11 +18,12 @@ import numpy as np
 
 from gatewayd.calibration.stage import CalibrationStage
 from gatewayd.config.schema import Config, EstimatorSettings, SlopeSettings
-from gatewayd.estimators.result import ANGLE_FIELDS, INVALIDATING, ResultFlag, TiltBatch
+from gatewayd.estimators.dynamic import DynamicTilt
+from gatewayd.estimators.result import ANGLE_FIELDS, INVALIDATING, ResultFlag, TiltBatch, TiltResult
 from gatewayd.estimators.static import StaticTilt
+from gatewayd.profiles.stage import ProfileStage
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 
-DYNAMIC_MODULE = "gatewayd.estimators.dynamic"
 RECENT_BATCHES = 64  # FIFO batches of source angles kept for zero-set / preset (>= 0.5 s at any watermark)
 
 
@@ -33,27 +34,20 @@ class Estimator(Protocol):
 
     def reset(self) -> None: ...
 
+    def set_gyro_bias(self, bias_dps: tuple[float, float, float], sigma_dps: float) -> None:
+        """Seed the gyro bias (machine frame, deg/s) with its 1-sigma; a no-op without a gyro model."""
+        ...
+
 
 def make_estimator(settings: EstimatorSettings, info: SensorInfo) -> Estimator:
-    """The estimator ``settings.mode`` names: StaticTilt, or DynamicTilt (EKF) imported lazily, so a
-    build without it still runs static mode."""
+    """The estimator ``settings.mode`` names: StaticTilt, or DynamicTilt (EKF, needs a gyro)."""
     if settings.mode == "static":
         return StaticTilt(settings, info)
     if settings.mode == "dynamic":
         if not info.has_gyro:
             raise ValueError(f"estimator.mode = \"dynamic\" needs a gyro, and sensor.chip = \"{info.chip}\" "
                              "has none: use estimator.mode = \"static\" or an ISM330DHCX")
-        if importlib.util.find_spec(DYNAMIC_MODULE) is None:
-            raise NotImplementedError(
-                f"dynamic tilt (EKF) is not available yet: module {DYNAMIC_MODULE} is missing; "
-                "set estimator.mode = \"static\"")
-        module = importlib.import_module(DYNAMIC_MODULE)
-        # DynamicTilt takes its own settings: the nested [estimator.dynamic] section when the schema
-        # has it, else the module's defaults.
-        dyn = getattr(settings, "dynamic", None)
-        if dyn is None:
-            dyn = module.DynamicTiltSettings()
-        return module.DynamicTilt(dyn, info)
+        return DynamicTilt(settings.dynamic, info)
     raise ValueError(f"estimator.mode = {settings.mode!r}: expected \"static\" or \"dynamic\"")
 
 
@@ -76,10 +70,16 @@ def slope_axes(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, np.n
 
 
 class Pipeline:
-    """calibration -> estimator -> slope axes, with the calibration stage's flags on every result row."""
+    """calibration -> estimator -> slope axes -> profiles, with the calibration stage's flags on every
+    result row.
+
+    ``profiles`` is the stage to run (the daemon passes its own, which outlives a pipeline rebuilt
+    after a sensor change, so alarm states and latches are kept); by default a fresh one from
+    ``config.profiles`` without a state directory (replay writes no rollover log).
+    """
 
     def __init__(self, config: Config, info: SensorInfo, *, mode: str | None = None,
-                 calibration: CalibrationStage | None = None) -> None:
+                 calibration: CalibrationStage | None = None, profiles: ProfileStage | None = None) -> None:
         self._mode = mode
         settings = self._estimator_settings(config)
         self.config = config
@@ -87,6 +87,7 @@ class Pipeline:
         self.settings = settings
         self.calibration = calibration or CalibrationStage.from_config(config, info)
         self.estimator = make_estimator(settings, info)
+        self.profiles = ProfileStage(config.profiles, None, config.slope) if profiles is None else profiles
         # recent source angles of valid results, for zero-set / preset (mean over a short window)
         self._recent: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=RECENT_BATCHES)
 
@@ -122,9 +123,7 @@ class Pipeline:
         seed = self.calibration.gyro_seed
         if seed is not None:  # the stage subtracts its bias: the EKF starts from the residual it leaves
             self.calibration.gyro_seed = None
-            set_bias = getattr(self.estimator, "set_gyro_bias", None)
-            if set_bias is not None:
-                set_bias(*seed)
+            self.estimator.set_gyro_bias(*seed)
         extra = int(self.calibration.flags)
         long_deg, lat_deg = slope_axes(result, self.config.slope)
         src_long, src_lat = source_angles(result, self.config.slope)
@@ -132,8 +131,9 @@ class Pipeline:
         if ok.any():
             self._recent.append((np.asarray(result.t, dtype=float)[ok], np.asarray(src_long)[ok],
                                  np.asarray(src_lat)[ok]))
-        return dataclasses.replace(result, flags=result.flags | extra if extra else result.flags,
-                                   slope_long_deg=long_deg, slope_lat_deg=lat_deg)
+        sloped = dataclasses.replace(result, flags=result.flags | extra if extra else result.flags,
+                                     slope_long_deg=long_deg, slope_lat_deg=lat_deg)
+        return self.profiles.update(sloped)
 
     def recent_source(self, axis: str, window_s: float) -> float | None:
         """Circular mean of the source angle of ``axis`` ("longitudinal"/"lateral") over the last
@@ -167,3 +167,12 @@ def fault_result(t: float | Sequence[float] | np.ndarray, count: int,
         t=tt, up=np.full((n, 3), math.nan), error_deg=nan.copy(),
         flags=np.full(n, int(flags | ResultFlag.SENSOR_FAULT), dtype=np.int64),
         temperature_c=float(temperature_c), first_count=int(count), mode=mode, **angles)
+
+
+def faulted(profiles: ProfileStage, last: TiltResult | None, flags: ResultFlag, mode: str) -> TiltBatch:
+    """The result outputs get during a sensor fault: where the data stopped (last sensor time and
+    count), NaN angles, the fault flags, through the profile stage (its alarms see the fault)."""
+    if last is None:
+        return fault_result(math.nan, 0, flags, mode=mode)
+    return profiles.update(fault_result(last.t, last.sample_count, flags, mode=last.mode,
+                                        temperature_c=last.temperature_c))

@@ -18,9 +18,9 @@ from gatewayd.commands import (
     register_command,
 )
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
+from gatewayd.runtime.daemon import Daemon
 from gatewayd.persist import atomic_write_text
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.systemd import Notifier
 from tests.test_daemon import Collect, config_text
 
 

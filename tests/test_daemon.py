@@ -24,11 +24,12 @@ import pytest
 
 from gatewayd.config.load import loads_config
 from gatewayd.config.schema import Config
-from gatewayd.daemon import Daemon, Mailbox, OutputRunner
+from gatewayd.runtime.daemon import Daemon
+from gatewayd.runtime.fanout import Mailbox, OutputRunner
 from gatewayd.estimators.result import ResultFlag, TiltResult
 from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
 from gatewayd.pipeline import fault_result
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.systemd import Notifier
 from tests.helpers import KeepBus
 
 # --- the noise bound -------------------------------------------------------------------------------
@@ -442,7 +443,7 @@ async def test_watchdog_pings_only_while_samples_are_fresh(tmp_path: Path) -> No
 
 
 def test_state_dir_is_created_or_reported(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    from gatewayd.daemon import check_state_dir
+    from gatewayd.runtime.daemon import check_state_dir
 
     target = tmp_path / "var" / "lib" / "gatewayd"
     assert check_state_dir(str(target)) and target.is_dir()  # a hand-started daemon makes its own

@@ -27,9 +27,9 @@ import can
 import pytest
 
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
+from gatewayd.runtime.daemon import Daemon
 from gatewayd.outputs import can_bus
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.systemd import Notifier
 from tests.helpers import KeepBus, free_port
 
 NODE = 5
@@ -219,7 +219,7 @@ async def wait_all(probes: Probes, valid: bool, after: float, timeout: float, wh
 
 @dataclass
 class FaultCase:
-    kind: str  # the daemon's counter (gatewayd.daemon.FAULT_KINDS)
+    kind: str  # the daemon's counter (gatewayd.runtime.faults.FAULT_KINDS)
     inject: Callable[[Any], None]
     clear: Callable[[Any], None]
     offset_s: float = 0.0  # from injection until the chip shows the fault (stall: the FIFO fills)
@@ -327,7 +327,7 @@ async def test_gatewayd_status_over_the_socket(tmp_path: Path, channel: str) -> 
     import subprocess
     import sys
 
-    from gatewayd.status import query, socket_path
+    from gatewayd.runtime.status import query, socket_path
 
     mport, zport = free_port(), free_port()
     text = config_text(tmp_path, channel, mport, zport)

@@ -13,6 +13,7 @@ from gatewayd import pipeline as pl
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
 from gatewayd.config.schema import Config, EstimatorSettings
 from gatewayd.estimators.result import ResultFlag
+from gatewayd.estimators.dynamic import DynamicTilt
 from gatewayd.estimators.static import StaticTilt
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 
@@ -34,10 +35,9 @@ def test_make_estimator_static() -> None:
     assert isinstance(pl.make_estimator(EstimatorSettings(), info(2)), StaticTilt)
 
 
-def test_dynamic_missing_module_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(pl, "DYNAMIC_MODULE", "gatewayd.estimators.no_such_estimator")
-    with pytest.raises(NotImplementedError, match=r"dynamic tilt \(EKF\) is not available yet: .*static"):
-        pl.make_estimator(EstimatorSettings(mode="dynamic"), info(3))
+def test_make_estimator_dynamic_with_a_gyro() -> None:
+    est = pl.make_estimator(EstimatorSettings(mode="dynamic"), info(3))
+    assert isinstance(est, DynamicTilt)  # the EKF is part of every build: no availability probe
 
 
 def test_dynamic_needs_a_gyro() -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.systemd import Notifier
 
 REPO = Path(__file__).resolve().parents[1]
 UNIT = REPO / "systemd" / "gatewayd.service"

@@ -385,8 +385,8 @@ async def test_sensor_fault_reaches_tilt_and_status_keys(tmp_path: Path) -> None
     import dataclasses
 
     from gatewayd.config.load import load_config
-    from gatewayd.daemon import Daemon
-    from gatewayd.systemd import Notifier
+    from gatewayd.runtime.daemon import Daemon
+    from gatewayd.runtime.systemd import Notifier
 
     port = free_port()
     cfg = load_config(daemon_toml(tmp_path, zenoh={"listen": [f"tcp/127.0.0.1:{port}"]}))

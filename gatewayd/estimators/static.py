@@ -89,6 +89,9 @@ class StaticTilt:
         self._rest_tol = float(settings.rest_tolerance_g)
         self.reset()
 
+    def set_gyro_bias(self, bias_dps: tuple[float, float, float], sigma_dps: float) -> None:
+        """Part of the estimator interface; the accelerometer-only estimator has no gyro bias to seed."""
+
     def reset(self) -> None:
         """Forget the filter memory (after a sensor re-open or a reconfiguration): settles again."""
         self._count = 0

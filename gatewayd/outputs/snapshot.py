@@ -8,7 +8,10 @@ reckons sensor time or emulator speed itself.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
+from enum import IntFlag
 from typing import Any
 
 from gatewayd.estimators.result import TiltResult
@@ -45,4 +48,26 @@ class Snapshot:
     status: GatewayStatus  # computed once by the daemon for this push
 
 
-__all__ = ["GatewayStatus", "Snapshot"]
+def jsonable(value: Any) -> Any:
+    """GatewayStatus / TiltResult / numpy values as plain JSON (NaN and inf as null)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        if hasattr(value, "as_dict"):
+            return jsonable(value.as_dict())
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, IntFlag):
+        return int(value)
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float) or hasattr(value, "__float__"):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return str(value)
+
+
+__all__ = ["GatewayStatus", "Snapshot", "jsonable"]

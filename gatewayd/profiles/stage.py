@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -174,129 +173,6 @@ class ProfileStage:
             reports.append(ProfileReport(t, alarms, lev, rol, sol))
         self.last = reports[-1]
         return dataclasses.replace(tb, profile=tuple(reports))
-
-
-def stage_of(host: Any) -> ProfileStage:
-    """The daemon's profile stage, for the named commands."""
-    from gatewayd.commands import CommandError, CommandErrorKind
-
-    stage = getattr(host, "profiles", None)
-    if not isinstance(stage, ProfileStage):
-        raise CommandError(CommandErrorKind.FAILED, "no profile stage in this gateway")
-    return stage
-
-
-async def _alarm_reset(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    stage_of(layer.host).reset_alarms()
-    return {"reset": True}
-
-
-async def _rollover_clear(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    import asyncio
-
-    stage = stage_of(layer.host)
-    await asyncio.to_thread(stage.rollover.clear)
-    return {"cleared": True}
-
-
-async def _rollover_events(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    return {"events": list(stage_of(layer.host).rollover.log.events)}
-
-
-# the config table of each alarm a command can set (the leveling alarm follows its machine-state window)
-ALARM_TABLES: dict[str, str] = {
-    **{n: f"profiles.alarms.{n}" for n, _ in ALARM_SOURCES},
-    "rollover": "profiles.rollover.margin",
-    "roll_rate": "profiles.rollover.roll_rate",
-    "tracking_error": "profiles.solar.error",
-}
-KEEP = -1.0  # optional argument not given: the setting stays
-
-
-async def _alarm_set(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    """Thresholds over any command channel, applied through set_config (validated like the file)."""
-    table = ALARM_TABLES[args["alarm"]]
-    changes: dict[str, Any] = {f"{table}.warn": args["warn"], f"{table}.trip": args["trip"]}
-    for k in ("hysteresis", "activation_delay_s", "release_delay_s"):
-        if args[k] != KEEP:
-            changes[f"{table}.{k}"] = args[k]
-    if args["enabled"] != "keep":
-        changes[f"{table}.enabled"] = args["enabled"] == "on"
-    await layer.set_config(changes, source=f"command alarm_set {args['alarm']}")
-    return {"set": changes}
-
-
-async def _leveling_state(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    await layer.set_config({"profiles.leveling.state": args["state"]}, source="command leveling_state")
-    return {"state": args["state"]}
-
-
-async def _wind_stow(layer: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    await layer.set_config({"profiles.solar.wind_stow": args["on"]}, source="command wind_stow")
-    return {"wind_stow": args["on"]}
-
-
-def _register() -> None:
-    from gatewayd.commands import Arg, CommandSpec, register_command
-    from gatewayd.profiles.leveling import MACHINE_STATES
-
-    opt = {"min": -1.0, "max": 3600.0, "default": KEEP}
-    register_command(
-        CommandSpec(
-            "alarm_set",
-            "Set an alarm's thresholds (and optionally hysteresis, delays, "
-            "on/off); validated like the config file.",
-            (
-                Arg("alarm", str, "Which alarm.", choices=tuple(ALARM_TABLES)),
-                Arg("warn", float, "Warning threshold (the alarm's unit).", min=-1e6, max=1e6),
-                Arg("trip", float, "Trip threshold.", min=-1e6, max=1e6),
-                Arg("hysteresis", float, "Hysteresis; -1 = unchanged.", min=-1.0, max=1e6, default=KEEP),
-                Arg("activation_delay_s", float, "Activation delay; -1 = unchanged.", unit="s", **opt),
-                Arg("release_delay_s", float, "Release delay; -1 = unchanged.", unit="s", **opt),
-                Arg("enabled", str, "on, off or keep.", choices=("on", "off", "keep"), default="keep"),
-            ),
-            _alarm_set,
-        )
-    )
-    register_command(
-        CommandSpec(
-            "leveling_state",
-            "Select the leveling window (machine state).",
-            (Arg("state", str, "Machine state.", choices=MACHINE_STATES),),
-            _leveling_state,
-        )
-    )
-    register_command(
-        CommandSpec(
-            "wind_stow",
-            "Wind-stow input of the solar tracker.",
-            (Arg("on", bool, "true = stow."),),
-            _wind_stow,
-        )
-    )
-
-    register_command(
-        CommandSpec(
-            "alarm_reset", "Release every latched alarm (levels then follow the values).", (), _alarm_reset
-        )
-    )
-    register_command(
-        CommandSpec(
-            "rollover_clear", "Empty the rollover event log and release its latches.", (), _rollover_clear
-        )
-    )
-    register_command(
-        CommandSpec(
-            "rollover_events",
-            "The rollover event log (time, angles, rates, margin).",
-            (),
-            _rollover_events,
-            writes=False,
-        )
-    )
-
-
-_register()
 
 
 def change_signature(p: ProfileReport) -> tuple[Any, ...]:

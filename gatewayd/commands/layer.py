@@ -1,12 +1,16 @@
 """The command layer: the one way a protocol changes anything (config writes, save, named commands).
 
+(`gatewayd.commands.layer`: the layer itself; the calibration and profile commands are declared beside
+it in `gatewayd.commands.calibration` and `gatewayd.commands.profiles`.)
+
 Modbus holding registers, CANopen SDO writes and zenoh command queryables all end here, so a value
 written over any protocol is validated exactly like the config file (`apply_overrides` runs every
 type, range and cross-key rule) and a bad one changes nothing. Outputs get a `Gateway` handle
 through `Output.bind`; they never see the driver or the pipeline.
 
 Named commands (zero-set, preset, start calibration, ...) are declared once in `COMMANDS` with
-typed, range-checked arguments; the calibration stage registers its own with `register_command`.
+typed, range-checked arguments (`register_command`). Handlers act on the daemon only through the
+declared `DaemonHost` interface, which the daemon implements explicitly.
 
 Threads: pymodbus calls from the event loop (use the ``async`` methods); canopen and zenoh call from
 their own threads (use `Gateway.call_threadsafe`, which runs the coroutine on the loop and waits).
@@ -24,13 +28,17 @@ import tomllib
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from gatewayd import __version__
 from gatewayd.config.load import ConfigError, apply_overrides, dumps_toml
 from gatewayd.config.schema import Config
 from gatewayd.outputs.snapshot import GatewayStatus  # re-exported: defined with the Snapshot it rides in
 from gatewayd.persist import atomic_write_text
+
+if TYPE_CHECKING:
+    from gatewayd.calibration.stage import CalibrationStage
+    from gatewayd.profiles.stage import ProfileStage
 
 log = logging.getLogger("gatewayd.commands")
 
@@ -84,7 +92,7 @@ class Arg:
         return value
 
 
-Handler = Callable[["Gateway", Mapping[str, Any]], Awaitable[Mapping[str, Any]]]
+Handler = Callable[["CommandLayer", Mapping[str, Any]], Awaitable[Mapping[str, Any]]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,13 +149,30 @@ class Gateway(Protocol):
 
 
 class DaemonHost(Protocol):
-    """The daemon side the command layer acts on (kept narrow so tests can host it without a sensor)."""
+    """The daemon side the command layer and its handlers act on: the one declared way in (the
+    daemon subclasses it; kept narrow so tests can host it without a sensor)."""
 
     config: Config
 
-    def apply(self, new: Config) -> list[str]: ...
+    def apply(self, new: Config) -> list[str]:
+        """Switch to ``new`` (already validated); returns the names of the changed sections."""
+        ...
 
-    def status_snapshot(self) -> GatewayStatus: ...
+    def status_snapshot(self) -> GatewayStatus:
+        """The daemon's status now."""
+        ...
+
+    def calibration_stage(self) -> CalibrationStage | None:
+        """The running pipeline's calibration stage; None while no sensor is open."""
+        ...
+
+    def recent_source(self, axis: str, window_s: float) -> float | None:
+        """Mean source angle of ``axis`` over the last ``window_s`` s of valid results (zero-set)."""
+        ...
+
+    def profile_stage(self) -> ProfileStage:
+        """The daemon's profile stage (alarm states, rollover log)."""
+        ...
 
 
 class CommandLayer:

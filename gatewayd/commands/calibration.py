@@ -5,10 +5,10 @@
   (CiA 410 6012h/6022h: the slope offset 6013h/6023h becomes preset - current angle);
 - ``calibration_start {method: "runtime"}``, ``calibration_stop {}``, ``calibration_reset {}``.
 
-Zero-set and preset write ``slope.<axis>.offset_deg`` through `Gateway.set_config`, so they are
+Zero-set and preset write ``slope.<axis>.offset_deg`` through `CommandLayer.set_config`, so they are
 validated like the config file, kept as protocol writes and persisted by the save command. The
-current reading is the mean of the pipeline's recent source angles (`Pipeline.recent_source`), not
-a single noisy sample. Import this module to register them (the daemon's pipeline does).
+current reading is the mean of the pipeline's recent source angles (`DaemonHost.recent_source`), not
+a single noisy sample. Registered when `gatewayd.commands` is imported.
 """
 
 from __future__ import annotations
@@ -16,28 +16,37 @@ from __future__ import annotations
 import asyncio
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from gatewayd.commands import Arg, CommandError, CommandErrorKind, CommandSpec, Gateway, register_command
+from gatewayd.commands.layer import (
+    Arg,
+    CommandError,
+    CommandErrorKind,
+    CommandLayer,
+    CommandSpec,
+    register_command,
+)
+
+if TYPE_CHECKING:
+    from gatewayd.calibration.stage import CalibrationStage
 
 AXES = ("longitudinal", "lateral")
 TEACH_WINDOW_S = 0.5  # seconds of recent readings averaged for zero-set / preset
 
 
-def _pipeline(gateway: Gateway) -> Any:
-    host = getattr(gateway, "host", None)
-    pipeline = getattr(host, "pipeline", None)
-    if pipeline is None or getattr(pipeline, "calibration", None) is None:
+def _stage(layer: CommandLayer) -> CalibrationStage:
+    stage = layer.host.calibration_stage()
+    if stage is None:
         raise CommandError(
             CommandErrorKind.DENIED, "no sensor running yet: calibration commands need live data"
         )
-    return pipeline
+    return stage
 
 
-def _current_source(gateway: Gateway, axis: str) -> float:
+def _current_source(layer: CommandLayer, axis: str) -> float:
     """Mean source angle (before invert/offsets) of the recent valid results on ``axis``."""
-    pipeline = _pipeline(gateway)
-    value = pipeline.recent_source(axis, TEACH_WINDOW_S)
+    _stage(layer)
+    value = layer.host.recent_source(axis, TEACH_WINDOW_S)
     if value is None or not math.isfinite(value):
         raise CommandError(
             CommandErrorKind.DENIED,
@@ -47,7 +56,7 @@ def _current_source(gateway: Gateway, axis: str) -> float:
     return float(value)
 
 
-async def _set_offsets(gateway: Gateway, targets: Mapping[str, float], source: str) -> dict[str, Any]:
+async def _set_offsets(gateway: CommandLayer, targets: Mapping[str, float], source: str) -> dict[str, Any]:
     cfg = gateway.config()
     changes: dict[str, float] = {}
     before: dict[str, float] = {}
@@ -66,33 +75,33 @@ async def _set_offsets(gateway: Gateway, targets: Mapping[str, float], source: s
     }
 
 
-async def zero_set(gateway: Gateway, args: Mapping[str, Any]) -> Mapping[str, Any]:
+async def zero_set(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
     axes = AXES if args["axis"] == "both" else (args["axis"],)
     return await _set_offsets(gateway, {a: 0.0 for a in axes}, "zero_set")
 
 
-async def preset(gateway: Gateway, args: Mapping[str, Any]) -> Mapping[str, Any]:
+async def preset(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
     return await _set_offsets(gateway, {args["axis"]: float(args["value_deg"])}, "preset")
 
 
-async def calibration_start(gateway: Gateway, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    stage = _pipeline(gateway).calibration
+async def calibration_start(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    stage = _stage(gateway)
     try:
         return stage.start_runtime(args["method"])
     except RuntimeError as exc:
         raise CommandError(CommandErrorKind.DENIED, str(exc)) from None
 
 
-async def calibration_stop(gateway: Gateway, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    stage = _pipeline(gateway).calibration
+async def calibration_stop(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    stage = _stage(gateway)
     try:
         return await asyncio.to_thread(stage.stop_runtime)  # may write the store (fsync)
     except OSError as exc:
         raise CommandError(CommandErrorKind.FAILED, f"calibration result not saved: {exc}") from None
 
 
-async def calibration_reset(gateway: Gateway, args: Mapping[str, Any]) -> Mapping[str, Any]:
-    stage = _pipeline(gateway).calibration
+async def calibration_reset(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    stage = _stage(gateway)
     try:
         return await asyncio.to_thread(stage.reset)
     except OSError as exc:
@@ -143,9 +152,8 @@ for _spec in SPECS:
     register_command(_spec)
 
 
-def calibration_status(pipeline: Any) -> dict[str, Any]:
+def calibration_status(stage: CalibrationStage | None) -> dict[str, Any]:
     """GatewayStatus.calibration for the daemon: the stage's status, or why there is none yet."""
-    stage = getattr(pipeline, "calibration", None)
     if stage is None:
         return {"state": "no sensor", "quality": "UNKNOWN", "valid": False, "reason": "sensor not open yet"}
     try:

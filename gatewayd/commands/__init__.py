@@ -1,0 +1,28 @@
+"""The command layer (`layer`) and the named commands declared on it (`calibration`, `profiles`).
+
+Importing this package registers every named command, so each protocol exposes the same set.
+"""
+
+from gatewayd.commands import calibration, profiles
+from gatewayd.commands.layer import (
+    COMMANDS,
+    PARAMETERS_FILE,
+    Arg,
+    CommandError,
+    CommandErrorKind,
+    CommandLayer,
+    CommandSpec,
+    DaemonHost,
+    Gateway,
+    GatewayStatus,
+    Handler,
+    firmware_version,
+    load_saved_parameters,
+    register_command,
+)
+
+__all__ = [
+    "COMMANDS", "PARAMETERS_FILE", "Arg", "CommandError", "CommandErrorKind", "CommandLayer", "CommandSpec",
+    "DaemonHost", "Gateway", "GatewayStatus", "Handler", "calibration", "firmware_version",
+    "load_saved_parameters", "profiles", "register_command",
+]

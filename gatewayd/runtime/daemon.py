@@ -1,0 +1,555 @@
+"""The daemon: wiring and supervision, no computation of its own.
+
+One asyncio loop runs:
+
+- the **sensor task**: paced by the FIFO watermark (sleep watermark/ODR, then read what is there),
+  it runs ``verify_configuration`` (once a second), ``read_batch`` and the pipeline in one call on a
+  dedicated worker thread (blocking I2C never stalls the loop, one thread keeps the driver
+  single-threaded) and offers the results to the outputs;
+- one **output task** per output, fed through its own latest-value `Mailbox`: a slow output drops
+  intermediate results (counted in its health), a raising one is counted and logged, and neither
+  blocks the sensor task or the other outputs;
+- supervision: sensor faults (SensorError/OSError, a bus call that hangs, no sample for
+  ``sensor.read_timeout_s``, a stuck output) publish an invalid result at once, are counted by kind
+  (`fault_kind`) and logged once per episode, and are recovered from by re-opening with exponential
+  backoff; a relapse before the recovery is confirmed (`CONFIRM_SAMPLES` good samples) continues
+  the same episode. Data faults the chip reports in the batch (saturation, temperature out of
+  range, FIFO overrun) invalidate the affected rows and are counted and logged once per episode
+  without a re-open (the chip is fine, the physics is not). A **stale watchdog** task flags the
+  outputs STALE when the read itself stalls (the sensor task cannot, it is waiting for the bus).
+  Signals (TERM/INT stop, HUP reloads); sd_notify READY/STATUS/WATCHDOG/RELOADING/STOPPING; a
+  local status socket (`gatewayd.status`) for `gatewayd status`.
+
+Time: sensor-side durations (ODR, watermark, read timeout) are seconds of sensor time; with the
+emulator at ``speed`` s they pass s times faster on the wall clock, so the daemon divides them by
+the speed. Supervision intervals (backoff, status, watchdog, verify) are wall-clock seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from gatewayd.calibration.stage import CalibrationStage
+from gatewayd.commands import CommandLayer, DaemonHost, load_saved_parameters
+from gatewayd.config.load import ConfigError, load_config
+from gatewayd.config.schema import Config, SensorSettings
+from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
+from gatewayd.outputs import REGISTRY, build_outputs
+from gatewayd.outputs.base import Output, Snapshot
+from gatewayd.pipeline import Pipeline
+from gatewayd.profiles.stage import ProfileStage
+from gatewayd.runtime.fanout import STOP_TIMEOUT_S, OutputRunner
+from gatewayd.runtime.faults import CONFIRM_SAMPLES, FaultEpisodes, Stale, Stuck, fault_kind
+from gatewayd.runtime.logs import set_log_level, setup_logging
+from gatewayd.runtime.status import DaemonStats, StatusReports
+from gatewayd.runtime.systemd import Notifier
+from gatewayd.runtime.worker import Worker, settle
+from gatewayd.sensors import open as sensor_open
+from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorDriver, SensorError, SensorInfo, SensorIOError
+
+log = logging.getLogger("gatewayd.daemon")
+
+VERIFY_INTERVAL_S = 1.0  # wall s between verify_configuration() calls: a chip reset is caught within ~1 s
+MIN_POLL_S = 0.002  # wall s: a sped-up emulator at 833 Hz would otherwise wake the loop every 1-2 ms
+MIN_TIMEOUT_S = 0.1  # wall s floor of the read timeout: scheduling jitter is not a dead sensor
+OPEN_TIMEOUT_S = 10.0  # wall s for open() (reset, boot waits, settling): longer means a hung bus
+BusOpener = Callable[[SensorSettings, Any], Any]
+DriverMaker = Callable[[SensorSettings, Any, Any], SensorDriver]
+
+
+# --- the daemon ------------------------------------------------------------------------------------
+
+
+def time_scale(sensor: SensorSettings) -> float:
+    """Sensor seconds per wall second: the emulator's speed, 1 for real hardware."""
+    return float(sensor.emulator.speed) if sensor.bus.kind == "emulator" else 1.0
+
+
+def make_clock(sensor: SensorSettings) -> Any:
+    """A ScaledClock at the emulator's speed, the system clock on hardware."""
+    return sensor_open.default_clock(sensor)
+
+
+class Daemon(FaultEpisodes, StatusReports, DaemonHost):
+    """Wires sensor -> pipeline -> outputs and supervises them (see the module docstring).
+
+    ``open_bus``/``make_driver`` default to `gatewayd.sensors.open`; tests pass their own to keep
+    a handle on the emulated bus (fault injection). ``outputs`` replaces the outputs built from the
+    config (name, output, rate_hz) and is kept across reloads.
+    """
+
+    def __init__(self, config: Config, config_path: Path | None = None, *,
+                 notifier: Notifier | None = None, open_bus: BusOpener | None = None,
+                 make_driver: DriverMaker | None = None,
+                 outputs: list[tuple[str, Output, float]] | None = None) -> None:
+        self.config = config
+        self.config_path = config_path
+        self.notifier = notifier if notifier is not None else Notifier()
+        self._open_bus: BusOpener = open_bus or sensor_open.open_bus
+        self._make_driver: DriverMaker = make_driver or sensor_open.make_driver
+        self._fixed_outputs = outputs
+        self.stats = DaemonStats()
+        self.runners: list[OutputRunner] = []
+        self.driver: SensorDriver | None = None
+        self.info: SensorInfo | None = None
+        self.pipeline: Pipeline | None = None
+        self.last_result: TiltResult | None = None
+        self.fault: str | None = None  # the current fault episode's reason, None when healthy
+        self.ready = asyncio.Event()  # first batch went through (READY=1 sent)
+        self.exit_code = 0
+        self._worker = Worker("gatewayd-sensor")
+        self._stop = asyncio.Event()
+        self._woken = False  # set by stop/reload: the sensor task's sleeps return early
+        self._sleeper: asyncio.Future[Any] | None = None
+        self._restart_sensor = False
+        self._reload_lock = asyncio.Lock()
+        self._last_sample_wall = time.monotonic()
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._sensor_task: asyncio.Task[None] | None = None
+        self._retry_in = 0.0
+        self._fault_since = 0.0
+        self._started_wall = time.monotonic()
+        self.fault_kind: str | None = None  # kind of the open sensor fault episode
+        self._confirm_at: int | None = None  # samples count at which a pending recovery is confirmed
+        self._stale_flagged = False  # the stale watchdog published STALE for the current gap
+        self._stale_since = 0.0
+        self._episode_kinds: set[str] = set()
+        self._backoff = config.daemon.recovery_backoff_s
+        self.data_faults: dict[str, float] = {}  # open data-fault episodes: kind -> wall start
+        self.status_server: Any = None
+        self._failed_opens = 0
+        self.commands = CommandLayer(self, base=config)  # the Gateway handle outputs get
+        self.profiles = ProfileStage(config.profiles, config.gateway.state_dir, config.slope)
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+
+    async def run(self, install_signals: bool = True) -> int:
+        """Run until stopped; returns the process exit code (0 for a clean stop)."""
+        loop = asyncio.get_running_loop()
+        signals: list[int] = []
+        if install_signals:
+            for sig, handler in ((signal.SIGTERM, self.request_stop), (signal.SIGINT, self.request_stop),
+                                 (signal.SIGHUP, self.request_reload)):
+                loop.add_signal_handler(sig, handler)
+                signals.append(sig)
+        check_state_dir(self.config.gateway.state_dir)
+        self.commands._loop = loop
+        self.config, self.commands.overrides, problem = load_saved_parameters(self.config)
+        if problem:
+            log.error("saved parameters ignored, running on the config file: %s", problem)
+        elif self.commands.overrides:
+            log.info("saved parameters applied: %s", ", ".join(sorted(self.commands.overrides)))
+        log.info("gatewayd starting: %s, sensor %s %s at 0x%02X on %s, %g Hz, config %s",
+                 self.config.gateway.id, self.config.sensor.id, self.config.sensor.chip,
+                 self.config.sensor.address, self.config.sensor.bus.kind, self.config.sensor.odr_hz,
+                 self.config_path or "embedded default")
+        self._start_outputs(self._build_outputs(self.config))
+        self._sensor_task = asyncio.create_task(self._sensor_main(), name="sensor")
+        self._tasks += [asyncio.create_task(self._status_main(), name="status"),
+                        asyncio.create_task(self._stale_main(), name="stale-watchdog")]
+        await self._start_status_server()
+        if self.notifier.watchdog_interval_s is not None:
+            self._tasks.append(asyncio.create_task(self._watchdog_main(), name="watchdog"))
+        try:
+            await self._stop.wait()
+        finally:
+            await self._shutdown()
+            for sig in signals:
+                loop.remove_signal_handler(sig)
+        return self.exit_code
+
+    def request_stop(self) -> None:
+        if not self._stop.is_set():
+            log.info("stopping")
+            self._stop.set()
+            self._wake_up()
+
+    def request_reload(self) -> None:
+        self._spawn(self.reload(), "reload")
+
+    def _spawn(self, coro: Any, name: str) -> None:
+        """A short-lived task that shutdown cancels like the others (and that is not garbage-collected)."""
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        self._tasks.append(task)
+        task.add_done_callback(lambda t: self._tasks.remove(t) if t in self._tasks else None)
+
+    async def _shutdown(self) -> None:
+        self.notifier.stopping()
+        self._wake_up()
+        if self._sensor_task is not None:
+            # let it leave by itself (it checks the stop flag after each step), so a driver being
+            # opened right now is still closed; cancel only if a bus call hangs
+            done, _ = await asyncio.wait({self._sensor_task}, timeout=STOP_TIMEOUT_S)
+            if not done:
+                self._sensor_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await self._sensor_task
+        for t in self._tasks:
+            t.cancel()
+        for t in list(self._tasks):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        await self._close_driver()
+        for r in self.runners:
+            await r.stop()
+        if self.status_server is not None:
+            await self.status_server.stop()
+        self._worker.close()
+        log.info("stopped: %d samples, %d faults", self.stats.samples, self.stats.faults)
+        self.notifier.close()
+
+    def _fail(self, exc: BaseException, where: str) -> None:
+        """A bug, not a sensor fault: log it with its traceback and exit non-zero (systemd restarts us)."""
+        log.critical("%s crashed: %r", where, exc, exc_info=exc)
+        self.exit_code = 1
+        self.request_stop()
+
+    # --- outputs -----------------------------------------------------------------------------------
+
+    def _build_outputs(self, config: Config) -> list[tuple[str, Output, float]]:
+        if self._fixed_outputs is not None:
+            return list(self._fixed_outputs)
+        return build_outputs(config.outputs)
+
+    def _start_outputs(self, specs: list[tuple[str, Output, float]]) -> None:
+        last = None if self.last_result is None else Snapshot(self.last_result, self.push_status())
+        for name, output, rate in specs:
+            output.bind(self.commands, last)
+            runner = OutputRunner(name, output, rate)
+            runner.configure(self.config.sensor.odr_hz, self.config.sensor.fifo_watermark)
+            runner.run()
+            self.runners.append(runner)
+
+    def _publish_batch(self, tb: TiltBatch) -> None:
+        """One push per batch: the newest result and one status computed for it, to every output."""
+        self.last_result = tb.latest()
+        status = self.push_status()
+        for r in self.runners:
+            r.offer_batch(tb, status)
+
+    def _publish_urgent(self, result: TiltResult) -> None:
+        self.last_result = result
+        snapshot = Snapshot(result, self.push_status())
+        for r in self.runners:
+            r.offer(snapshot)
+
+    # --- sensor ------------------------------------------------------------------------------------
+
+    def _timing(self) -> tuple[float, float]:
+        """(poll period, read timeout) in wall seconds for the current sensor settings."""
+        s = self.config.sensor
+        scale = time_scale(s)
+        poll = max(s.fifo_watermark / s.odr_hz / scale, MIN_POLL_S)
+        timeout = max(s.read_timeout_s / scale, MIN_TIMEOUT_S, 3 * poll)
+        return poll, timeout
+
+    async def _sleep(self, seconds: float) -> None:
+        """Sleep, but return early on stop or a sensor restart (a bare timer: no task per poll)."""
+        if seconds <= 0 or self._woken:
+            return
+        loop = asyncio.get_running_loop()
+        fut = self._sleeper = loop.create_future()
+        handle = loop.call_later(seconds, settle, fut, None, None)
+        try:
+            await fut
+        finally:
+            handle.cancel()
+            self._sleeper = None
+
+    def _wake_up(self) -> None:
+        self._woken = True
+        if self._sleeper is not None:
+            settle(self._sleeper, None, None)
+
+    async def _sensor_main(self) -> None:
+        try:
+            await self._sensor_loop()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            self._fail(exc, "sensor task")
+
+    async def _sensor_loop(self) -> None:
+        self._backoff = self.config.daemon.recovery_backoff_s
+        failed_opens = 0
+        while not self._stop.is_set():
+            self._woken = False
+            self._restart_sensor = False
+            self.stats.open_attempts += 1
+            try:
+                await self._open_sensor()
+            except (SensorError, OSError) as exc:
+                failed_opens += 1
+                self._enter_fault(f"open failed: {exc}", ResultFlag.SENSOR_FAULT, fault_kind(exc))
+                log.debug("sensor open attempt %d failed: %s; next in %.2f s", failed_opens, exc,
+                          self._backoff)
+                await self._back_off()
+                continue
+            if self.fault is not None:
+                # data flows again; the episode ends once CONFIRM_SAMPLES good samples went through
+                # (the backoff stays where it is until then, so a flapping chip is retried ever slower)
+                self._confirm_at = self.stats.samples + CONFIRM_SAMPLES
+                self._failed_opens = failed_opens
+                self.fault = None
+            failed_opens = 0
+            try:
+                await self._read_loop()
+            except (SensorError, OSError) as exc:
+                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT, fault_kind(exc))
+            except Stale as exc:
+                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT | ResultFlag.STALE, fault_kind(exc))
+            except Stuck as exc:
+                self._enter_fault(str(exc), ResultFlag.SENSOR_FAULT | ResultFlag.STUCK, "stuck")
+            finally:
+                await self._close_driver()
+            if self.fault is not None and not self._stop.is_set():
+                # not instantly: a chip that just reset or browned out needs a moment
+                await self._back_off()
+
+    async def _back_off(self) -> None:
+        self._retry_in = self._backoff
+        await self._sleep(self._backoff)
+        self._backoff = min(self._backoff * 2, self.config.daemon.recovery_backoff_max_s)
+
+    async def _open_sensor(self) -> None:
+        settings = self.config.sensor
+        worker = self._worker
+        try:
+            driver, info = await worker.call(self._open_blocking, settings, timeout=OPEN_TIMEOUT_S)
+        except TimeoutError:
+            self._replace_worker()
+            raise SensorIOError(f"sensor open did not finish within {OPEN_TIMEOUT_S:g} s (bus hung?)",
+                                bus=settings.bus.kind, address=settings.address) from None
+        self.driver, self.info = driver, info
+        p = self.pipeline
+        if p is not None and p.info == info and not _pipeline_changes(p.config, self.config):
+            p.reset()  # same sensor after a recovery: keep the pipeline (calibration), let it settle again
+        else:
+            self.pipeline = Pipeline(self.config, info, profiles=self.profiles)
+        for r in self.runners:
+            r.configure(info.odr_hz, settings.fifo_watermark)
+        log.info("sensor open: %s at 0x%02X on %s, %g Hz, +-%g g", info.chip, info.address, info.bus,
+                 info.odr_hz, info.accel_full_scale_g)
+
+    def _open_blocking(self, settings: SensorSettings) -> tuple[SensorDriver, SensorInfo]:
+        clock = make_clock(settings)
+        bus = self._open_bus(settings, clock)
+        try:
+            driver = self._make_driver(settings, bus, clock)
+            info = driver.open()
+        except BaseException:
+            with contextlib.suppress(Exception):
+                bus.close()
+            raise
+        return driver, info
+
+    async def _close_driver(self) -> None:
+        driver, self.driver = self.driver, None
+        if driver is None:
+            return
+        try:
+            await self._worker.call(driver.close, timeout=STOP_TIMEOUT_S)
+        except TimeoutError:
+            self._replace_worker()
+            log.warning("sensor close did not return within %g s; abandoned", STOP_TIMEOUT_S)
+        except Exception as exc:  # closing a failed chip may fail too; the re-open decides
+            log.debug("sensor close failed: %r", exc)
+
+    def _replace_worker(self) -> None:
+        """The worker is stuck in a bus call: leave it behind (daemon thread) and use a fresh one."""
+        self._worker.close()
+        self._worker = Worker("gatewayd-sensor")
+
+    @staticmethod
+    def _step(driver: SensorDriver, pipeline: Pipeline, verify: bool) -> tuple[SampleBatch, TiltBatch | None]:
+        """One blocking round on the worker thread: verify (now and then, and on an empty FIFO), read
+        the FIFO, compute."""
+        if verify:
+            driver.verify_configuration()
+        batch = driver.read_batch()
+        if len(batch) == 0:
+            # a watermark period passed and nothing came: a chip that lost its configuration (reset,
+            # brown-out) stops sampling, so look now instead of at the next once-a-second check
+            driver.verify_configuration()
+            return batch, None
+        return batch, pipeline.update(batch)
+
+    async def _read_loop(self) -> None:
+        driver = self.driver
+        assert driver is not None
+        self._last_sample_wall = time.monotonic()
+        next_verify = time.monotonic() + VERIFY_INTERVAL_S
+        while not self._stop.is_set() and not self._restart_sensor:
+            poll, timeout = self._timing()
+            t0 = time.monotonic()
+            verify = t0 >= next_verify
+            if verify:
+                next_verify = t0 + VERIFY_INTERVAL_S
+            try:
+                batch, tb = await self._worker.call(self._step, driver, self.pipeline, verify,
+                                                    timeout=timeout + 1.0)
+            except TimeoutError:
+                self._replace_worker()
+                raise Stale(f"sensor read did not return within {timeout + 1.0:.2f} s (bus hung?)") from None
+            now = time.monotonic()
+            if batch.flags & (BatchFlag.FIFO_OVERRUN | BatchFlag.TIMESTAMP_GAP):
+                self.stats.dropped_samples += int(batch.dropped)  # lost, not settling discards
+            if tb is not None and len(tb):
+                tb, stuck = self._check_data_faults(tb)
+                if stuck:
+                    raise Stuck("output stuck: the same raw reading repeated beyond what noise allows")
+                self._last_sample_wall = now
+                if self._stale_flagged:
+                    self._stale_flagged = False
+                    log.info("samples again after a %.2f s gap", now - self._stale_since)
+                self.stats.samples += len(batch)
+                self.stats.batches += 1
+                self._publish_batch(tb)
+                lat = (time.monotonic() - t0) * 1e3
+                st = self.stats
+                st.loop_latency_ms = lat
+                st.loop_latency_max_ms = max(st.loop_latency_max_ms, lat)
+                st.loop_latency_sum_ms += lat
+                if self._confirm_at is not None and st.samples >= self._confirm_at:
+                    self._confirm_recovery()
+                if not self.ready.is_set():
+                    self.ready.set()
+                    self.notifier.ready(self._status_text())
+                    log.info("ready: first batch of %d samples through", len(batch))
+            elif now - self._last_sample_wall > timeout:
+                raise Stale(f"no sample for {now - self._last_sample_wall:.2f} s "
+                             f"(sensor.read_timeout_s = {self.config.sensor.read_timeout_s:g})")
+            await self._sleep(poll - (time.monotonic() - t0))
+
+    async def _stale_main(self) -> None:
+        """Flag outputs STALE when no batch arrived within the read timeout, even while a read hangs."""
+        while True:
+            poll, timeout = self._timing()
+            await asyncio.sleep(max(poll, MIN_POLL_S))
+            # not while stopping: the sensor task has left on purpose, that is no fault
+            if (self.ready.is_set() and self.fault is None and not self._stale_flagged
+                    and not self._stop.is_set() and time.monotonic() - self._last_sample_wall > timeout):
+                self._stale_flagged = True
+                self._stale_since = self._last_sample_wall
+                self.stats.count_fault("stale")
+                log.error("sensor fault [stale]: no sample for %.2f s; outputs flagged STALE",
+                          time.monotonic() - self._last_sample_wall)
+                self._publish_urgent(self._fault_result(ResultFlag.STALE))
+
+    # --- commands (DaemonHost) ---------------------------------------------------------------------
+
+    def calibration_stage(self) -> CalibrationStage | None:
+        return None if self.pipeline is None else self.pipeline.calibration
+
+    def recent_source(self, axis: str, window_s: float) -> float | None:
+        return None if self.pipeline is None else self.pipeline.recent_source(axis, window_s)
+
+    def profile_stage(self) -> ProfileStage:
+        return self.profiles
+
+    # --- reload ------------------------------------------------------------------------------------
+
+    async def reload(self) -> bool:
+        """SIGHUP: re-read the config file; refuse an invalid one, apply a valid one. True if applied."""
+        async with self._reload_lock:
+            if self.config_path is None:
+                log.info("SIGHUP: running on the embedded default configuration (no file): nothing to reload")
+                return False
+            self.notifier.reloading()
+            try:
+                new = self.commands.rebase(load_config(self.config_path))
+            except ConfigError as exc:
+                self.stats.reloads_refused += 1
+                problems = "; ".join(str(p) for p in exc.problems) or str(exc)
+                log.error("reload refused, the running configuration stays: %s", problems)
+                self._reload_done()
+                return False
+            changed = self.apply(new)
+            self.stats.reloads += 1
+            log.info("reloaded %s: %s", self.config_path, ", ".join(changed) + " changed" if changed
+                     else "no change")
+            self._reload_done()
+            return True
+
+    def _reload_done(self) -> None:
+        """READY=1 ends the reload for systemd, but only once the first batch made us ready at all."""
+        if self.ready.is_set():
+            self.notifier.ready(self._status_text())
+        else:
+            self.notifier.status(self._status_text())
+
+    def apply(self, new: Config) -> list[str]:
+        """Switch to ``new``, rebuilding only what its changed sections need; returns their names."""
+        old = self.config
+        changed = [f.name for f in fields(Config) if getattr(old, f.name) != getattr(new, f.name)]
+        self.config = new
+        if "gateway" in changed:
+            set_log_level(new.gateway.log_level)
+            if new.gateway.state_dir != old.gateway.state_dir:
+                check_state_dir(new.gateway.state_dir)
+        if "profiles" in changed or "slope" in changed:
+            self.profiles.reconfigure(new.profiles, new.slope)
+        if "sensor" in changed:
+            self._restart_sensor = True  # the sensor task closes and re-opens, with a new pipeline
+            self._wake_up()
+        elif _pipeline_changes(old, new) and self.pipeline is not None:
+            # keeps a runtime calibration in progress and the learnt gyro bias across slope writes
+            self.pipeline.reconfigure(new)
+        if "outputs" in changed and self._fixed_outputs is None:
+            self._spawn(self._rebuild_outputs(old, new), "outputs-rebuild")
+        return changed
+
+    async def _rebuild_outputs(self, old: Config, new: Config) -> None:
+        """Restart the outputs whose table changed; the others keep running untouched."""
+        changed = {n for n in REGISTRY if getattr(old.outputs, n, None) != getattr(new.outputs, n, None)}
+        for r in [r for r in self.runners if r.name in changed]:
+            await r.stop()
+        self.runners = [r for r in self.runners if r.name not in changed]
+        self._start_outputs(build_outputs(new.outputs, only=changed))
+
+# --- helpers ---------------------------------------------------------------------------------------
+
+
+# profiles: the daemon's own stage, reconfigured in place (alarm states and latches kept)
+_NOT_PIPELINE = frozenset({"gateway", "outputs", "daemon", "profiles"})
+
+
+def _pipeline_changes(old: Config, new: Config) -> list[str]:
+    """Changed sections the pipeline depends on (all but identity, outputs and supervision)."""
+    return [f.name for f in fields(Config)
+            if f.name not in _NOT_PIPELINE and getattr(old, f.name) != getattr(new, f.name)]
+
+
+def check_state_dir(path: str) -> bool:
+    """Create the state directory if it is missing (systemd's StateDirectory= does it for the unit; a
+    hand-started daemon does it here); log and carry on without saved state if that is not possible."""
+    p = Path(path)
+    if not p.exists():
+        with contextlib.suppress(OSError):
+            p.mkdir(mode=0o750, parents=True)
+            log.info("state directory %s (gateway.state_dir) created", path)
+    if p.is_dir() and os.access(p, os.W_OK | os.X_OK):
+        return True
+    why = "does not exist" if not p.exists() else \
+        ("is not a directory" if not p.is_dir() else "is not writable")
+    log.warning("state directory %s (gateway.state_dir) %s: continuing without saved state", path, why)
+    return False
+
+
+def run_daemon(config: Config, config_path: Path | None) -> int:
+    """`gatewayd run`: run the daemon until SIGTERM/SIGINT; returns the exit code."""
+    setup_logging(config.gateway.log_level)
+
+    async def main() -> int:
+        return await Daemon(config, config_path).run()
+
+    return asyncio.run(main())

@@ -1,0 +1,176 @@
+"""Fan-out: one task and one latest-value mailbox per output, fed snapshots by the sensor task.
+
+A slow output drops intermediate snapshots (counted in its health), a raising one is counted and
+logged once per episode, and neither blocks the sensor task or the other outputs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections import deque
+from collections.abc import Iterable
+
+import numpy as np
+
+from gatewayd.estimators.result import TiltBatch
+from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
+
+log = logging.getLogger("gatewayd.daemon")
+
+OUTPUT_RETRY_S = (1.0, 30.0)  # wall s: first and longest wait before retrying a failed Output.start()
+STOP_TIMEOUT_S = 2.0  # wall s an output's stop() or the driver's close() may take at shutdown
+
+
+class Mailbox:
+    """The newest ``capacity`` snapshots for one output; older ones are dropped and counted.
+
+    Capacity 1 is the classic latest-value mailbox. An output that publishes several results per
+    FIFO batch (a high rate, or every sample) gets room for one batch's worth (the newest batch
+    always fits whole), so it loses nothing while it keeps up and only the backlog of a slow output
+    is thrown away.
+    """
+
+    def __init__(self, capacity: int = 1) -> None:
+        self._items: deque[Snapshot] = deque()
+        self.capacity = max(1, capacity)
+        self.dropped = 0
+        self._event = asyncio.Event()
+
+    def put(self, item: Snapshot) -> None:
+        self.put_many((item,))
+
+    def put_many(self, items: Iterable[Snapshot]) -> None:
+        """Add one batch's results; the room grows to the batch when a batch is bigger than usual."""
+        n = 0
+        for item in items:
+            self._items.append(item)
+            n += 1
+        keep = max(self.capacity, n)
+        while len(self._items) > keep:
+            self._items.popleft()
+            self.dropped += 1
+        if n:
+            self._event.set()
+
+    def take(self) -> Snapshot | None:
+        if not self._items:
+            self._event.clear()
+            return None
+        return self._items.popleft()
+
+    async def wait(self) -> None:
+        await self._event.wait()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class OutputRunner:
+    """One output's task: start (retried), then publish what its mailbox holds, at the output's rate.
+
+    The rate is applied in sensor time by the sensor task (`offer_batch`): the first sample of each
+    1/rate interval is due, so a 10 Hz output of an 833 Hz sensor gets exactly 10 results per sensor
+    second whatever the batch size or emulator speed. Fault and stale results bypass the rate.
+    """
+
+    def __init__(self, name: str, output: Output, rate_hz: float) -> None:
+        self.name = name
+        self.output = output
+        self.rate_hz = max(0.0, float(rate_hz))
+        self.mailbox = Mailbox()
+        self.task: asyncio.Task[None] | None = None
+        self.started = False
+        self._last_bucket: int | None = None
+        self._failing = False
+
+    def configure(self, odr_hz: float, batch_samples: int) -> None:
+        """Size the mailbox for one FIFO batch worth of due results."""
+        per_s = odr_hz if self.rate_hz <= 0 else min(self.rate_hz, odr_hz)
+        self.mailbox.capacity = max(1, math.ceil(per_s * batch_samples / odr_hz))
+
+    def offer_batch(self, tb: TiltBatch, status: GatewayStatus) -> None:
+        """The due results of one batch, each with the status the daemon computed for this push."""
+        n = len(tb)
+        if n == 0:
+            return
+        if self.rate_hz <= 0:
+            idx: Iterable[int] = range(n)
+        else:
+            buckets = np.floor(np.asarray(tb.t, dtype=float) * self.rate_hz).astype(np.int64)
+            prev = np.empty_like(buckets)
+            prev[0] = buckets[0] - 1 if self._last_bucket is None else self._last_bucket
+            prev[1:] = buckets[:-1]
+            idx = np.flatnonzero(buckets != prev).tolist()  # != also restarts after a timestamp reset
+            self._last_bucket = int(buckets[-1])
+        self.mailbox.put_many(Snapshot(tb.at(i), status) for i in idx)
+        self.output.health().dropped = self.mailbox.dropped
+
+    def offer(self, snapshot: Snapshot) -> None:
+        """An urgent snapshot (fault, stale): delivered next, whatever the rate."""
+        self.mailbox.put(snapshot)
+        self.output.health().dropped = self.mailbox.dropped
+
+    def health_text(self) -> str:
+        h = self.output.health()
+        h.dropped = self.mailbox.dropped
+        state = "ok" if h.ok and self.started else ("starting" if not self.started else "ERROR")
+        extra = f", {h.dropped} dropped" if h.dropped else ""
+        return f"{self.name} {state}{extra}"
+
+    def run(self) -> None:
+        self.task = asyncio.create_task(self._main(), name=f"output-{self.name}")
+
+    async def _main(self) -> None:
+        backoff = OUTPUT_RETRY_S[0]
+        while True:
+            try:
+                await self.output.start()
+            except Exception as exc:
+                self._record_error(f"start failed: {exc!r}", retry_in=backoff)
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, OUTPUT_RETRY_S[1])
+                continue
+            break
+        self.started = True
+        if self._failing:
+            log.info("output %s: started after earlier failures", self.name)
+            self._failing = False
+        health = self.output.health()
+        while True:
+            await self.mailbox.wait()
+            while (item := self.mailbox.take()) is not None:
+                errors_before = health.errors
+                try:
+                    await self.output.publish(item)
+                except Exception as exc:
+                    self._record_error(f"publish raised {exc!r}")
+                    continue
+                health.dropped = self.mailbox.dropped
+                if health.errors == errors_before:
+                    health.published += 1
+                    if self._failing:
+                        log.info("output %s: publishing again", self.name)
+                        self._failing = False
+
+    def _record_error(self, message: str, retry_in: float | None = None) -> None:
+        h = self.output.health()
+        h.ok = False
+        h.errors += 1
+        h.last_error = message
+        if not self._failing:  # once per episode, not once per result
+            suffix = f"; retrying in {retry_in:g} s" if retry_in is not None else ""
+            log.error("output %s: %s%s (further errors counted, not logged)", self.name, message, suffix)
+            self._failing = True
+
+    async def stop(self) -> None:
+        if self.task is not None:
+            self.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self.task
+        try:
+            await asyncio.wait_for(self.output.stop(), STOP_TIMEOUT_S)
+        except Exception as exc:  # stop() must not raise; if it does, shutdown goes on
+            log.warning("output %s: stop failed: %r", self.name, exc)
