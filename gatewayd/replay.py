@@ -1,4 +1,5 @@
-"""`gatewayd replay`: a recorded CSV through the same pipeline as the daemon (calibration -> estimator).
+"""`gatewayd replay`: a recorded CSV through the same pipeline as the daemon (calibration -> estimator
+-> slope -> profiles).
 
 IN: a header row, then one sample per row. Columns (names case-insensitive, any order; other
 columns, e.g. ground truth, are ignored): ``t`` (s, strictly increasing), ``ax``, ``ay`` (g),
@@ -7,7 +8,13 @@ columns, e.g. ground truth, are ignored): ``t`` (s, strictly increasing), ``ax``
 
 OUT: ``t, pitch_deg, roll_deg, inclination_deg, up_x, up_y, up_z, valid``, then ``theta_deg, psi_deg,
 phi_deg, tilt_asin_deg, tilt_acos_deg, tilt_atan_deg, error_deg, flags`` (ResultFlag bits), and in
-dynamic mode ``qw, qx, qy, qz, gyro_bias_x_dps, gyro_bias_y_dps, gyro_bias_z_dps``.
+dynamic mode ``qw, qx, qy, qz, gyro_bias_x_dps, gyro_bias_y_dps, gyro_bias_z_dps``. When ``[profiles]``
+enables anything: ``slope_long_deg, slope_lat_deg, alarm_level, warn_bits, trip_bits`` (AlarmLevel
+0-2 and the bits of `ProfileReport.bits`), ``alarm_<name>`` (level) per enabled angle alarm, and the
+columns of each enabled profile: ``leveling_error_long_deg, leveling_error_lat_deg, level_reached``;
+``rollover_margin_pct, roll_rate_dps, rollover_events``; ``solar_target_deg,
+solar_tracking_error_deg, solar_mode`` (index in `profiles.solar.MODES`). The profiles keep no log
+file in a replay (no state directory).
 
 The sensor is described by the config's sensor section (chip, full scale, LPF2) and by the file
 itself: the ODR is 1 / median sample interval of the first chunk, the axis count comes from the
@@ -39,6 +46,9 @@ import numpy as np
 from gatewayd.config.schema import Config
 from gatewayd.estimators.result import TiltBatch
 from gatewayd.pipeline import Pipeline
+from gatewayd.profiles.alarms import AlarmLevel
+from gatewayd.profiles.settings import ALARM_SOURCES, ProfileSettings
+from gatewayd.profiles.stage import ProfileReport
 from gatewayd.sensors import registers as regs
 from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
 
@@ -50,6 +60,11 @@ OUT_COLUMNS = ("t", "pitch_deg", "roll_deg", "inclination_deg", "up_x", "up_y", 
                "theta_deg", "psi_deg", "phi_deg", "tilt_asin_deg", "tilt_acos_deg", "tilt_atan_deg",
                "error_deg", "flags")
 DYNAMIC_COLUMNS = ("qw", "qx", "qy", "qz", "gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps")
+PROFILE_COLUMNS = ("slope_long_deg", "slope_lat_deg", "alarm_level", "warn_bits", "trip_bits")
+LEVELING_COLUMNS = ("leveling_error_long_deg", "leveling_error_lat_deg", "level_reached")
+ROLLOVER_COLUMNS = ("rollover_margin_pct", "roll_rate_dps", "rollover_events")
+SOLAR_COLUMNS = ("solar_target_deg", "solar_tracking_error_deg", "solar_mode")
+_INT_COLUMNS = ("alarm_level", "warn_bits", "trip_bits", "level_reached", "rollover_events", "solar_mode")
 _FMT = {"t": "%.9f", "valid": "%d", "flags": "%d", "error_deg": "%.6g", "up_x": "%.9f", "up_y": "%.9f",
         "up_z": "%.9f"}
 _DEFAULT_FMT = "%.6f"
@@ -77,8 +92,10 @@ def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None =
             raise ReplayError(f"{in_path}: needs at least 2 samples to derive the sampling rate")
         info = sensor_info(config, in_path, first.t, reader.axes, reader.has_gyro)
         pipeline = Pipeline(config, info, mode=mode)
-        columns = OUT_COLUMNS + (DYNAMIC_COLUMNS if pipeline.mode == "dynamic" else ())
-        fmt = [_FMT.get(c, _DEFAULT_FMT) for c in columns]
+        columns = (OUT_COLUMNS + (DYNAMIC_COLUMNS if pipeline.mode == "dynamic" else ())
+                   + profile_columns(config.profiles, pipeline.profiles.active))
+        fmt = [_FMT.get(c, "%d" if c in _INT_COLUMNS or c.startswith("alarm_") else _DEFAULT_FMT)
+               for c in columns]
         fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".tmp")
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
             out.write(",".join(columns) + "\n")
@@ -263,6 +280,37 @@ def _batches(chunk: _Chunk, info: SensorInfo, period: float, last_t: float) -> I
 
 # --- writing ------------------------------------------------------------------------------------
 
+def profile_columns(settings: ProfileSettings, active: bool) -> tuple[str, ...]:
+    """The profile columns of the output for these settings (none when no profile or alarm is on)."""
+    if not active:
+        return ()
+    return (PROFILE_COLUMNS
+            + tuple(f"alarm_{n}" for n, _ in ALARM_SOURCES if getattr(settings.alarms, n).enabled)
+            + (LEVELING_COLUMNS if settings.leveling.enabled else ())
+            + (ROLLOVER_COLUMNS if settings.rollover.enabled else ())
+            + (SOLAR_COLUMNS if settings.solar.enabled else ()))
+
+
+def _profile_values(p: ProfileReport) -> dict[str, float]:
+    """One row's profile columns (NaN where a report is missing)."""
+    nan = math.nan
+    row: dict[str, float] = {"alarm_level": int(p.level), "warn_bits": p.bits(AlarmLevel.WARN),
+                             "trip_bits": p.bits(AlarmLevel.TRIP)}
+    for n, a in p.alarms:
+        row[f"alarm_{n}"] = int(a.level)
+    lev, rol, sol = p.leveling, p.rollover, p.solar
+    row.update(leveling_error_long_deg=nan if lev is None else lev.error_long_deg,
+               leveling_error_lat_deg=nan if lev is None else lev.error_lat_deg,
+               level_reached=0 if lev is None else int(lev.level_reached),
+               rollover_margin_pct=nan if rol is None else rol.margin_pct,
+               roll_rate_dps=nan if rol is None else rol.roll_rate_dps,
+               rollover_events=0 if rol is None else rol.event_count,
+               solar_target_deg=nan if sol is None else sol.target_deg,
+               solar_tracking_error_deg=nan if sol is None else sol.tracking_error_deg,
+               solar_mode=0 if sol is None else sol.mode_code)
+    return row
+
+
 def _write(out: TextIO, res: TiltBatch, columns: tuple[str, ...], fmt: list[str]) -> None:
     n = len(res)
     if n == 0:
@@ -277,5 +325,10 @@ def _write(out: TextIO, res: TiltBatch, columns: tuple[str, ...], fmt: list[str]
         cols[name] = q[:, i] if q is not None else np.full(n, math.nan)
     for i, name in enumerate(("gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps")):
         cols[name] = b[:, i] if b is not None else np.full(n, math.nan)
+    wanted = [c for c in columns if c not in cols and not hasattr(res, c)]
+    if wanted:  # profile columns: one report per row
+        rows = [_profile_values(p) for p in (res.profile or ())]
+        for c in wanted:
+            cols[c] = np.array([r.get(c, 0) for r in rows], dtype=float) if rows else np.full(n, math.nan)
     table = np.column_stack([cols[c] if c in cols else getattr(res, c) for c in columns])
     np.savetxt(out, table, fmt=fmt, delimiter=",")

@@ -196,3 +196,42 @@ def test_sensor_info_from_config_and_file(tmp_path: Path) -> None:
     assert si.odr_hz == pytest.approx(208.0) and si.accel_axes == 2 and not si.has_gyro
     assert si.accel_sensitivity_g_per_lsb == pytest.approx(0.015e-3)  # IIS2ICLX at 0.5 g
     assert si.bandwidth_hz == pytest.approx(20.8)
+
+
+def test_replay_runs_the_profiles(tmp_path: Path) -> None:
+    """`gatewayd replay` runs the same chain as the daemon, profiles included: with an alarm on the
+    pitch the output carries the profile columns, and the alarm level follows the replayed pitch."""
+    t, up, truth = trajectory(6240)  # 60 s: pitch sweeps +-20 deg once
+    a, _ = noisy(up, seed=3)
+    src, out, cfg = tmp_path / "in.csv", tmp_path / "out.csv", tmp_path / "gw.toml"
+    write_csv(src, t, a)
+    cfg.write_text(TOML.format(chip="iis2iclx", n=1) + """
+[profiles.alarms.pitch]
+enabled = true
+warn = 10.0
+trip = 15.0
+hysteresis = 0.5
+""")
+    proc = run_cli(src, "-o", out, "--config", cfg)
+    assert proc.returncode == 0, proc.stderr
+    o = read_out(out)
+    assert {"slope_long_deg", "slope_lat_deg", "alarm_level", "warn_bits", "trip_bits", "alarm_pitch"} <= set(o)
+    level, pitch = o["alarm_pitch"], np.abs(truth[:, 0])
+    # Bounds: the replayed pitch is within ~0.3 deg of the truth (5-sigma noise on 1 g, see above), and
+    # the hysteresis is 0.5 deg, so 1 deg away from a threshold the level is decided by the truth alone.
+    assert np.all(level[pitch > 16.0] == 2)  # TRIP
+    assert np.all(level[(pitch > 11.0) & (pitch < 14.0)] >= 1)  # at least WARN (TRIP may hold on the way down)
+    rising = np.r_[True, np.diff(pitch) > 0]
+    assert np.all(level[(pitch > 11.0) & (pitch < 14.0) & rising] == 1)  # WARN on the way up
+    assert np.all(level[pitch < 9.0] == 0)  # OK
+    assert np.all(o["alarm_level"] == level)  # the only enabled alarm decides the overall level
+    np.testing.assert_allclose(o["slope_long_deg"], o["theta_deg"], atol=1e-6)  # dual_plane, no offsets
+
+
+def test_replay_without_profiles_has_no_profile_columns(tmp_path: Path) -> None:
+    t, up, _ = trajectory(300)
+    src, out, cfg = tmp_path / "in.csv", tmp_path / "out.csv", tmp_path / "gw.toml"
+    write_csv(src, t, up)
+    cfg.write_text(TOML.format(chip="iis2iclx", n=1))
+    assert run_cli(src, "-o", out, "--config", cfg).returncode == 0
+    assert not {"alarm_level", "slope_long_deg"} & set(read_out(out))
