@@ -33,7 +33,8 @@ from calibration_rig import rig, tumble  # noqa: E402
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage  # noqa: E402
 from gatewayd.calibration.store import AccelCalibration  # noqa: E402
 from gatewayd.calibration.temperature import TemperatureCalibration  # noqa: E402
-from gatewayd.emulator import motion as m  # noqa: E402
+from gatewayd.emulator.scenarios import FixedPose, PlaneRotation  # noqa: E402
+from gatewayd.emulator.temperature import PiecewiseTemperature, TemperatureSweep  # noqa: E402
 
 
 def main() -> int:
@@ -63,12 +64,12 @@ def main() -> int:
     add("IIS2ICLX 4-point tumble", t2.circle_errors(t2.stage_for(AccelCalibration(**base))), 0.02)
     st = t2.runtime_stage()
     st.start_runtime()
-    rr = rig(m.PlaneRotation(rate_dps=1.0), t2.MODEL, seed=5)
+    rr = rig(PlaneRotation(rate_dps=1.0), t2.MODEL, seed=5)
     for b in rr.read(360.0):
         st.update(b)
     st.stop_runtime()
     add("IIS2ICLX runtime (1 deg/s turn)", t2.circle_errors(st), 0.05)
-    sweep = m.TemperatureSweep(period_s=144.0)
+    sweep = TemperatureSweep(period_s=144.0)
     add(
         "IIS2ICLX tumble, -40..105 degC, no temp. comp.",
         t2.circle_errors(t2.stage_for(AccelCalibration(**base)), sweep),
@@ -78,7 +79,7 @@ def main() -> int:
     for temp in (-40.0, 105.0):
         from calibration_rig import concat
 
-        rr = rig(m.FixedPose(0.0, 90.0).with_temperature(temp), t2.MODEL, seed=9, temperature_batch_hz=12.5)
+        rr = rig(FixedPose(0.0, 90.0).with_temperature(temp), t2.MODEL, seed=9, temperature_batch_hz=12.5)
         _, a, _ = concat(rr.read(10.0))
         tc.add(temp, a.mean(axis=0))
     kb, _ = tc.fit()
@@ -89,8 +90,8 @@ def main() -> int:
     )
     st = t2.runtime_stage(collection_s=1200.0)
     st.start_runtime()
-    plateaus = m.PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
-    rr = rig(m.PlaneRotation(rate_dps=1.0).with_temperature(plateaus), t2.MODEL, seed=5,
+    plateaus = PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
+    rr = rig(PlaneRotation(rate_dps=1.0).with_temperature(plateaus), t2.MODEL, seed=5,
              temperature_batch_hz=12.5)
     for b in rr.read(3 * 360.0):
         st.update(b)

@@ -13,9 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from gatewayd.config.schema import SensorSettings
-from gatewayd.emulator import make_emulated_bus, motion
+from gatewayd.emulator import make_emulated_bus
 from gatewayd.emulator.errors import ErrorModel
+from gatewayd.emulator.kinematics import PoseScenario
 from gatewayd.emulator.physics import SensorPhysics
+from gatewayd.emulator.scenarios import Shocks, SolarTrackerDay, Vehicle, Vibration
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 from gatewayd.sensors.clock import ManualClock
 from gatewayd.sensors.open import make_driver
@@ -34,13 +36,13 @@ class EmulatedRun:
     up_true: np.ndarray  # (N, 3), at each sample's true instant
 
 
-def scenarios() -> dict[str, motion.PoseScenario]:
+def scenarios() -> dict[str, PoseScenario]:
     """The issue's four emulator scenarios (vehicle, 50 Hz vibration, shocks, tracker with bumps)."""
     return {
-        "vehicle (braking, cornering, bumps)": motion.Vehicle(grade_deg=3.0),
-        "vibration 50 Hz 0.25 g": motion.Vibration(pitch_deg=10.0, roll_deg=5.0),
-        "shocks 10 g every 0.7 s": motion.Shocks(),
-        "solar tracker + wind bumps": motion.SolarTrackerDay(time_scale=720.0, start_h=6.0, wind_deg=1.5),
+        "vehicle (braking, cornering, bumps)": Vehicle(grade_deg=3.0),
+        "vibration 50 Hz 0.25 g": Vibration(pitch_deg=10.0, roll_deg=5.0),
+        "shocks 10 g every 0.7 s": Shocks(),
+        "solar tracker + wind bumps": SolarTrackerDay(time_scale=720.0, start_h=6.0, wind_deg=1.5),
     }
 
 
@@ -55,7 +57,7 @@ def device_model(seed: int) -> ErrorModel:
         **{f"gyro_{k}": getattr(typ.gyro, k) for k in ("bias_dps", "sensitivity_error", "cross_axis")})
 
 
-def run_scenario(name: str, scenario: motion.PoseScenario, duration_s: float, *, seed: int = 7,
+def run_scenario(name: str, scenario: PoseScenario, duration_s: float, *, seed: int = 7,
                  odr_hz: float = 416.0, accel_fs_g: float = 16.0, gyro_fs_dps: float = 2000.0,
                  read_every_s: float = 0.05) -> EmulatedRun:
     """Run ``scenario`` for ``duration_s`` through the chip model and the real driver (manual clock)."""

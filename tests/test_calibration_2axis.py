@@ -17,8 +17,10 @@ from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationS
 from gatewayd.calibration.stage import CalibrationStage, settings_from_record
 from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, SensorIdentity
 from gatewayd.calibration.tumble import TumbleError
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
+from gatewayd.emulator.scenarios import FixedPose, PlaneRotation, PoseTrajectory
+from gatewayd.emulator.temperature import PiecewiseTemperature, TemperatureSweep
+from gatewayd.geometry import plane_matrix
 
 RATE_DPS = 1.0  # slow enough that a 0.5 s window moves gravity by 0.5 deg (std ~2.5 mg < still limit)
 MODEL = ErrorModel.ideal("iis2iclx", **PINNED_2AXIS)
@@ -46,7 +48,7 @@ def circle_errors(
         t0 = i * (MOVE_S + DWELL_S)
         times += [t0 + MOVE_S, t0 + MOVE_S + DWELL_S]
         rots += [ang, ang]
-    scn = m.PoseTrajectory.from_keyframes([0.0, *times], m.plane_matrix([0.0, *rots])).with_temperature(
+    scn = PoseTrajectory.from_keyframes([0.0, *times], plane_matrix([0.0, *rots])).with_temperature(
         temperature
     )
     r = rig(scn, model, seed=11, temperature_batch_hz=12.5)
@@ -105,7 +107,7 @@ def test_tumble_refuses_a_step_in_the_wrong_pose() -> None:
 
 def runtime_stage(frame: str = "triangular", **kw: object) -> CalibrationStage:
     cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(frame=frame, min_collection_s=1e4, **kw))
-    r = rig(m.FixedPose(), MODEL)
+    r = rig(FixedPose(), MODEL)
     stage = CalibrationStage(info=r.info, config=cfg)
     r.close()
     return stage
@@ -114,7 +116,7 @@ def runtime_stage(frame: str = "triangular", **kw: object) -> CalibrationStage:
 def test_runtime_calibration_from_a_slow_turn_max_error_within_0_05_deg() -> None:
     stage = runtime_stage()
     stage.start_runtime()
-    scn = m.PlaneRotation(rate_dps=RATE_DPS)
+    scn = PlaneRotation(rate_dps=RATE_DPS)
     r = rig(scn, MODEL, seed=5)
     for b in r.read(360.0):
         stage.update(b)
@@ -127,7 +129,7 @@ def test_runtime_calibration_from_a_slow_turn_max_error_within_0_05_deg() -> Non
 def test_runtime_with_too_little_diversity_is_not_applied() -> None:
     stage = runtime_stage()
     stage.start_runtime()
-    scn = m.PoseTrajectory.from_keyframes([0, 60, 120], m.plane_matrix([0.0, 40.0, 0.0]))  # +-20 deg only
+    scn = PoseTrajectory.from_keyframes([0, 60, 120], plane_matrix([0.0, 40.0, 0.0]))  # +-20 deg only
     r = rig(scn, MODEL, seed=6)
     for b in r.read(120.0):
         stage.update(b)
@@ -147,12 +149,12 @@ def test_temperature_compensation_over_the_full_range() -> None:
 
     tc = TemperatureCalibration(reference_temp_c=25.0)
     for temp in (-40.0, 105.0):
-        rr = rig(m.FixedPose(0.0, 90.0).with_temperature(temp), MODEL, seed=9, temperature_batch_hz=12.5)
+        rr = rig(FixedPose(0.0, 90.0).with_temperature(temp), MODEL, seed=9, temperature_batch_hz=12.5)
         _, a, _ = concat(rr.read(10.0))
         tc.add(temp, a.mean(axis=0))
     kb, _ = tc.fit()
     np.testing.assert_allclose(kb[:2], (2e-5, -2e-5), atol=1e-6)  # 0.02 mg/degC; 10 s means: 7 µg / 145 degC
-    sweep = m.TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
+    sweep = TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
     base = dict(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix)))
     uncomp = np.max(np.abs(circle_errors(stage_for(AccelCalibration(**base)), sweep)))
     comp = np.max(
@@ -169,8 +171,8 @@ def test_runtime_calibration_learns_temperature_coefficients_per_bin() -> None:
     holds the -40..105 degC sweep within the acceptance bound."""
     stage = runtime_stage(collection_s=1200.0)
     stage.start_runtime()
-    plateaus = m.PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
-    scn = m.PlaneRotation(rate_dps=RATE_DPS).with_temperature(plateaus)
+    plateaus = PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
+    scn = PlaneRotation(rate_dps=RATE_DPS).with_temperature(plateaus)
     r = rig(scn, MODEL, seed=5, temperature_batch_hz=12.5)
     for b in r.read(3 * 360.0):
         stage.update(b)
@@ -183,6 +185,6 @@ def test_runtime_calibration_learns_temperature_coefficients_per_bin() -> None:
     # error is ~3e-8 g/degC; 2e-6 bound = 10 % of the drift
     np.testing.assert_allclose(rec.accel.bias_tempco_g_per_c[:2], (2e-5, -2e-5), atol=2e-6)
     np.testing.assert_allclose(rec.accel.bias_g[:2], (0.008, -0.008), atol=2e-5)  # at 25 degC
-    sweep = m.TemperatureSweep(period_s=144.0)
+    sweep = TemperatureSweep(period_s=144.0)
     err = np.max(np.abs(circle_errors(stage, sweep)))
     assert err <= 0.05  # acceptance bound over -40..105 degC

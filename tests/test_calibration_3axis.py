@@ -13,8 +13,10 @@ from gatewayd.calibration.gyro import GyroBias
 from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
 from gatewayd.calibration.windows import Windower
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
+from gatewayd.emulator.scenarios import FixedPose, PoseTrajectory, SlowSweep
+from gatewayd.emulator.temperature import TemperatureRamp
+from gatewayd.geometry import pose_matrix
 
 # Datasheet-typical device (a seeded draw: bias ~10 mg, sensitivity ~1 %, cross-axis, nonlinearity);
 # the pinned gyro bias makes the at-rest check exact.
@@ -54,7 +56,7 @@ def random_pose_ups(
     for i in range(n):
         times += [2.0 * i + 0.5, 2.0 * i + 2.0]
         keys += [rots[i], rots[i]]
-    scn = m.PoseTrajectory.from_keyframes(times, np.asarray(keys))
+    scn = PoseTrajectory.from_keyframes(times, np.asarray(keys))
     r = rig(scn, MODEL, seed=13)
     batches = r.read(2.0 * n + 0.5)
     if stage is not None:
@@ -109,7 +111,7 @@ def test_ellipsoid_from_many_still_poses_and_refusal_with_few() -> None:
 
 
 def test_gyro_bias_at_rest_within_0_01_dps_after_10_s() -> None:
-    r = rig(m.FixedPose(10.0, -5.0), MODEL, seed=17, gyro_full_scale_dps=250.0)
+    r = rig(FixedPose(10.0, -5.0), MODEL, seed=17, gyro_full_scale_dps=250.0)
     gb = GyroBias(noise_dps=5e-3 * math.sqrt(1.6 * 26))
     win = Windower(26)
     for b in r.read(10.0):
@@ -122,7 +124,7 @@ def test_gyro_bias_at_rest_within_0_01_dps_after_10_s() -> None:
     # plus the gyro sensitivity/cross-axis of a still device (no rate: nothing)
     np.testing.assert_allclose(bias, (0.35, -0.2, 0.12), atol=0.01)
     # moving: not still, the estimate is held
-    r2 = rig(m.SlowSweep((0.0, 0.0), 20.0, 4.0), MODEL, seed=18, gyro_full_scale_dps=250.0)
+    r2 = rig(SlowSweep((0.0, 0.0), 20.0, 4.0), MODEL, seed=18, gyro_full_scale_dps=250.0)
     for b in r2.read(4.0):
         for w in win.feed(b.t, b.accel_g, b.gyro_dps, b.temperature_c):
             gb.update(w, w.n / 52.0)
@@ -132,7 +134,7 @@ def test_gyro_bias_at_rest_within_0_01_dps_after_10_s() -> None:
 
 def test_gyro_bias_against_temperature_is_learnt() -> None:
     model = MODEL.replace(gyro_bias_tempco_dps_per_c=(0.004, -0.002, 0.001))
-    scn = m.FixedPose().with_temperature(m.TemperatureRamp(15.0, 45.0, 120.0))
+    scn = FixedPose().with_temperature(TemperatureRamp(15.0, 45.0, 120.0))
     r = rig(scn, model, seed=19, gyro_full_scale_dps=250.0, temperature_batch_hz=12.5)
     gb = GyroBias(noise_dps=5e-3 * math.sqrt(1.6 * 26))
     win = Windower(26)
@@ -149,7 +151,7 @@ def test_gyro_bias_against_temperature_is_learnt() -> None:
     )
 
 
-def still_poses(n: int, seed: int, hold_s: float = 2.0, one_plane: bool = False) -> m.PoseTrajectory:
+def still_poses(n: int, seed: int, hold_s: float = 2.0, one_plane: bool = False) -> PoseTrajectory:
     """``n`` orientations (random over the sphere, or all about one axis), each held ``hold_s``."""
     if one_plane:
         p, r = np.zeros(n), np.linspace(-180.0, 180.0, n, endpoint=False)
@@ -162,12 +164,12 @@ def still_poses(n: int, seed: int, hold_s: float = 2.0, one_plane: bool = False)
         times += [hold_s * i + 0.5, hold_s * (i + 1)]
         pp += [p[i], p[i]]
         rr += [r[i], r[i]]
-    return m.PoseTrajectory.from_keyframes(times, m.pose_matrix(np.array(pp), np.array(rr)))
+    return PoseTrajectory.from_keyframes(times, pose_matrix(np.array(pp), np.array(rr)))
 
 
 def runtime_run(n: int, one_plane: bool = False) -> tuple[CalibrationStage, dict[str, object]]:
     """The stage's runtime (ellipsoid) calibration on the real driver over ``n`` still poses."""
-    r0 = rig(m.FixedPose(), MODEL)
+    r0 = rig(FixedPose(), MODEL)
     cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(min_collection_s=1e4))
     stage = CalibrationStage(info=r0.info, config=cfg)
     r0.close()

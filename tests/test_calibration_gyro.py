@@ -17,8 +17,9 @@ from gatewayd.calibration import store
 from gatewayd.calibration.stage import identity_of
 from gatewayd.calibration.store import CalibrationRecord, GyroCalibration
 from gatewayd.config.load import loads_config
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
+from gatewayd.emulator.scenarios import FixedPose
+from gatewayd.emulator.temperature import TemperatureRamp
 from gatewayd.pipeline import Pipeline
 
 BIAS = np.array([0.35, -0.2, 0.12])  # dps at 25 degC, pinned (no random walk: the checks are exact)
@@ -58,7 +59,7 @@ def test_a_stored_bias_starts_in_the_ekf_in_the_machine_frame(tmp_path: Path) ->
     mounting = '[calibration.mounting]\nx = "-y"\ny = "x"\n'
     cfg = config(tmp_path, mounting)
     # the part turned 90 deg about z in the machine, the machine still
-    r = rig(m.FixedPose(5.0, -3.0), MODEL, seed=31, odr_hz=52.0, gyro_full_scale_dps=250.0)
+    r = rig(FixedPose(5.0, -3.0), MODEL, seed=31, odr_hz=52.0, gyro_full_scale_dps=250.0)
     store.save(
         tmp_path,
         CalibrationRecord(identity_of(r.info), gyro=GyroCalibration(bias_dps=tuple(BIAS), sigma_dps=0.002)),
@@ -77,7 +78,7 @@ def test_a_stored_bias_starts_in_the_ekf_in_the_machine_frame(tmp_path: Path) ->
     assert np.isfinite(first[-1].pitch_deg).all()
     r.close()
     # without a store the EKF starts from zero: the seed is what made the difference
-    r2 = rig(m.FixedPose(5.0, -3.0), MODEL, seed=31, odr_hz=52.0, gyro_full_scale_dps=250.0)
+    r2 = rig(FixedPose(5.0, -3.0), MODEL, seed=31, odr_hz=52.0, gyro_full_scale_dps=250.0)
     pipe2 = Pipeline(config(tmp_path / "none", mounting), r2.info)  # type: ignore[arg-type]
     run(pipe2, r2, 0.5)
     assert np.max(np.abs(np.asarray(pipe2.estimator.gyro_bias_dps) - want)) > 0.1
@@ -90,7 +91,7 @@ def test_the_learnt_bias_against_temperature_is_stored_and_seeds_the_ekf_after_a
     model = MODEL.replace(gyro_bias_tempco_dps_per_c=tuple(TEMPCO))
     cfg = config(tmp_path, "[calibration.gyro]\nsave_interval_s = 10\n")
     # at rest while the die warms 15 -> 45 degC over 120 s
-    scn = m.FixedPose(5.0, -3.0).with_temperature(m.TemperatureRamp(15.0, 45.0, 120.0))
+    scn = FixedPose(5.0, -3.0).with_temperature(TemperatureRamp(15.0, 45.0, 120.0))
     r = rig(scn, model, seed=33, odr_hz=52.0, gyro_full_scale_dps=250.0, temperature_batch_hz=12.5)
     pipe = Pipeline(cfg, r.info)  # type: ignore[arg-type]
     assert pipe.calibration.gyro_seed is None and not store.store_path(tmp_path).exists()
@@ -104,7 +105,7 @@ def test_the_learnt_bias_against_temperature_is_stored_and_seeds_the_ekf_after_a
     assert len(rec.gyro.table) >= 5
     # restart at 40 degC: the EKF starts with the model's bias at 40 degC
     b40 = BIAS + TEMPCO * 15.0
-    scn2 = m.FixedPose(-8.0, 4.0).with_temperature(m.TemperatureRamp(40.0, 20.0, 60.0))
+    scn2 = FixedPose(-8.0, 4.0).with_temperature(TemperatureRamp(40.0, 20.0, 60.0))
     r2 = rig(scn2, model, seed=34, odr_hz=52.0, gyro_full_scale_dps=250.0, temperature_batch_hz=12.5)
     pipe2 = Pipeline(cfg, r2.info)  # type: ignore[arg-type]
     run(pipe2, r2, 0.5)

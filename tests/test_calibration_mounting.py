@@ -17,8 +17,9 @@ from calibration_rig import rig
 from gatewayd.calibration.mounting import mounting_matrix
 from gatewayd.calibration.settings import MountingSettings
 from gatewayd.config.load import ConfigError, loads_config
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
+from gatewayd.emulator.scenarios import PoseTrajectory
+from gatewayd.geometry import pose_matrix
 from gatewayd.pipeline import Pipeline
 from tests.test_commands import start, stop
 
@@ -50,10 +51,10 @@ def machine_readings(chip: str, mounting: dict[str, object], applied: bool, tmp_
     r_mount = mounting_matrix(MountingSettings(**mounting), axes)  # type: ignore[arg-type]
     times, rots = [], []
     for i, (p, r) in enumerate(MACHINE_POSES):
-        rot = r_mount.T @ m.pose_matrix(p, r)[0]  # world -> machine -> sensor
+        rot = r_mount.T @ pose_matrix(p, r)[0]  # world -> machine -> sensor
         times += [i * HOLD_S + 0.5, (i + 1) * HOLD_S]
         rots += [rot, rot]
-    scn = m.PoseTrajectory.from_keyframes([0.0, *times], np.asarray([rots[0], *rots]))
+    scn = PoseTrajectory.from_keyframes([0.0, *times], np.asarray([rots[0], *rots]))
     rg = rig(scn, ErrorModel.ideal(chip), seed=21, odr_hz=104.0)
     cfg = config(tmp_path, chip, mounting if applied else {})
     pipe = Pipeline(cfg, rg.info)  # type: ignore[arg-type]

@@ -13,15 +13,39 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import SPECS, AccelErrors, ErrorModel, spec_table_markdown
+from gatewayd.emulator.kinematics import G0, PoseScenario, with_temperature
 from gatewayd.emulator.physics import RandomWalk, SensorPhysics, counter_normals, make_physics, stream_key
+from gatewayd.emulator.replay import Replay
+from gatewayd.emulator.scenarios import (
+    FixedPose,
+    PlaneRotation,
+    PoseTrajectory,
+    SlowSweep,
+    SolarTrackerDay,
+    Vehicle,
+    Vibration,
+    make_scenario,
+)
+from gatewayd.emulator.temperature import (
+    DiurnalTemperature,
+    PiecewiseTemperature,
+    TemperatureRamp,
+    TemperatureSweep,
+)
+from gatewayd.geometry import (
+    angles_from_up,
+    matrix_from_rotvec,
+    pose_matrix,
+    rotvec_from_matrix,
+    up_from_angles,
+)
 from gatewayd.sensors.settings import EmulatorSettings, SensorSettings
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "emulator.md"
 
 
-def skew_rate_check(scn: m.PoseScenario, t: np.ndarray, dt: float = 1e-3) -> float:
+def skew_rate_check(scn: PoseScenario, t: np.ndarray, dt: float = 1e-3) -> float:
     """Largest |d(up)/dt + w x up| (1/s): an ideal gyro integrated must carry the up-vector along.
 
     In the sensor frame a world-fixed vector obeys du/dt = -w x u; the derivative is a central
@@ -41,10 +65,10 @@ def test_pose_matrix_matches_the_result_convention() -> None:
     rng = np.random.default_rng(5)
     pitch = rng.uniform(-89, 89, 200)
     roll = rng.uniform(-179, 179, 200)
-    c = m.pose_matrix(pitch, roll, rng.uniform(-180, 180, 200))
+    c = pose_matrix(pitch, roll, rng.uniform(-180, 180, 200))
     up = c[:, :, 2]
-    np.testing.assert_allclose(up, m.up_from_angles(pitch, roll), atol=1e-12)
-    p2, r2 = m.angles_from_up(up)
+    np.testing.assert_allclose(up, up_from_angles(pitch, roll), atol=1e-12)
+    p2, r2 = angles_from_up(up)
     np.testing.assert_allclose(p2, pitch, atol=1e-9)
     np.testing.assert_allclose(r2, roll, atol=1e-9)
     np.testing.assert_allclose(c @ np.swapaxes(c, 1, 2), np.broadcast_to(np.eye(3), c.shape), atol=1e-12)
@@ -57,15 +81,15 @@ def test_rotvec_round_trip_up_to_pi() -> None:
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     ang = rng.uniform(0, math.pi - 1e-6, 500)
     v = axis * ang[:, None]
-    np.testing.assert_allclose(m.rotvec_from_matrix(m.matrix_from_rotvec(v)), v, atol=1e-8)
+    np.testing.assert_allclose(rotvec_from_matrix(matrix_from_rotvec(v)), v, atol=1e-8)
 
 
 def test_fixed_pose_reads_one_g_along_up_and_no_rate() -> None:
-    tr = m.FixedPose(30.0, -20.0).truth(np.linspace(0, 10, 11))
-    np.testing.assert_allclose(tr.specific_force_g, m.up_from_angles([30.0] * 11, [-20.0] * 11), atol=1e-15)
+    tr = FixedPose(30.0, -20.0).truth(np.linspace(0, 10, 11))
+    np.testing.assert_allclose(tr.specific_force_g, up_from_angles([30.0] * 11, [-20.0] * 11), atol=1e-15)
     np.testing.assert_allclose(np.linalg.norm(tr.specific_force_g, axis=1), 1.0, atol=1e-15)
     assert np.all(tr.rate_dps == 0.0)
-    p, r = m.angles_from_up(tr.up)
+    p, r = angles_from_up(tr.up)
     np.testing.assert_allclose(p, 30.0, atol=1e-12)
     np.testing.assert_allclose(r, -20.0, atol=1e-12)
 
@@ -74,15 +98,15 @@ def test_fixed_pose_reads_one_g_along_up_and_no_rate() -> None:
 
 
 @pytest.mark.parametrize("scn", [
-    m.SlowSweep((10.0, -5.0), 20.0, 30.0),
-    m.SolarTrackerDay(time_scale=1440.0, wind_deg=0.5),
-    m.SolarTrackerDay(time_scale=720.0, axis="y", slope_deg=3.0),
-    m.Vehicle(),
-    m.PlaneRotation(45.0, plane_tilt_deg=2.0),
-    m.PoseTrajectory.from_angles([0, 2, 3, 5], [0, 60, 60, -30], [0, 10, 10, 170], [0, 90, 90, 0]),
+    SlowSweep((10.0, -5.0), 20.0, 30.0),
+    SolarTrackerDay(time_scale=1440.0, wind_deg=0.5),
+    SolarTrackerDay(time_scale=720.0, axis="y", slope_deg=3.0),
+    Vehicle(),
+    PlaneRotation(45.0, plane_tilt_deg=2.0),
+    PoseTrajectory.from_angles([0, 2, 3, 5], [0, 60, 60, -30], [0, 10, 10, 170], [0, 90, 90, 0]),
 ], ids=lambda s: type(s).__name__)
-def test_rate_is_consistent_with_the_orientation_history(scn: m.PoseScenario) -> None:
-    t = np.linspace(0.05, 59.95, 3001) if not isinstance(scn, m.PoseTrajectory) else np.linspace(0, 5, 1001)
+def test_rate_is_consistent_with_the_orientation_history(scn: PoseScenario) -> None:
+    t = np.linspace(0.05, 59.95, 3001) if not isinstance(scn, PoseTrajectory) else np.linspace(0, 5, 1001)
     tr = scn.truth(t)
     # Bound: the central difference of up over ±1 ms errs by ~dt^2/6 * |d3u/dt3|; the fastest motion
     # here (vehicle bump rocking 1 deg at 1.2 Hz, trajectory slews) keeps that below 2e-4 rad/s,
@@ -92,21 +116,21 @@ def test_rate_is_consistent_with_the_orientation_history(scn: m.PoseScenario) ->
 
 
 def test_slow_sweep_stays_within_its_amplitude_on_both_axes() -> None:
-    scn = m.SlowSweep((5.0, -10.0), 12.0, 60.0)
+    scn = SlowSweep((5.0, -10.0), 12.0, 60.0)
     t = np.linspace(0, 120, 12001)
     tr = scn.truth(t)
-    p, r = m.angles_from_up(tr.up)
+    p, r = angles_from_up(tr.up)
     assert np.all(np.abs(p - 5.0) <= 12.0 + 1e-9) and np.all(np.abs(r + 10.0) <= 12.0 + 1e-9)
     assert np.ptp(p) > 2 * 11.99 and np.ptp(r) > 2 * 11.99  # it does reach the amplitude on both
     np.testing.assert_allclose(np.linalg.norm(tr.specific_force_g, axis=1), 1.0, atol=1e-14)
     # different phases: pitch and roll are never both at their extremes at once
     assert np.min(np.hypot(p - 5.0, r + 10.0)) > 11.9
     with pytest.raises(ValueError, match="<= 90"):
-        m.SlowSweep((85.0, 0.0), 10.0, 60.0)
+        SlowSweep((85.0, 0.0), 10.0, 60.0)
 
 
 def test_plane_rotation_covers_the_full_circle_about_z() -> None:
-    scn = m.PlaneRotation(rate_dps=30.0, start_deg=-90.0)
+    scn = PlaneRotation(rate_dps=30.0, start_deg=-90.0)
     t = np.linspace(0, 12, 1201)  # 360 deg
     tr = scn.truth(t)
     np.testing.assert_allclose(tr.up[:, 2], 0.0, atol=1e-15)  # gravity stays in the sensing plane
@@ -115,15 +139,15 @@ def test_plane_rotation_covers_the_full_circle_about_z() -> None:
     # rotation purely about the sensor z axis at the commanded rate (sign from du/dt = -w x u)
     np.testing.assert_allclose(tr.rate_dps[:, :2], 0.0, atol=1e-9)
     np.testing.assert_allclose(np.abs(tr.rate_dps[:, 2]), 30.0, rtol=1e-7)
-    tilted = m.PlaneRotation(10.0, plane_tilt_deg=3.0).truth(t)
+    tilted = PlaneRotation(10.0, plane_tilt_deg=3.0).truth(t)
     np.testing.assert_allclose(tilted.up[:, 2], math.sin(math.radians(3.0)), atol=1e-12)
 
 
 def test_solar_tracker_day_profile() -> None:
-    scn = m.SolarTrackerDay(time_scale=1440.0)  # one day per minute, start 05:00
+    scn = SolarTrackerDay(time_scale=1440.0)  # one day per minute, start 05:00
     t = np.linspace(0, 60, 14401)
     tr = scn.truth(t)
-    p, r = m.angles_from_up(tr.up)
+    p, r = angles_from_up(tr.up)
     h = scn.hours(t)
     np.testing.assert_allclose(p, 0.0, atol=1e-9)  # flat tube: all the motion is about x
     assert np.all(np.abs(r) < 55.0)
@@ -139,18 +163,18 @@ def test_solar_tracker_day_profile() -> None:
     # compressed day: rate is time_scale * 15 deg/h = 6 deg/s while tracking
     mid = (h > 10.5) & (h < 13.5)
     np.testing.assert_allclose(tr.rate_dps[mid, 0], 6.0, rtol=1e-6)
-    windy = m.SolarTrackerDay(time_scale=1440.0, wind_deg=0.5).truth(t)
-    dev = m.angles_from_up(windy.up)[1] - r
+    windy = SolarTrackerDay(time_scale=1440.0, wind_deg=0.5).truth(t)
+    dev = angles_from_up(windy.up)[1] - r
     assert 0.2 < np.max(np.abs(dev)) <= 0.5 + 1e-9
 
 
 def test_vehicle_linear_acceleration_and_rotation_come_from_one_trajectory() -> None:
-    scn = m.Vehicle()
+    scn = Vehicle()
     t = np.linspace(0, 60, 60001)
     tr = scn.truth(t)
-    p, r = m.angles_from_up(tr.up)
+    p, r = angles_from_up(tr.up)
     # the heading-frame acceleration recovered from the sensor reading and the body attitude
-    body = m.pose_matrix(p, r)
+    body = pose_matrix(p, r)
     a_h = np.einsum("nji,nj->ni", body, tr.specific_force_g) - np.array([0.0, 0.0, 1.0])
     np.testing.assert_allclose(a_h, scn.heading_accel_g(t), atol=1e-12)
     brake = (t > 10.0) & (t < 13.0)
@@ -162,7 +186,7 @@ def test_vehicle_linear_acceleration_and_rotation_come_from_one_trajectory() -> 
     yaw = w_world[:, 2]
     # Bound: the body roll/pitch rates (<= 0.5 deg/s here) tilt the measured z rate by at most
     # sin(roll) * roll-rate ~ 1e-4 rad/s, i.e. < 1 % of the 0.196 rad/s peak yaw rate.
-    np.testing.assert_allclose(a_h[corner, 1], scn.speed(t[corner]) * yaw[corner] / m.G0, atol=3e-3)
+    np.testing.assert_allclose(a_h[corner, 1], scn.speed(t[corner]) * yaw[corner] / G0, atol=3e-3)
     assert a_h[corner, 1].max() == pytest.approx(0.3, abs=1e-3)
     assert r[corner].max() == pytest.approx(1.5, abs=0.01)  # 5 deg/g roll gradient
     # the pothole shock
@@ -173,37 +197,37 @@ def test_vehicle_linear_acceleration_and_rotation_come_from_one_trajectory() -> 
 
 
 def test_vibration_shakes_along_world_vertical() -> None:
-    scn = m.Vibration(freq_hz=50.0, amplitude_g=0.5, pitch_deg=30.0)
+    scn = Vibration(freq_hz=50.0, amplitude_g=0.5, pitch_deg=30.0)
     t = np.arange(2000) / 2000.0
     tr = scn.truth(t)
-    up = m.up_from_angles(30.0, 0.0)[0]
+    up = up_from_angles(30.0, 0.0)[0]
     dyn = tr.specific_force_g - up
     np.testing.assert_allclose(dyn, np.outer(0.5 * np.sin(2 * np.pi * 50 * t), up), atol=1e-12)
     assert scn.rms_g == pytest.approx(0.5 / math.sqrt(2))
-    side = m.Vibration(amplitude_g=0.1, direction=(1.0, 0.0, 0.0), pitch_deg=10.0).truth(t)
+    side = Vibration(amplitude_g=0.1, direction=(1.0, 0.0, 0.0), pitch_deg=10.0).truth(t)
     np.testing.assert_allclose(side.specific_force_g[:, 0] - math.sin(math.radians(10.0)),
                                0.1 * np.sin(2 * np.pi * 50 * t), atol=1e-12)
 
 
 def test_keyframes_dwell_at_rest_and_interpolate_smoothly() -> None:
-    scn = m.PoseTrajectory.from_angles([0, 1, 3, 4], [0, 0, 90, 90], [0, 0, 0, 0])
+    scn = PoseTrajectory.from_angles([0, 1, 3, 4], [0, 0, 90, 90], [0, 0, 0, 0])
     tr = scn.truth(np.array([0.5, 1.0, 3.0, 3.5, 10.0]))
     np.testing.assert_allclose(tr.rate_dps[[0, 1, 2, 3, 4]], 0.0, atol=1e-6)  # dwells and keyframes
     np.testing.assert_allclose(tr.up[3], [1.0, 0.0, 0.0], atol=1e-12)  # pitch 90 held
     mid = scn.truth(np.array([2.0]))
-    assert m.angles_from_up(mid.up)[0][0] == pytest.approx(45.0, abs=1e-9)  # symmetric ease
+    assert angles_from_up(mid.up)[0][0] == pytest.approx(45.0, abs=1e-9)  # symmetric ease
     # quintic ease over 2 s through 90 deg: peak rate 90 * 15/8 / 2 deg/s
     assert np.linalg.norm(mid.rate_dps) == pytest.approx(90 * 15 / 8 / 2, rel=1e-6)
     with pytest.raises(ValueError, match="must not decrease"):
-        m.PoseTrajectory.from_angles([0, 2, 1], [0, 1, 2], [0, 0, 0])
+        PoseTrajectory.from_angles([0, 2, 1], [0, 1, 2], [0, 0, 0])
 
 
 def test_replay_interpolates_and_derives_what_is_missing(tmp_path: Path) -> None:
     f = tmp_path / "trip.csv"
     f.write_text("t,pitch_deg,roll_deg,temp\n0,0,170,20\n1,10,-170,30\n3,10,-170,40\n")
-    scn = m.Replay(f)
+    scn = Replay(f)
     tr = scn.truth(np.array([0.5, 2.0, 5.0]))
-    p, r = m.angles_from_up(tr.up)
+    p, r = angles_from_up(tr.up)
     np.testing.assert_allclose(p, [5.0, 10.0, 10.0], atol=1e-9)
     np.testing.assert_allclose(r, [180.0, -170.0, -170.0], atol=1e-9)  # unwrapped: through 180, not 0
     np.testing.assert_allclose(tr.temperature_c, [25.0, 35.0, 40.0])
@@ -211,7 +235,7 @@ def test_replay_interpolates_and_derives_what_is_missing(tmp_path: Path) -> None
     np.testing.assert_allclose(tr.rate_dps[1:], 0.0, atol=1e-9)
     g = tmp_path / "imu.csv"
     g.write_text("t,pitch_deg,roll_deg,ax,ay,az,gx,gy,gz\n0,0,0,0.1,0,0,1,2,3\n2,0,0,0.3,0,0,3,2,1\n")
-    tr = m.Replay(g).truth(np.array([1.0]))
+    tr = Replay(g).truth(np.array([1.0]))
     np.testing.assert_allclose(tr.specific_force_g, [[0.2, 0.0, 1.0]], atol=1e-12)  # linear accel + 1 g
     np.testing.assert_allclose(tr.rate_dps, [[2.0, 2.0, 2.0]])
 
@@ -228,58 +252,58 @@ def test_replay_errors_name_file_line_and_column(tmp_path: Path, text: str, mess
     f = tmp_path / "bad.csv"
     f.write_text(text)
     with pytest.raises(ValueError, match=message) as exc:
-        m.Replay(f)
+        Replay(f)
     assert str(f) in str(exc.value)
     with pytest.raises(ValueError, match="cannot read"):
-        m.Replay(tmp_path / "absent.csv")
+        Replay(tmp_path / "absent.csv")
 
 
 def test_temperature_profiles_compose_with_any_scenario() -> None:
     t = np.linspace(0, 7200, 7201)
-    sweep = m.TemperatureSweep(period_s=3600.0)
+    sweep = TemperatureSweep(period_s=3600.0)
     temp = sweep(t)
     # sampled every 1 s on a 145 °C / 1800 s leg: the extremes are hit within 0.081 °C
     assert temp[0] == pytest.approx(25.0)
     assert temp.min() == pytest.approx(-40.0, abs=0.081) and temp.max() == pytest.approx(105.0, abs=0.081)
     assert np.all((temp >= -40.0) & (temp <= 105.0))
     assert temp[1] > temp[0]  # starts heading up
-    ramp = m.TemperatureRamp(25.0, 105.0, 800.0)
+    ramp = TemperatureRamp(25.0, 105.0, 800.0)
     np.testing.assert_allclose(ramp(np.array([-1.0, 400.0, 800.0, 9999.0])), [25.0, 65.0, 105.0, 105.0])
-    steps = m.PiecewiseTemperature((0, 100, 110, 200), (-40, -40, 85, 85))
+    steps = PiecewiseTemperature((0, 100, 110, 200), (-40, -40, 85, 85))
     np.testing.assert_allclose(steps(np.array([50.0, 105.0, 150.0])), [-40.0, 22.5, 85.0])
-    scn = m.with_temperature(m.Vehicle(), ramp)
+    scn = with_temperature(Vehicle(), ramp)
     tr = scn.truth(np.array([0.0, 400.0]))
     np.testing.assert_allclose(tr.temperature_c, [25.0, 65.0])
-    plain = m.Vehicle().truth(np.array([0.0, 400.0]))
+    plain = Vehicle().truth(np.array([0.0, 400.0]))
     np.testing.assert_allclose(tr.specific_force_g, plain.specific_force_g)
-    assert m.FixedPose().with_temperature(-10.0).truth(np.array([1.0])).temperature_c[0] == -10.0
-    day = m.DiurnalTemperature(min_c=10.0, max_c=40.0, start_h=14.0)
+    assert FixedPose().with_temperature(-10.0).truth(np.array([1.0])).temperature_c[0] == -10.0
+    day = DiurnalTemperature(min_c=10.0, max_c=40.0, start_h=14.0)
     assert day(np.array([0.0, 12 * 3600.0])) == pytest.approx([40.0, 10.0])
 
 
 @pytest.mark.parametrize("kind", ["fixed", "sweep", "solar_day", "vehicle", "vibration"])
 def test_make_scenario_for_every_config_choice(kind: str) -> None:
     s = EmulatorSettings(scenario=kind, pitch_deg=5.0, roll_deg=-3.0, temperature_c=40.0)
-    tr = m.make_scenario(s).truth(np.linspace(0, 60, 601))
+    tr = make_scenario(s).truth(np.linspace(0, 60, 601))
     assert tr.specific_force_g.shape == (601, 3) and np.all(np.isfinite(tr.specific_force_g))
     np.testing.assert_allclose(tr.temperature_c, 40.0)
     if kind == "fixed":
-        p, r = m.angles_from_up(tr.up)
+        p, r = angles_from_up(tr.up)
         np.testing.assert_allclose(p, 5.0, atol=1e-12)
         np.testing.assert_allclose(r, -3.0, atol=1e-12)
 
 
 def test_make_scenario_replay_and_its_errors(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"sensor\.emulator\.replay_file"):
-        m.make_scenario(EmulatorSettings(scenario="replay"))
+        make_scenario(EmulatorSettings(scenario="replay"))
     f = tmp_path / "r.csv"
     f.write_text("t,pitch_deg,roll_deg\n0,1,2\n10,3,4\n")
-    tr = m.make_scenario(EmulatorSettings(scenario="replay", replay_file=str(f), temperature_c=50.0)).truth(
+    tr = make_scenario(EmulatorSettings(scenario="replay", replay_file=str(f), temperature_c=50.0)).truth(
         np.array([5.0]))
-    assert m.angles_from_up(tr.up)[0][0] == pytest.approx(2.0)
+    assert angles_from_up(tr.up)[0][0] == pytest.approx(2.0)
     assert tr.temperature_c[0] == 50.0
     with pytest.raises(ValueError, match="sweep_amplitude_deg"):
-        m.make_scenario(EmulatorSettings(scenario="sweep", pitch_deg=85.0, sweep_amplitude_deg=10.0))
+        make_scenario(EmulatorSettings(scenario="sweep", pitch_deg=85.0, sweep_amplitude_deg=10.0))
 
 
 # ------------------------------------------------------------------------------------ error model
@@ -288,7 +312,7 @@ def test_make_scenario_replay_and_its_errors(tmp_path: Path) -> None:
 def test_noise_rms_follows_an5551_eq13() -> None:
     n = 20000  # relative standard error of an RMS: 1/sqrt(2n) = 0.5 %; bound 3 % = 6 such errors
     for odr, expect_ug in ((52.0, 15.0 * math.sqrt(26.0 * 1.6)), (50.0, 15.0 * math.sqrt(25.0 * 1.6))):
-        phys = SensorPhysics(m.FixedPose(), ErrorModel.ideal("iis2iclx"), seed=7)
+        phys = SensorPhysics(FixedPose(), ErrorModel.ideal("iis2iclx"), seed=7)
         a = phys.sample(np.arange(n) / odr, odr).accel_g
         rms = (a - a.mean(axis=0)).std(axis=0) * 1e6
         np.testing.assert_allclose(rms, expect_ug, rtol=0.03)
@@ -303,13 +327,13 @@ def test_noise_rms_follows_an5551_eq13() -> None:
 
 def test_gyro_noise_and_the_two_axis_chip_has_no_gyro() -> None:
     n, odr = 20000, 104.0
-    phys = SensorPhysics(m.FixedPose(), ErrorModel.ideal("ism330dhcx"), seed=2)
+    phys = SensorPhysics(FixedPose(), ErrorModel.ideal("ism330dhcx"), seed=2)
     s = phys.sample(np.arange(n) / odr, odr)
     np.testing.assert_allclose(s.gyro_dps.std(axis=0), 5e-3 * math.sqrt(52.0 * 1.6), rtol=0.03)
     np.testing.assert_allclose(s.accel_g[:, :2].std(axis=0), 60e-6 * math.sqrt(52.0 * 1.6), rtol=0.03)
     # accel and gyro noise are independent streams
     assert abs(np.corrcoef(s.accel_g[:, 0], s.gyro_dps[:, 0])[0, 1]) < 4 / math.sqrt(n)
-    two = SensorPhysics(m.PlaneRotation(10.0), ErrorModel.typical("iis2iclx", 3), seed=2).sample(
+    two = SensorPhysics(PlaneRotation(10.0), ErrorModel.typical("iis2iclx", 3), seed=2).sample(
         np.arange(100) / odr, odr)
     assert np.all(two.gyro_dps == 0.0)
     with pytest.raises(ValueError, match="no gyroscope"):
@@ -317,7 +341,7 @@ def test_gyro_noise_and_the_two_axis_chip_has_no_gyro() -> None:
 
 
 def test_none_model_reads_the_truth_exactly_and_ideal_adds_only_noise() -> None:
-    scn = m.SlowSweep((3.0, 4.0), 15.0, 20.0)
+    scn = SlowSweep((3.0, 4.0), 15.0, 20.0)
     t = np.arange(1000) / 52.0
     exact = SensorPhysics(scn, ErrorModel.none("ism330dhcx"), seed=1, oversample=1).sample(t, 52.0)
     tr = scn.truth(t)
@@ -330,11 +354,11 @@ def test_none_model_reads_the_truth_exactly_and_ideal_adds_only_noise() -> None:
 
 
 def pinned(chip: str = "iis2iclx", **kw: object) -> SensorPhysics:
-    return SensorPhysics(m.FixedPose(), ErrorModel.none(chip, **kw), seed=1, oversample=1)
+    return SensorPhysics(FixedPose(), ErrorModel.none(chip, **kw), seed=1, oversample=1)
 
 
 def read_at(phys: SensorPhysics, pitch: float, roll: float, temp: float = 25.0) -> np.ndarray:
-    phys.scenario = m.with_temperature(m.FixedPose(pitch, roll), temp)
+    phys.scenario = with_temperature(FixedPose(pitch, roll), temp)
     return phys.sample(np.array([1.0]), 52.0).accel_g[0]
 
 
@@ -366,7 +390,7 @@ def test_temperature_drift_of_offset_and_sensitivity() -> None:
     # 0.01 %/°C over +80 °C: 0.8 % more gain on 1 g
     assert read_at(phys, 0, 0, 105.0)[2] == pytest.approx(1.008, abs=1e-12)
     # along a ramp, the drift follows the die temperature sample by sample
-    ramp = SensorPhysics(m.FixedPose().with_temperature(m.TemperatureRamp(25.0, 105.0, 80.0)),
+    ramp = SensorPhysics(FixedPose().with_temperature(TemperatureRamp(25.0, 105.0, 80.0)),
                          ErrorModel.none("iis2iclx", accel_bias_tempco_mg_per_c=0.02), seed=1, oversample=1)
     s = ramp.sample(np.arange(0, 81, 10.0), 52.0)
     np.testing.assert_allclose(s.accel_g[:, 0] * 1e3, 0.02 * np.arange(0, 81, 10.0), atol=1e-9)
@@ -374,18 +398,18 @@ def test_temperature_drift_of_offset_and_sensitivity() -> None:
 
 
 def test_gyro_bias_scale_and_random_walk() -> None:
-    phys = SensorPhysics(m.PlaneRotation(rate_dps=100.0),
+    phys = SensorPhysics(PlaneRotation(rate_dps=100.0),
                          ErrorModel.none("ism330dhcx", gyro_bias_dps=(0.5, -0.5, 1.0),
                                          gyro_sensitivity_error=(0, 0, 0.01),
                                          gyro_bias_tempco_dps_per_c=0.005),
                          seed=1, oversample=1)
-    phys.scenario = m.with_temperature(m.PlaneRotation(rate_dps=100.0), 45.0)
+    phys.scenario = with_temperature(PlaneRotation(rate_dps=100.0), 45.0)
     g = phys.sample(np.array([0.5, 1.5]), 104.0).gyro_dps
     np.testing.assert_allclose(g[:, :2], [[0.6, -0.4]] * 2, atol=1e-6)  # +0.005 dps/°C * 20 °C
     np.testing.assert_allclose(np.abs(g[:, 2] - 1.1), 101.0, atol=1e-5)  # 1 % of 100 dps
     # random walk: increments over 1 s are N(0, K^2) (n = 20000 gives 0.5 % on sigma; bound 3 %)
     k = 2e-4
-    rw = SensorPhysics(m.FixedPose(), ErrorModel.none("ism330dhcx", gyro_bias_rw_dps_per_rt_s=k), seed=4)
+    rw = SensorPhysics(FixedPose(), ErrorModel.none("ism330dhcx", gyro_bias_rw_dps_per_rt_s=k), seed=4)
     t = np.arange(20001, dtype=float)
     w = rw.sample(t, 1.0).gyro_dps
     np.testing.assert_allclose(np.diff(w, axis=0).std(axis=0), k, rtol=0.03)
@@ -420,7 +444,7 @@ def test_counter_normals_are_pure_and_independent() -> None:
 
 @pytest.mark.parametrize("lookahead_s", [0.0, 0.5])
 def test_reproducible_with_a_seed_and_independent_of_chunking(lookahead_s: float) -> None:
-    scn = m.with_temperature(m.Vehicle(), m.TemperatureSweep(period_s=50.0))
+    scn = with_temperature(Vehicle(), TemperatureSweep(period_s=50.0))
 
     def phys(seed: int) -> SensorPhysics:
         return SensorPhysics(scn, ErrorModel.typical("ism330dhcx", 11), seed=seed, lookahead_s=lookahead_s)
@@ -444,7 +468,7 @@ def test_reproducible_with_a_seed_and_independent_of_chunking(lookahead_s: float
 
 def test_lookahead_serves_the_chip_grid_and_stays_exact_with_inserted_instants() -> None:
     """The chip asks for its ODR grid plus, now and then, temperature instants between grid points."""
-    scn = m.SlowSweep((0, 0), 10.0, 20.0)
+    scn = SlowSweep((0, 0), 10.0, 20.0)
     odr = 833.0 * (1 + 0.0015 * 7)  # a trimmed ODR
     grid = 0.2 + np.arange(4000) / odr
     temps = 0.2 + np.arange(1, 6) / 1.6 + 1e-4
@@ -459,7 +483,7 @@ def test_lookahead_serves_the_chip_grid_and_stays_exact_with_inserted_instants()
 
 
 def test_anti_alias_average_attenuates_vibration_near_the_odr() -> None:
-    vib = m.Vibration(freq_hz=50.0, amplitude_g=1.0)
+    vib = Vibration(freq_hz=50.0, amplitude_g=1.0)
     m_inst = 4
     for odr in (52.0, 833.0):
         phys = SensorPhysics(vib, ErrorModel.none("iis2iclx"), seed=1, oversample=m_inst)
@@ -478,7 +502,7 @@ def test_anti_alias_average_attenuates_vibration_near_the_odr() -> None:
 
 def test_vibration_rectification_survives_the_filter() -> None:
     # AN5551 Table 2: 1 mg VRE at 50 Hz, 2.5 g RMS -> q = 0.16 mg/g^2 along the vibrating axis
-    vib = m.Vibration(freq_hz=50.0, amplitude_g=2.5 * math.sqrt(2.0), direction=(1.0, 0.0, 0.0))
+    vib = Vibration(freq_hz=50.0, amplitude_g=2.5 * math.sqrt(2.0), direction=(1.0, 0.0, 0.0))
     for odr in (52.0, 833.0):
         phys = SensorPhysics(vib, ErrorModel.none("iis2iclx", accel_vre_mg_per_g2=0.16), seed=1)
         x = phys.sample(np.arange(int(odr * 2)) / odr, odr).accel_g[:, 0]
@@ -522,7 +546,7 @@ def test_make_physics_from_config() -> None:
             assert p == pytest.approx(20.0, abs=1e-9)
         elif errors == "ideal":
             assert p == pytest.approx(20.0, abs=0.01)  # noise only: 60 µg·sqrt(83)/sqrt(2000) ≈ 0.001°
-        np.testing.assert_allclose(phys.truth(np.array([0.0])).up, m.up_from_angles(20.0, 0.0), atol=1e-12)
+        np.testing.assert_allclose(phys.truth(np.array([0.0])).up, up_from_angles(20.0, 0.0), atol=1e-12)
     with pytest.raises(ValueError, match="unknown error model"):
         ErrorModel.from_name("bogus", "iis2iclx")
     with pytest.raises(ValueError, match="unknown chip"):

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from gatewayd.emulator import make_emulated_bus
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.physics import SensorPhysics
+from gatewayd.emulator.scenarios import FixedPose, SlowSweep
+from gatewayd.emulator.temperature import TemperatureRamp
 from gatewayd.sensors.base import SampleBatch
 from gatewayd.sensors.clock import ManualClock
 from gatewayd.sensors.open import make_driver
@@ -52,7 +53,7 @@ def accel_of(batches: list[SampleBatch]) -> np.ndarray:
 
 def test_noise_rms_through_the_driver_at_52_and_833_hz() -> None:
     for odr, seconds, step in ((52.0, 300.0, 1.0), (833.0, 20.0, 0.1)):
-        phys = SensorPhysics(m.FixedPose(), ErrorModel.ideal("iis2iclx"), seed=3)
+        phys = SensorPhysics(FixedPose(), ErrorModel.ideal("iis2iclx"), seed=3)
         a = accel_of(acquire(phys, seconds, step, odr_hz=odr, accel_full_scale_g=0.5))
         n = a.shape[0]
         assert n == pytest.approx(odr * seconds - 2, abs=2)  # every sample but the 2 settling ones
@@ -72,7 +73,7 @@ def test_pinned_offset_and_sensitivity_through_the_driver(pitch: float, roll: fl
     """The calibration issue's device: +8/-8 mg offsets, +2 %/-2 % sensitivity, at the four 1 g poses."""
     model = ErrorModel.ideal("iis2iclx", accel_bias_mg=(8.0, -8.0, 0.0),
                              accel_sensitivity_error=(0.02, -0.02, 0.0))
-    phys = SensorPhysics(m.FixedPose(pitch, roll), model, seed=5)
+    phys = SensorPhysics(FixedPose(pitch, roll), model, seed=5)
     a = accel_of(acquire(phys, 40.0, 0.5))  # 2 g full scale: 1.028 g fits
     n = a.shape[0]
     gain = (1.02, 0.98)[axis]
@@ -85,7 +86,7 @@ def test_pinned_offset_and_sensitivity_through_the_driver(pitch: float, roll: fl
 
 def test_offset_temperature_drift_through_the_driver() -> None:
     """0.02 mg/°C (AN5551 typical) over a 25 -> 105 °C ramp: slope recovered from the driver's data."""
-    scn = m.FixedPose().with_temperature(m.TemperatureRamp(25.0, 105.0, 80.0))
+    scn = FixedPose().with_temperature(TemperatureRamp(25.0, 105.0, 80.0))
     model = ErrorModel.ideal("iis2iclx", accel_bias_tempco_mg_per_c=(0.02, -0.02, 0.0))
     batches = acquire(SensorPhysics(scn, model, seed=8), 80.0, 0.25, accel_full_scale_g=0.5,
                       temperature_batch_hz=52.0)
@@ -104,7 +105,7 @@ def test_offset_temperature_drift_through_the_driver() -> None:
 
 def test_gyro_noise_and_bias_through_the_ism330dhcx_driver() -> None:
     model = ErrorModel.ideal("ism330dhcx", gyro_bias_dps=(0.5, -0.25, 1.0))
-    phys = SensorPhysics(m.FixedPose(), model, seed=4)
+    phys = SensorPhysics(FixedPose(), model, seed=4)
     batches = acquire(phys, 150.0, 0.5, gyro_full_scale_dps=250.0)
     g = np.concatenate([b.gyro_dps for b in batches])
     a = accel_of(batches)
@@ -120,7 +121,7 @@ def test_gyro_noise_and_bias_through_the_ism330dhcx_driver() -> None:
 
 def test_typical_device_reads_what_its_error_model_predicts() -> None:
     model = ErrorModel.typical("iis2iclx", 21)
-    scn = m.FixedPose(20.0, -30.0)
+    scn = FixedPose(20.0, -30.0)
     phys = SensorPhysics(scn, model, seed=21)
     a = accel_of(acquire(phys, 40.0, 0.5))
     tr = scn.truth(np.zeros(1))
@@ -134,7 +135,7 @@ def test_typical_device_reads_what_its_error_model_predicts() -> None:
 
 
 def test_same_seed_same_samples_whatever_the_read_cadence() -> None:
-    scn = m.SlowSweep((0.0, 0.0), 20.0, 15.0)
+    scn = SlowSweep((0.0, 0.0), 20.0, 15.0)
 
     def run(seed: int, step: float) -> np.ndarray:
         phys = SensorPhysics(scn, ErrorModel.typical("ism330dhcx", 2), seed=seed)

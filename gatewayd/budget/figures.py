@@ -121,15 +121,15 @@ def fig15_gyro_integration(duration_s: float = 60.0, odr_hz: float = 104.0, runs
     the angle is the running sum of rate / ODR. Its spread grows as sqrt(t): sigma(t) =
     sigma_sample sqrt(t / ODR) = density sqrt(0.8 t) with eq. 13's per-sample sigma.
     """
-    from gatewayd.emulator import motion
     from gatewayd.emulator.errors import ErrorModel
     from gatewayd.emulator.physics import SensorPhysics
+    from gatewayd.emulator.scenarios import FixedPose
 
     t = np.arange(1, int(duration_s * odr_hz) + 1) / odr_hz
     model = ErrorModel.ideal("ism330dhcx")
     angles = np.empty((runs, t.size))
     for k in range(runs):
-        phys = SensorPhysics(motion.FixedPose(0.0, 0.0), model, seed=1000 + k, oversample=1, lookahead_s=0.0)
+        phys = SensorPhysics(FixedPose(0.0, 0.0), model, seed=1000 + k, oversample=1, lookahead_s=0.0)
         angles[k] = np.cumsum(phys.sample(t, odr_hz).gyro_dps[:, 0]) / odr_hz
     sigma_sample = float(model.gyro.noise_sigma_dps(odr_hz)[0])
     return {"t_s": t, "runs_deg": angles, "std_deg": angles.std(axis=0),

@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from gatewayd.emulator import motion as m
+from gatewayd.emulator.kinematics import PoseScenario
+from gatewayd.emulator.scenarios import PoseTrajectory
+from gatewayd.emulator.temperature import as_profile
+from gatewayd.geometry import plane_matrix, pose_matrix
 
 # emulator poses of the tumble positions (pose_matrix pitch, roll): the reading is +1 g on the up axis
 POSES_3AXIS = {"x_up": (90.0, 0.0), "x_down": (-90.0, 0.0), "y_up": (0.0, 90.0), "y_down": (0.0, -90.0),
@@ -25,26 +28,26 @@ def pose_rotation(name: str, accel_axes: int) -> np.ndarray:
 
     n = canonical(name, accel_axes)
     if accel_axes == 2:
-        return m.plane_matrix(PLANE_ANGLE[n])[0]
+        return plane_matrix(PLANE_ANGLE[n])[0]
     p, r = POSES_3AXIS[n]
-    return m.pose_matrix(p, r)[0]
+    return pose_matrix(p, r)[0]
 
 
-class Fixture(m.PoseScenario):
+class Fixture(PoseScenario):
     """Holds a pose; `move_to(t, R, duration)` turns smoothly to R, arriving at t + duration."""
 
     def __init__(self, rotation: np.ndarray | None = None, temperature_c: float = 25.0) -> None:
         r0 = np.eye(3) if rotation is None else np.asarray(rotation, float)
         self._times: list[float] = [0.0]
         self._rots: list[np.ndarray] = [r0]
-        self._traj = m.PoseTrajectory.from_keyframes([0.0], r0[None])
-        self.temperature = m.as_profile(temperature_c)
+        self._traj = PoseTrajectory.from_keyframes([0.0], r0[None])
+        self.temperature = as_profile(temperature_c)
 
     def move_to(self, t_now: float, rotation: np.ndarray, duration_s: float = 2.0) -> None:
         cur = self.rotation(np.array([t_now]))[0]
         self._times = [*(x for x in self._times if x < t_now), t_now, t_now + max(duration_s, 1e-3)]
         self._rots = [*self._rots[: len(self._times) - 2], cur, np.asarray(rotation, float)]
-        self._traj = m.PoseTrajectory.from_keyframes(self._times, np.asarray(self._rots))
+        self._traj = PoseTrajectory.from_keyframes(self._times, np.asarray(self._rots))
 
     def rotation(self, t: np.ndarray) -> np.ndarray:
         return self._traj.rotation(t)

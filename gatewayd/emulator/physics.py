@@ -25,7 +25,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gatewayd.emulator.errors import ErrorModel
-from gatewayd.emulator.motion import PoseScenario, Replay, Scenario, WithTemperature, make_scenario, times
+from gatewayd.emulator.kinematics import PoseScenario, Scenario, WithTemperature, times
+from gatewayd.emulator.replay import Replay
+from gatewayd.emulator.scenarios import make_scenario
 from gatewayd.emulator.source import AnalogSample, MotionTruth
 
 if TYPE_CHECKING:

@@ -1,6 +1,6 @@
 """The seam between the emulator's physics and its register-level chip model.
 
-The physics side (`gatewayd.emulator.motion` scenarios + `gatewayd.emulator.errors` error models)
+The physics side (`gatewayd.emulator.scenarios` + `gatewayd.emulator.errors` error models)
 answers "what would the sensing element output at these instants", in physical units and with every
 analog error applied (bias, sensitivity, cross-axis, nonlinearity, temperature drift, white noise at
 the LPF1 bandwidth ODR/2, gyro bias random walk). The chip model (`gatewayd.emulator.chip`) samples
