@@ -80,6 +80,13 @@ def test_sensitivities_from_the_pid_conversion_functions() -> None:
     # P2 ism330dhcx_from_fs125..4000dps_to_mdps: 4.375, 8.75, 17.50, 35.0, 70.0, 140.0 mdps/LSB
     assert {fs: sens for fs, (_, sens) in R.GYRO_FS.items()} == {
         125.0: 4.375, 250.0: 8.75, 500.0: 17.5, 1000.0: 35.0, 2000.0: 70.0, 4000.0: 140.0}
+    # P2 ism330dhcx_fs_g_t: 125dps = 2, 250dps = 0, 500dps = 4, 1000dps = 8, 2000dps = 12, 4000dps = 1
+    assert {fs: nib for fs, (nib, _) in R.GYRO_FS.items()} == {
+        125.0: 2, 250.0: 0, 500.0: 4, 1000.0: 8, 2000.0: 12, 4000.0: 1}
+    # P1 iis2iclx_odr_xl_t 0..7 = off, 12Hz5 ... 833Hz; P2 ism330dhcx_odr_g_t adds 1667/3333/6667 = 8/9/10
+    assert [R.odr_code(R.ISM330DHCX, hz) for hz in (12.5, 26, 52, 104, 208, 416, 833, 1666, 3332, 6667)] == \
+        list(range(1, 11))
+    assert R.ODR_MAX_CODE == {R.IIS2ICLX: 7, R.ISM330DHCX: 10}
     # P1 iis2iclx_from_lsb_to_celsius: lsb / 256 + 25; from_lsb_to_nsec: lsb * 25000
     assert (R.TEMP_LSB_PER_C, R.TEMP_OFFSET_C, R.TIMESTAMP_TICK_S) == (256.0, 25.0, 25e-6)
 
