@@ -10,11 +10,13 @@ import numpy as np
 
 from gatewayd.calibration.fixture import Fixture, pose_rotation
 from gatewayd.calibration.tumble import Tumble
+from gatewayd.calibration.windows import accel_noise_sigma_g
 from gatewayd.emulator import make_emulated_bus
 from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.physics import SensorPhysics
 from gatewayd.sensors.base import SampleBatch, SensorDriver, SensorInfo
 from gatewayd.sensors.clock import ManualClock
+from gatewayd.sensors.datasheet import accel_axes
 from gatewayd.sensors.open import make_driver
 from gatewayd.sensors.settings import EmulatorSettings, SensorSettings
 
@@ -75,11 +77,9 @@ def tumble(
     wrong: dict[str, str] | None = None,
 ) -> tuple[Tumble, Rig]:
     """Run the multi-position procedure on a fixture: move, settle 3 s, average ``dwell_s``."""
-    axes = 2 if model.chip == "iis2iclx" else 3
+    axes = accel_axes(model.chip)
     fx = Fixture(pose_rotation("0" if axes == 2 else "z_up", axes))
     r = rig(fx, model, seed=seed)
-    from gatewayd.calibration.windows import accel_noise_sigma_g
-
     n = round(dwell_s * r.info.odr_hz)
     tb = Tumble(axes, noise_g=accel_noise_sigma_g(model.chip, r.info.bandwidth_hz) / math.sqrt(n))
     for name in names or tb.required:

@@ -236,7 +236,7 @@ def _tumble(cfg: Any, args: argparse.Namespace) -> int:
     if not fit.usable:
         print("not stored: quality below OK")
         return EXIT_FAILURE
-    from gatewayd.calibration.stage import _t3, _t33
+    from gatewayd.calibration.params import mat33, vec3
     from gatewayd.calibration.store import AccelCalibration, CalibrationRecord
 
     rec = CalibrationRecord(
@@ -245,8 +245,8 @@ def _tumble(cfg: Any, args: argparse.Namespace) -> int:
         fit.quality,
         fit.residual_mg,
         accel=AccelCalibration(
-            bias_g=_t3(fit.bias_g),
-            matrix=_t33(fit.matrix),
+            bias_g=vec3(fit.bias_g),
+            matrix=mat33(fit.matrix),
             reference_temp_c=fit.temperature_c if math.isfinite(fit.temperature_c) else 25.0,
         ),
         notes={"residuals_mg": residuals},
@@ -260,7 +260,8 @@ def _temperature(cfg: Any, args: argparse.Namespace) -> int:
     """One step of the factory temperature run (see the module docstring)."""
     from gatewayd.calibration import store
     from gatewayd.calibration.fixture import pose_rotation
-    from gatewayd.calibration.stage import _t3, identity_of
+    from gatewayd.calibration.params import vec3
+    from gatewayd.calibration.stage import identity_of
     from gatewayd.calibration.store import CalibrationRecord
     from gatewayd.calibration.temperature import TemperatureCalibration
     from gatewayd.calibration.tumble import TumbleError, canonical
@@ -326,7 +327,7 @@ def _temperature(cfg: Any, args: argparse.Namespace) -> int:
         sensor = _Sensor(cfg)
         sensor.driver.close()
         rec = CalibrationRecord(identity_of(sensor.info), "none", "UNKNOWN")
-    accel = dataclasses.replace(rec.accel, bias_tempco_g_per_c=_t3(kb), sensitivity_tempco_per_c=_t3(ks))
+    accel = dataclasses.replace(rec.accel, bias_tempco_g_per_c=vec3(kb), sensitivity_tempco_per_c=vec3(ks))
     notes = {**rec.notes, "temperature": {"points": len(points), "span_c": tc.span_c(), "method": how}}
     rec = dataclasses.replace(rec, accel=accel, notes=notes, created="")
     try:

@@ -69,3 +69,14 @@ def validate(settings: CalibrationSettings, source: str = "calibration") -> None
             f"{source}: gyro_bias_dps = {settings.gyro_bias_dps!r}: need 3 finite values "
             f"within +-{GYRO_BIAS_MAX_DPS} dps"
         )
+
+
+def vec3(v: object) -> tuple[float, float, float]:
+    """A 3-vector as the record's plain floats (for the store's TOML)."""
+    a = np.asarray(v, dtype=float).reshape(3)
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def mat33(m: object) -> tuple[tuple[float, float, float], ...]:
+    """A 3x3 matrix as the record's rows of plain floats."""
+    return tuple(vec3(r) for r in np.asarray(m, dtype=float).reshape(3, 3))

@@ -4,14 +4,11 @@ Per sample: x_cal = R M(T) (x_raw - b(T)) on the accelerometer (the MotionAC2 / 
 zero-g bias, M the sensitivity and cross-axis matrix, both following the die temperature T through
 the stored coefficients, AN5551 eq. 12; R the mounting) and g_cal = R (g_raw - d(T)) on the gyro.
 
-The gyro bias belongs to the dynamic estimator's state (DynamicTilt estimates it while it runs), so
-the stage does not subtract it; it hands it over: at the first batch `gyro_seed` holds R b_g(T_0)
-with its uncertainty, b_g the stored bias or the learnt bias-against-temperature model (MotionGT) at
-the die temperature of that moment, and the pipeline passes it to `DynamicTilt.set_gyro_bias`.
-Until the seed is taken the stage subtracts b_g itself (so no sample runs uncorrected), after that
-only d(T) = b_g(T) - b_g(T_0), the change the temperature model predicts since the seed: the EKF's
-bias state stays the bias at T_0 however the die warms while the machine moves. The at-rest
-estimator keeps learning the model whenever the device is still and writes it to the store (every
+The gyro bias belongs to the dynamic estimator's state, so the stage hands it over instead of
+subtracting it for good: `update` returns a `CalibratedBatch` whose ``gyro_seed`` (once, after a
+start or `rearm_gyro_seed`) the pipeline passes to the estimator's ``set_gyro_bias``; from then on
+the stage subtracts only the change its temperature model predicts (`gatewayd.calibration.seed`).
+The at-rest estimator keeps learning whenever the device is still and writes to the store (every
 ``gyro.save_interval_s`` of sensor time), so the next start seeds from it. The stage also runs the
 procedures that find the parameters from the same stream: runtime calibration (2-axis circle or
 3-axis ellipsoid, started by the `calibration_start` command) and the gyro bias at rest.
@@ -35,7 +32,6 @@ import numpy as np
 
 from gatewayd.calibration import store
 from gatewayd.calibration.ellipsoid import Ellipsoid3D
-from gatewayd.calibration.gyro import GyroBias
 from gatewayd.calibration.mounting import is_identity, mounting_matrix
 from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers of the stage's record)
     _IDENTITY,
@@ -44,16 +40,18 @@ from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers
     MATRIX_DIAGONAL_RANGE,
     MATRIX_OFF_DIAGONAL_MAX,
     CalibrationSettings,
+    mat33,
     validate,
+    vec3,
 )
 from gatewayd.calibration.runtime2d import FitResult, Runtime2D
+from gatewayd.calibration.seed import CalibratedBatch, GyroSeed, GyroSeeding
 from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, GyroCalibration, SensorIdentity
 from gatewayd.calibration.windows import Windower, accel_noise_sigma_g
-from gatewayd.estimators.an5551 import noise_rms_g
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.sensors.base import SampleBatch, SensorInfo
-from gatewayd.sensors.datasheet import gyro_noise_density_dps
+from gatewayd.sensors.datasheet import has_gyro
 
 if TYPE_CHECKING:
     from gatewayd.config.schema import Config
@@ -61,9 +59,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("gatewayd.calibration")
 
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
-# Least uncertainty handed to the EKF with a seed: a stored bias is from another day (turn-on
-# repeatability, ageing) and a learnt model is a line through bins, so never trust it below this.
-GYRO_SEED_SIGMA_MIN_DPS = 0.005
 _REFUSALS: dict[str, str] = {}  # store path -> the refusal already logged (log it once)
 
 
@@ -113,15 +108,10 @@ class CalibrationStage:
         self._runtime_t0: float | None = None
         self._runtime_t: float = 0.0
         self._windower: Any = None
-        self._gyro: Any = None
-        self._gyro_windower: Any = None
-        self._gyro_last_save_t: float | None = None  # sensor time of the last store write
-        self._gyro_dirty = False  # still windows since the last store write
-        # for DynamicTilt.set_gyro_bias (machine frame, dps; sigma dps); the pipeline takes it
-        self.gyro_seed: tuple[tuple[float, float, float], float] | None = None
-        self._seed_armed = True  # the next batch with gyro data makes a seed
-        self._seed_bias: np.ndarray | None = None  # sensor frame, what the seed carries
-        self._seed_temp = math.nan
+        self._gyro: GyroSeeding | None = None
+        # the seed of the latest batch (also in its CalibratedBatch.gyro_seed): kept while the
+        # pipeline still reads it here and sets it to None
+        self.gyro_seed: GyroSeed | None = None
         self._mount = np.eye(3)
         self._mount_identity = True
         self._temp_comp = self.config.temperature_compensation
@@ -147,14 +137,9 @@ class CalibrationStage:
         self._mount_identity = is_identity(m)
 
     def _setup_gyro(self) -> None:
-        if self.info is None or not self.info.has_gyro or not self.config.gyro.enabled:
+        if self.info is None or not has_gyro(self.info.chip) or not self.config.gyro.enabled:
             return
-
-        bw = self.info.bandwidth_hz
-        # the at-rest uncertainty: gyro noise density (parameter file) at the bandwidth, AN5551 eq. 13
-        noise = noise_rms_g(gyro_noise_density_dps(self.info.chip), bw)  # same law, in dps
-        self._gyro = GyroBias(self.config.gyro, noise_dps=noise)
-        self._gyro_windower = Windower(round(self.config.gyro.window_s * self.info.odr_hz))
+        self._gyro = GyroSeeding(self.config.gyro, self.info)
 
     def load_store(self) -> None:
         """Apply the stored record; a record that cannot be used is logged and marks results invalid."""
@@ -202,7 +187,7 @@ class CalibrationStage:
             self.state = "calibrated" if rec.method != "none" else "uncalibrated"
             if self._gyro is not None and rec.gyro is not None:
                 g = rec.gyro
-                self._gyro.set_prior(
+                self._gyro.bias.set_prior(
                     np.asarray(g.bias_dps),
                     g.reference_temp_c,
                     np.asarray(g.tempco_dps_per_c),
@@ -292,7 +277,7 @@ class CalibrationStage:
             self.state = "uncalibrated"
             self.last_message = "calibration reset"
             if self._gyro is not None:
-                self._setup_gyro()
+                self._gyro.reset_learning()
             removed = store.remove(self.state_dir) if self.state_dir is not None else False
             if self.state_dir is not None:
                 _REFUSALS.pop(str(store.store_path(self.state_dir)), None)
@@ -328,13 +313,14 @@ class CalibrationStage:
             quality=fit.quality,
             residual_mg=fit.residual_mg,
             accel=AccelCalibration(
-                bias_g=_t3(fit.bias_g),
-                matrix=_t33(fit.matrix),
+                bias_g=vec3(fit.bias_g),
+                matrix=mat33(fit.matrix),
                 reference_temp_c=t0,
-                bias_tempco_g_per_c=_t3(fit.bias_tempco_g_per_c),
-                sensitivity_tempco_per_c=_t3(fit.sensitivity_tempco_per_c),
+                bias_tempco_g_per_c=vec3(fit.bias_tempco_g_per_c),
+                sensitivity_tempco_per_c=vec3(fit.sensitivity_tempco_per_c),
             ),
-            gyro=self._gyro_record() or prev_gyro or (GyroCalibration() if self.info.has_gyro else None),
+            gyro=self._gyro_record() or prev_gyro
+            or (GyroCalibration() if has_gyro(self.info.chip) else None),
             notes={"points": fit.points, "coverage": fit.coverage_deg},
         )
         self.apply_record(rec, save=True)
@@ -396,22 +382,30 @@ class CalibrationStage:
                 "residual_mg": fit.residual_mg,
             }
         if self._gyro is not None:
-            b = self._gyro.bias_at(self._gyro.temperature_c)
+            gb = self._gyro.bias
+            b = gb.bias_at(gb.temperature_c)
             out["gyro_bias_dps"] = None if b is None else [round(float(v), 5) for v in b]
-            out["gyro_at_rest"] = self._gyro.at_rest
+            out["gyro_at_rest"] = gb.at_rest
         return out
 
-    def update(self, batch: SampleBatch) -> SampleBatch:
-        """The corrected batch (the same object when the correction is the identity)."""
+    def update(self, batch: SampleBatch) -> CalibratedBatch:
+        """The corrected batch, with the gyro seed when this batch made one (see `CalibratedBatch`).
+
+        The arrays are the input's own when the correction is the identity.
+        """
+        self.gyro_seed = None
         if len(batch) == 0:
-            return batch
+            return _calibrated(batch, None)
         with self._lock:
             if self._runtime is not None:
                 self._feed_runtime(batch)
-            gbias = self._feed_gyro(batch) if self._gyro is not None else None
+            gbias, seed = (None, None) if self._gyro is None else self._gyro.feed(batch, self._mount)
+            if self._gyro is not None and batch.gyro_dps is not None:
+                self._maybe_save_gyro(float(batch.t[-1]))
+            self.gyro_seed = seed
             if self._identity and self._mount_identity and gbias is None:
-                return batch
-            return self._correct(batch, gbias)
+                return _calibrated(batch, seed)
+            return _calibrated(self._correct(batch, gbias), seed)
 
     def _correct(self, batch: SampleBatch, gbias: np.ndarray | None) -> SampleBatch:
         a = np.asarray(batch.accel_g, dtype=float)
@@ -458,67 +452,22 @@ class CalibrationStage:
         if done_good or self._runtime_t >= rs.collection_s:
             self._finish("finished" if done_good else "timed out")
 
-    def _feed_gyro(self, batch: SampleBatch) -> np.ndarray | None:
-        """Learn at rest; returns what to subtract from this batch's gyro (sensor frame), None for nothing."""
-        if batch.gyro_dps is None:
-            return None
-        g = self._gyro
-        temp = batch.temperature_c
-        for w in self._gyro_windower.feed(
-            batch.t, np.asarray(batch.accel_g, float), np.asarray(batch.gyro_dps, float), temp
-        ):
-            if g.update(w, w.n / self.info.odr_hz if self.info else 0.5):
-                self._gyro_dirty = True
-        if self._seed_armed:
-            self._seed_armed = False
-            b = g.bias_at(temp)
-            if b is not None:  # the stored bias / learnt model at this temperature
-                self._seed_bias, self._seed_temp = b, temp
-                sigma = max(float(g.sigma_dps), GYRO_SEED_SIGMA_MIN_DPS)
-                self.gyro_seed = (_t3(self._mount @ b), sigma)
-        self._maybe_save_gyro(float(batch.t[-1]))
-        if self._seed_bias is None:
-            return None
-        if self.gyro_seed is not None:  # not taken by the estimator yet: correct this batch here
-            return self._seed_bias
-        return g.model_delta(self._seed_temp, temp)
-
     def rearm_gyro_seed(self) -> None:
         """The estimator was reset (sensor re-open): hand it the bias again at the next batch."""
         with self._lock:
-            self._seed_armed = True
-            self._seed_bias = None
+            if self._gyro is not None:
+                self._gyro.rearm()
             self.gyro_seed = None
 
     def _maybe_save_gyro(self, t_now: float) -> None:
         si = self.config.gyro.save_interval_s
         if si <= 0 or not self.state_dir or self.invalid_reason:
             return  # an invalid store is not overwritten behind the operator's back
-        if self._gyro_last_save_t is None:
-            self._gyro_last_save_t = t_now
-        if self._gyro_dirty and t_now - self._gyro_last_save_t >= si:
-            self._gyro_last_save_t = t_now
-            self._gyro_dirty = False
+        if self._gyro is not None and self._gyro.save_due(t_now, si):
             self._save_gyro()
 
-    def _gyro_record(self) -> Any:
-
-        g = self._gyro
-        if g is None or g.weight_s <= 0:
-            return None
-        model = g.model()
-        if model is not None:
-            b0, t0, k = model
-        else:
-            t0 = g.temperature_c if math.isfinite(g.temperature_c) else 25.0
-            b0, k = g.bias, np.zeros(3)
-        return GyroCalibration(
-            bias_dps=_t3(b0),
-            reference_temp_c=float(t0),
-            tempco_dps_per_c=_t3(k),
-            sigma_dps=float(max(g.sigma_dps, 1e-4)),
-            table=g.table_rows(),
-        )
+    def _gyro_record(self) -> GyroCalibration | None:
+        return None if self._gyro is None else self._gyro.record()
 
     def _save_gyro(self) -> None:
 
@@ -533,11 +482,6 @@ class CalibrationStage:
             log.warning("cannot save the learnt gyro bias to %s: %s", self.state_dir, exc)
 
 
-def _t3(v: Any) -> tuple[float, float, float]:
-    a = np.asarray(v, dtype=float).reshape(3)
-    return (float(a[0]), float(a[1]), float(a[2]))
-
-
-def _t33(m: Any) -> tuple[tuple[float, float, float], ...]:
-    a = np.asarray(m, dtype=float).reshape(3, 3)
-    return tuple(_t3(r) for r in a)
+def _calibrated(batch: SampleBatch, seed: GyroSeed | None) -> CalibratedBatch:
+    fields = {f.name: getattr(batch, f.name) for f in dataclasses.fields(SampleBatch)}
+    return CalibratedBatch(**fields, gyro_seed=seed)

@@ -44,7 +44,6 @@ from gatewayd.sensors.datasheet import (  # noqa: F401  (re-exported: the file r
 from gatewayd.sensors.registers import CHIPS
 
 NOISE_BANDWIDTH_FACTOR = 1.6  # AN5551 eq. 13: RMS noise = density * sqrt(1.6 * BW)
-HAS_GYRO = {chip: has_gyro(chip) for chip in CHIPS}  # derived from the register table (datasheet.py)
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
@@ -195,7 +194,7 @@ class ErrorModel:
 
     @property
     def has_gyro(self) -> bool:
-        return HAS_GYRO[self.chip]
+        return has_gyro(self.chip)
 
     def replace(self, **overrides: Any) -> ErrorModel:
         """A copy with fields overridden by keyword: ``accel_<field>=...`` or ``gyro_<field>=...``."""
@@ -261,7 +260,7 @@ class ErrorModel:
             reference_temp_c=SENSOR_FILES[chip].reference_temperature_c,
         )
         gyr = GyroErrors()
-        if HAS_GYRO[chip]:
+        if has_gyro(chip):
             gyr = GyroErrors(
                 noise_density_mdps=_typ(chip, "gyro.noise_density_mdps"),
                 bias_dps=draw("gyro.bias_dps"),
