@@ -19,9 +19,10 @@ from zenoh_procs import daemon_toml, free_port, open_session, start_daemon
 
 from gatewayd.config.load import ConfigError, loads_config
 from gatewayd.estimators.result import ResultFlag, TiltResult
-from gatewayd.outputs import zenoh_codec as codec
-from gatewayd.outputs.zenoh_out import ZenohOutput, session_config
-from gatewayd.outputs.zenoh_settings import ZenohSettings
+from gatewayd.outputs.zenoh import codec
+from gatewayd.outputs.zenoh.output import ZenohOutput
+from gatewayd.outputs.zenoh.session import session_config
+from gatewayd.outputs.zenoh.settings import ZenohSettings
 
 # --- the noise bound (same model as tests/test_daemon.py) ----------------------------------------
 # IIS2ICLX noise ~95 µg RMS at ODR 50 Hz (AN5551), white, so it scales with sqrt(ODR/2 / 25 Hz); the

@@ -14,7 +14,7 @@ from typing import Any
 import zenoh
 from zenoh_procs import Proc, daemon_toml, free_port, open_session, start_router
 
-from gatewayd.outputs import zenoh_codec as codec
+from gatewayd.outputs.zenoh import codec
 
 RATE_HZ = 20.0  # tilt results per sensor second of every daemon here (emulator in real time)
 

@@ -2,9 +2,8 @@
 
 Run as a script it is one of the separate processes the tests start:
 
-- ``python tests/zenoh_procs.py daemon CONFIG`` runs `gatewayd run --config CONFIG`, first
-  registering a stand-in ``zero_set`` command if the calibration stage has not registered the real
-  one yet (same contract: the current slopes read 0 on that axis afterwards);
+- ``python tests/zenoh_procs.py daemon CONFIG`` runs `gatewayd run --config CONFIG` (the named
+  commands, zero_set included, are registered by `gatewayd.commands`);
 - ``python tests/zenoh_procs.py router PORT`` runs a zenoh router on tcp/127.0.0.1:PORT until killed
   or until its stdin closes.
 
@@ -13,7 +12,6 @@ Every session here has multicast scouting and gossip off and explicit tcp/127.0.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -141,31 +139,6 @@ def start_router(port: int, log: Path) -> Proc:
 # --- the child side ------------------------------------------------------------------------------
 
 
-def _register_standin_zero_set() -> None:
-    """Until the calibration stage registers zero_set: offset_new = offset - current slope, per axis."""
-    from gatewayd.commands import COMMANDS, Arg, CommandError, CommandErrorKind, CommandSpec, register_command
-
-    if "zero_set" in COMMANDS:
-        return
-
-    async def zero_set(gw: Any, args: Mapping[str, Any]) -> Mapping[str, Any]:
-        r = gw.status().last_result
-        if r is None or not r.valid:
-            raise CommandError(CommandErrorKind.DENIED, "zero_set: no valid result to zero on")
-        axes = ("longitudinal", "lateral") if args["axis"] == "both" else (args["axis"],)
-        slope = gw.config().slope
-        changes = {}
-        for axis in axes:
-            current = r.slope_long_deg if axis == "longitudinal" else r.slope_lat_deg
-            changes[f"slope.{axis}.offset_deg"] = getattr(slope, axis).offset_deg - current
-        await gw.set_config(changes, source="zero_set")
-        return changes
-
-    register_command(CommandSpec("zero_set", "the current slope reads 0 on that axis (test stand-in)",
-                                 (Arg("axis", str, "axis", choices=("both", "longitudinal", "lateral")),),
-                                 zero_set))
-
-
 def _router(port: int) -> None:
     import threading
 
@@ -183,9 +156,6 @@ def main() -> None:
     if what == "router":
         _router(int(sys.argv[2]))
     elif what == "daemon":
-        with contextlib.suppress(ImportError):  # the real commands, once the calibration stage has them
-            import gatewayd.calibration.commands  # noqa: F401
-        _register_standin_zero_set()
         from gatewayd.cli import main as cli_main
 
         sys.exit(cli_main(["run", "--config", sys.argv[2]]))

@@ -14,15 +14,31 @@ from gatewayd.commands.layer import (
     CommandSpec,
     DaemonHost,
     Gateway,
-    GatewayStatus,
     Handler,
     firmware_version,
     load_saved_parameters,
     register_command,
 )
 
+# Compatibility for `from gatewayd.commands import GatewayStatus` (tests/test_modbus_map.py): the
+# record lives with the Snapshot in gatewayd.outputs.snapshot. Remove once no importer is left.
+from gatewayd.outputs.snapshot import GatewayStatus
+
 __all__ = [
-    "COMMANDS", "PARAMETERS_FILE", "Arg", "CommandError", "CommandErrorKind", "CommandLayer", "CommandSpec",
-    "DaemonHost", "Gateway", "GatewayStatus", "Handler", "calibration", "firmware_version",
-    "load_saved_parameters", "profiles", "register_command",
+    "COMMANDS",
+    "PARAMETERS_FILE",
+    "Arg",
+    "CommandError",
+    "CommandErrorKind",
+    "CommandLayer",
+    "CommandSpec",
+    "DaemonHost",
+    "Gateway",
+    "GatewayStatus",
+    "Handler",
+    "calibration",
+    "firmware_version",
+    "load_saved_parameters",
+    "profiles",
+    "register_command",
 ]

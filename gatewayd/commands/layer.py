@@ -33,11 +33,11 @@ from typing import TYPE_CHECKING, Any, Protocol
 from gatewayd import __version__
 from gatewayd.config.load import ConfigError, apply_overrides, dumps_toml
 from gatewayd.config.schema import Config
-from gatewayd.outputs.snapshot import GatewayStatus  # re-exported: defined with the Snapshot it rides in
 from gatewayd.persist import atomic_write_text
 
 if TYPE_CHECKING:
     from gatewayd.calibration.stage import CalibrationStage
+    from gatewayd.outputs.snapshot import GatewayStatus
     from gatewayd.profiles.stage import ProfileStage
 
 log = logging.getLogger("gatewayd.commands")

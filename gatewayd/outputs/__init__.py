@@ -19,10 +19,10 @@ from gatewayd.outputs.base import GatewayStatus, Output, OutputHealth, Snapshot
 
 REGISTRY: dict[str, str] = {
     "jsonlines": "gatewayd.outputs.jsonlines:JsonLinesOutput",
-    "zenoh": "gatewayd.outputs.zenoh_out:ZenohOutput",
+    "zenoh": "gatewayd.outputs.zenoh.output:ZenohOutput",
     "modbus": "gatewayd.outputs.modbus.server:ModbusOutput",
     "canopen": "gatewayd.outputs.canopen.node:CanOpenOutput",
-    "j1939": "gatewayd.outputs.j1939:J1939Output",
+    "j1939": "gatewayd.outputs.j1939.node:J1939Output",
     "web": "gatewayd.outputs.web.server:WebOutput",
 }
 

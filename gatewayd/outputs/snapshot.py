@@ -1,4 +1,8 @@
-"""What the daemon pushes to every output: one `Snapshot` (the newest result and the status with it).
+"""The daemon's status record and what it pushes to every output: one `Snapshot` (the newest result
+and the status with it).
+
+A leaf module (it imports only the result record), so the config collector, the command layer and
+every output can use it without an import circle; the runtime computes the status.
 
 Outputs never ask the daemon for its status on their own clocks: the daemon computes one
 `GatewayStatus` per push (per FIFO batch, or per fault/stale event) and every output gets the same

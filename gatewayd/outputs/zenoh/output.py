@@ -23,29 +23,27 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import queue
 import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
 from gatewayd import __version__
-from gatewayd.config.load import config_to_dict
 from gatewayd.estimators.result import ANGLE_FIELDS, TiltResult
-from gatewayd.outputs import zenoh_codec as codec
 from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
-from gatewayd.outputs.zenoh_settings import ZenohSettings, expand_key
+from gatewayd.outputs.zenoh import codec
+from gatewayd.outputs.zenoh.queries import QueryAnswers
+from gatewayd.outputs.zenoh.session import Live, close_live, in_daemon_thread, session_config
+from gatewayd.outputs.zenoh.settings import ZenohSettings, expand_key
 
 log = logging.getLogger("gatewayd.outputs.zenoh")
 
 WATCH_S = 0.25  # wall s between checks of the status snapshot for changes (calibration state, faults)
 OPEN_WAIT_S = 2.0  # wall s start() waits for the first open attempt (later attempts go on in the background)
-QUERY_TIMEOUT_S = 5.0  # wall s a query may wait for the loop (a command, a status snapshot)
 DRAIN_S = 1.0  # wall s stop() waits for queries being answered (a reply goes out before we close)
 DEADBAND_FIELDS = (*ANGLE_FIELDS, "slope_long_deg", "slope_lat_deg")
 
@@ -57,49 +55,7 @@ _PRIORITY = {
 }
 
 
-class ZenohConfigError(ValueError):
-    """The zenoh session config cannot be built (config_file unreadable or invalid, a bad key)."""
-
-
-def session_config(s: ZenohSettings) -> zenoh.Config:
-    """The zenoh config: ``config_file`` (if any), then this table's keys on top (always explicit).
-
-    Multicast scouting and gossip are written either way, so zenoh's defaults (multicast on, listen
-    on all interfaces) never apply by accident.
-    """
-    try:
-        c = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
-    except Exception as exc:  # zenoh.ZError: unreadable or invalid JSON5
-        raise ZenohConfigError(f"outputs.zenoh.config_file = {s.config_file!r}: {exc}") from None
-    items = (
-        ("mode", json.dumps(s.mode)),
-        ("listen/endpoints", json.dumps(list(s.listen))),
-        ("connect/endpoints", json.dumps(list(s.connect))),
-        ("scouting/multicast/enabled", json.dumps(s.multicast_scouting)),
-        ("scouting/gossip/enabled", json.dumps(s.gossip)),
-        ("timestamping/enabled", json.dumps(s.timestamps)),
-    )
-    for key, value in items:
-        try:
-            c.insert_json5(key, value)
-        except Exception as exc:
-            raise ZenohConfigError(f"outputs.zenoh: zenoh refused {key} = {value}: {exc}") from None
-    return c
-
-
-class _Live:
-    """Everything declared on one open session (swapped in and out as a whole)."""
-
-    def __init__(self, session: zenoh.Session, tilt: zenoh.Publisher, status: zenoh.Publisher,
-                 calibration: zenoh.Publisher, handles: list[Any]) -> None:
-        self.session = session
-        self.tilt = tilt
-        self.status = status
-        self.calibration = calibration
-        self.handles = handles  # token, queryables: undeclared before the session closes
-
-
-class ZenohOutput(Output):
+class ZenohOutput(QueryAnswers, Output):
     """Publishes results on ``<prefix>/tilt``; see the module docstring for threads and keys."""
 
     name = "zenoh"
@@ -109,7 +65,7 @@ class ZenohOutput(Output):
         self.settings = settings
         self.prefix = ""
         self.alive_key = ""
-        self._live: _Live | None = None
+        self._live: Live | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = threading.Event()
         self._opened = threading.Event()  # the first open attempt finished (either way)
@@ -180,7 +136,7 @@ class ZenohOutput(Output):
         self._stopping.set()
         # in a daemon thread: queries being answered may need the loop, and a hung close must not
         # hold up the exit (the runner gives stop() 2 s)
-        await _in_daemon_thread(self._teardown)
+        await in_daemon_thread(self._teardown)
 
     def _teardown(self) -> None:
         deadline = time.monotonic() + DRAIN_S
@@ -194,7 +150,7 @@ class ZenohOutput(Output):
             self._sends.put_nowait(("", b""))
         live, self._live = self._live, None
         if live is not None:
-            _close_live(live)
+            close_live(live)
 
     # --- connector ---------------------------------------------------------------------------------
 
@@ -214,7 +170,7 @@ class ZenohOutput(Output):
                 self._stopping.wait(self.settings.reconnect_s)
                 continue
             if self._stopping.is_set():
-                _close_live(live)
+                close_live(live)
                 return
             self._live = live
             self._open_error = ""
@@ -230,7 +186,7 @@ class ZenohOutput(Output):
                     self._loop.call_soon_threadsafe(self._wake.set)  # first status at once
             return
 
-    def _open(self, config: zenoh.Config) -> _Live:
+    def _open(self, config: zenoh.Config) -> Live:
         s = self.settings
         session = zenoh.open(config)
         try:
@@ -264,9 +220,7 @@ class ZenohOutput(Output):
             with contextlib.suppress(Exception):
                 session.close()
             raise
-        live = _Live(session, tilt, status, calibration, handles)
-        live.alarm = alarm  # type: ignore[attr-defined]
-        return live
+        return Live(session, tilt, status, calibration, alarm, handles)
 
     # --- tilt (event loop) -------------------------------------------------------------------------
 
@@ -295,7 +249,7 @@ class ZenohOutput(Output):
         self._last_sent = result
         self.tilt_published += 1
 
-    def _publish_alarm(self, live: _Live, result: TiltResult) -> None:
+    def _publish_alarm(self, live: Live, result: TiltResult) -> None:
         """``<prefix>/alarm``: the ProfileReport as JSON on every change of an alarm state (levels, latch,
         fault, level reached, tracker mode) and at least every status_interval_s of sensor time."""
         from gatewayd.profiles.stage import change_signature
@@ -307,7 +261,7 @@ class ZenohOutput(Output):
             return
         body = codec.dumps(p.as_dict())
         try:
-            live.alarm.put(body)  # type: ignore[attr-defined]
+            live.alarm.put(body)
         except Exception as exc:
             self._set_error(f"alarm put failed: {exc}")
             return
@@ -425,104 +379,6 @@ class ZenohOutput(Output):
             except Exception as exc:
                 self._set_error(f"{which} put failed: {exc}")
 
-    # --- queries (query thread) ------------------------------------------------------------------------
-
-    def _query_worker(self) -> None:
-        while True:
-            q = self._queries.get()
-            if q is None:
-                return
-            with self._inflight_lock:
-                self._inflight += 1
-            try:
-                self._answer(q)
-            except Exception as exc:  # a reply to a vanished querier, a bug: logged, the worker goes on
-                log.debug("zenoh query %s: %r", q.key_expr, exc)
-            finally:
-                with self._inflight_lock:
-                    self._inflight -= 1
-                with contextlib.suppress(Exception):
-                    q.drop()  # final: the querier's get() completes now
-
-    def _answer(self, q: zenoh.Query) -> None:
-        self.queries += 1
-        key = str(q.key_expr)
-        if self._stopping.is_set() or self.gateway is None:
-            _reply_err(q, "FAILED", "gateway is stopping")
-            return
-        leaf = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
-        if leaf == "status":
-            self._reply_on_loop(q, self._status_coro())
-        elif leaf == "config":
-            self._reply_on_loop(q, self._config_coro())
-        elif leaf == "calibration":
-            self._reply_on_loop(q, self._calibration_coro())
-        elif leaf == "alarm":
-            body = self._alarm_json
-            if body is None:
-                _reply_err(q, "UNKNOWN", "no alarm report: no [profiles] alarm or profile is enabled")
-            else:
-                q.reply(q.key_expr, body, encoding=zenoh.Encoding(codec.JSON_ENCODING))
-        elif leaf.startswith("cmd/"):
-            self._command(q, leaf[4:])
-        else:
-            _reply_err(q, "UNKNOWN", f"no such key {key!r}")
-
-    def _reply_on_loop(self, q: zenoh.Query, coro: Any) -> None:
-        assert self.gateway is not None
-        try:
-            payload = self.gateway.call_threadsafe(coro, QUERY_TIMEOUT_S)
-        except Exception as exc:
-            _reply_err(q, "FAILED", f"{exc!r}")
-            return
-        q.reply(q.key_expr, payload, encoding=zenoh.Encoding(codec.JSON_ENCODING))
-
-    async def _status_coro(self) -> bytes:
-        return codec.dumps(self.status_dict())
-
-    async def _config_coro(self) -> bytes:
-        assert self.gateway is not None
-        return codec.dumps(config_to_dict(self.gateway.config()))
-
-    async def _calibration_coro(self) -> bytes:
-        return codec.dumps(self._status().calibration)
-
-    def _command(self, q: zenoh.Query, name: str) -> None:
-        from gatewayd.commands import COMMANDS, CommandError
-
-        gw = self.gateway
-        assert gw is not None
-        spec = COMMANDS.get(name)
-        if spec is None or "/" in name or "*" in name:
-            self.commands_refused += 1
-            known = ", ".join(sorted(COMMANDS)) or "none"
-            _reply_err(q, "UNKNOWN", f"unknown command {name!r}; known: {known}")
-            return
-        if spec.writes and not self.settings.commands:
-            self.commands_refused += 1
-            _reply_err(q, "DENIED", f"command {name}: zenoh commands are disabled "
-                       "(outputs.zenoh.commands = false)")
-            return
-        try:
-            args = _query_args(q, spec)
-        except ValueError as exc:
-            self.commands_refused += 1
-            _reply_err(q, "INVALID_VALUE", f"command {name}: {exc}")
-            return
-        try:
-            result = gw.call_threadsafe(gw.command(name, args, source=f"zenoh {q.key_expr}"), QUERY_TIMEOUT_S)
-        except CommandError as exc:
-            self.commands_refused += 1
-            _reply_err(q, exc.kind.name, str(exc), exc.problems)
-            return
-        except Exception as exc:  # TimeoutError (loop busy), a handler bug
-            self.commands_refused += 1
-            _reply_err(q, "FAILED", f"command {name}: {exc!r}")
-            return
-        self.commands_run += 1
-        body = {"ok": True, "command": name, "args": args, "result": dict(result or {})}
-        q.reply(q.key_expr, codec.dumps(body), encoding=zenoh.Encoding(codec.JSON_ENCODING))
-
     # --- health ------------------------------------------------------------------------------------
 
     def _set_error(self, message: str) -> None:
@@ -534,69 +390,3 @@ class ZenohOutput(Output):
         h.last_error = message
 
 
-def _query_args(q: zenoh.Query, spec: Any) -> dict[str, Any]:
-    """A JSON object payload, else selector parameters (strings converted by the argument's type)."""
-    payload = q.payload
-    raw = payload.to_bytes() if payload is not None else b""
-    if raw.strip():
-        try:
-            args = json.loads(raw)
-        except ValueError as exc:
-            raise ValueError(f"payload is not JSON: {exc}") from None
-        if not isinstance(args, dict):
-            raise ValueError(f"payload must be a JSON object of arguments, got {type(args).__name__}")
-        return args
-    out: dict[str, Any] = {}
-    types = {a.name: a.type for a in spec.args}
-    for k, v in dict(q.parameters).items():
-        tp = types.get(k)
-        if tp is bool:
-            if v.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(f"argument {k} = {v!r}: expected true or false")
-            out[k] = v.lower() in ("true", "1")
-        elif tp in (int, float):
-            try:
-                out[k] = tp(v)
-            except ValueError:
-                raise ValueError(f"argument {k} = {v!r}: expected {tp.__name__}") from None
-        else:
-            out[k] = v  # str, or unknown: bind_args names it
-    return out
-
-
-def _reply_err(q: zenoh.Query, kind: str, message: str, problems: tuple[str, ...] = ()) -> None:
-    body = {"ok": False, "error": kind, "message": message, "problems": list(problems)}
-    q.reply_err(codec.dumps(body), encoding=zenoh.Encoding(codec.JSON_ENCODING))
-
-
-def _close_live(live: _Live) -> None:
-    for h in live.handles:
-        with contextlib.suppress(Exception):
-            h.undeclare()
-    for p in (live.tilt, live.status, live.calibration, getattr(live, "alarm", None)):
-        with contextlib.suppress(Exception):
-            p.undeclare()
-    with contextlib.suppress(Exception):
-        live.session.close()
-
-
-async def _in_daemon_thread(fn: Callable[[], None]) -> None:
-    """Run ``fn`` on a daemon thread and await it (not an executor: exit must not wait for a hung close)."""
-    loop = asyncio.get_running_loop()
-    done: asyncio.Future[None] = loop.create_future()
-
-    def settle() -> None:
-        if not done.done():
-            done.set_result(None)
-
-    def work() -> None:
-        try:
-            fn()
-        except Exception as exc:
-            log.debug("zenoh teardown: %r", exc)
-        finally:
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(settle)
-
-    threading.Thread(target=work, name="zenoh-teardown", daemon=True).start()
-    await done

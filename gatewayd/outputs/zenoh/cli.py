@@ -44,8 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _open(args: argparse.Namespace) -> Any:
     import zenoh
 
-    from gatewayd.outputs.zenoh_out import session_config
-    from gatewayd.outputs.zenoh_settings import ZenohSettings
+    from gatewayd.outputs.zenoh.session import session_config
+    from gatewayd.outputs.zenoh.settings import ZenohSettings
 
     settings = ZenohSettings(mode=args.mode, listen=(), connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
                              multicast_scouting=args.multicast_scouting, config_file=args.config_file,
@@ -54,7 +54,7 @@ def _open(args: argparse.Namespace) -> Any:
 
 
 def _decode(payload: bytes) -> Any:
-    from gatewayd.outputs.zenoh_codec import decode_tilt
+    from gatewayd.outputs.zenoh.codec import decode_tilt
 
     try:
         return decode_tilt(payload)

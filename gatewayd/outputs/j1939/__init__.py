@@ -1,0 +1,31 @@
+"""SAE J1939 slope sensor node: SSI2 (PGN 61481) and SSI (PGN 61459), with address claiming.
+
+The messages are defined once in `MESSAGES`: the encoder packs frames from it and `dbc_text`
+writes docs/gatewayd-j1939.dbc from it (a test decodes our frames with cantools and that file).
+
+- Angles: the slope axes every output reports (``slope_long_deg`` as pitch, ``slope_lat_deg`` as
+  roll; set ``[slope] source = "pitch_roll"`` for Euler pitch/roll, as the SICK/Axiomatic devices).
+- Figure of merit (SPN 4979/4981, 3323/3324): 00 fully functional when the result is valid, 01
+  degraded when valid but disturbed (NOT_AT_REST, EXTERNAL_ACCEL, CALIBRATING), 10 error when
+  invalid (the angle then carries the J1939 error indicator 0xFE0000 / 0xFE00).
+- Compensation (SPN 4978/4980, 3326): 01 "on" in dynamic mode (gyro fusion compensates
+  accelerations), 00 "off" in static mode: the common J1939 2-bit coding (sources disagree, see
+  docs/canopen.md).
+- Latency (SPN 4982/3327): time the result waited in this output before the frame, 0.5 ms/bit.
+- Address claim (J1939-81): NAME with the arbitrary-address-capable bit; on a lost contention the
+  node takes the next free address in ``[address_min, address_max]`` or, if not capable, sends
+  "cannot claim" (source address 254) and goes silent. It answers requests for PGN 60928.
+
+Why no J1939 library: ``can-j1939`` 2.0.12 (2022) opens its own bus and Notifier, which cannot share
+the wire with the CANopen node (python-can allows one Notifier per bus); address claiming and two
+broadcast PGNs are a page of code.
+
+Modules: `settings` (``[outputs.j1939]`` and its rules), `messages` (the table, encoders, DBC),
+`node` (address claim, periodic frames, the `Output`). Importing the package does not import
+python-can; `node` does (through the shared bus).
+"""
+
+from gatewayd.outputs.j1939.messages import MESSAGES, dbc_text, encode_ssi, encode_ssi2, make_name
+from gatewayd.outputs.j1939.settings import J1939Settings, rules
+
+__all__ = ["MESSAGES", "J1939Settings", "dbc_text", "encode_ssi", "encode_ssi2", "make_name", "rules"]
