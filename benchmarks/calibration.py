@@ -25,9 +25,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
+import calibration_cases as cases  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
-import test_calibration_2axis as t2  # noqa: E402
-import test_calibration_3axis as t3  # noqa: E402
 from calibration_rig import rig, tumble  # noqa: E402
 
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage  # noqa: E402
@@ -41,7 +40,7 @@ def main() -> int:
     t_start = time.perf_counter()
     rows: list[dict[str, object]] = []
     curves: dict[str, np.ndarray] = {}
-    angles = np.arange(0.0, 360.0, t2.STEP_DEG)
+    angles = np.arange(0.0, 360.0, cases.STEP_DEG)
 
     def add(name: str, errs: np.ndarray, bound: float | None, curve: bool = True) -> None:
         rows.append(
@@ -55,60 +54,61 @@ def main() -> int:
         if curve:
             curves[name] = errs
 
-    pred = t2.predicted_max_error_deg()
-    add("IIS2ICLX uncalibrated", t2.circle_errors(None), pred * 1.1)
-    tb, r = tumble(t2.MODEL)
+    pred = cases.predicted_max_error_deg()
+    add("IIS2ICLX uncalibrated", cases.circle_errors(None), pred * 1.1)
+    tb, r = tumble(cases.MODEL_2AXIS)
     r.close()
     fit, _ = tb.fit()
     base = {"bias_g": tuple(fit.bias_g), "matrix": tuple(map(tuple, fit.matrix))}
-    add("IIS2ICLX 4-point tumble", t2.circle_errors(t2.stage_for(AccelCalibration(**base))), 0.02)
-    st = t2.runtime_stage()
+    add("IIS2ICLX 4-point tumble", cases.circle_errors(cases.stage_for(AccelCalibration(**base))), 0.02)
+    st = cases.runtime_stage()
     st.start_runtime()
-    rr = rig(PlaneRotation(rate_dps=1.0), t2.MODEL, seed=5)
+    rr = rig(PlaneRotation(rate_dps=1.0), cases.MODEL_2AXIS, seed=5)
     for b in rr.read(360.0):
         st.update(b)
     st.stop_runtime()
-    add("IIS2ICLX runtime (1 deg/s turn)", t2.circle_errors(st), 0.05)
+    add("IIS2ICLX runtime (1 deg/s turn)", cases.circle_errors(st), 0.05)
     sweep = TemperatureSweep(period_s=144.0)
     add(
         "IIS2ICLX tumble, -40..105 degC, no temp. comp.",
-        t2.circle_errors(t2.stage_for(AccelCalibration(**base)), sweep),
+        cases.circle_errors(cases.stage_for(AccelCalibration(**base)), sweep),
         None,
     )
     tc = TemperatureCalibration()
     for temp in (-40.0, 105.0):
         from calibration_rig import concat
 
-        rr = rig(FixedPose(0.0, 90.0).with_temperature(temp), t2.MODEL, seed=9, temperature_batch_hz=12.5)
+        rr = rig(FixedPose(0.0, 90.0).with_temperature(temp), cases.MODEL_2AXIS, seed=9,
+                 temperature_batch_hz=12.5)
         _, a, _ = concat(rr.read(10.0))
         tc.add(temp, a.mean(axis=0))
     kb, _ = tc.fit()
     add(
         "IIS2ICLX tumble + 2-point temp. comp., -40..105 degC",
-        t2.circle_errors(t2.stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep),
+        cases.circle_errors(cases.stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep),
         0.05,
     )
-    st = t2.runtime_stage(collection_s=1200.0)
+    st = cases.runtime_stage(collection_s=1200.0)
     st.start_runtime()
     plateaus = PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
-    rr = rig(PlaneRotation(rate_dps=1.0).with_temperature(plateaus), t2.MODEL, seed=5,
+    rr = rig(PlaneRotation(rate_dps=1.0).with_temperature(plateaus), cases.MODEL_2AXIS, seed=5,
              temperature_batch_hz=12.5)
     for b in rr.read(3 * 360.0):
         st.update(b)
     st.stop_runtime()
-    add("IIS2ICLX runtime, tempcos learnt (3 turns), -40..105 degC", t2.circle_errors(st, sweep), 0.05)
-    tb3, r3 = tumble(t3.MODEL)
+    add("IIS2ICLX runtime, tempcos learnt (3 turns), -40..105 degC", cases.circle_errors(st, sweep), 0.05)
+    tb3, r3 = tumble(cases.MODEL_3AXIS)
     r3.close()
     f3, _ = tb3.fit()
     s3 = CalibrationStage(
         CalibrationSettings(accel_bias_g=tuple(f3.bias_g), accel_matrix=tuple(map(tuple, f3.matrix)))
     )
-    add("ISM330DHCX uncalibrated, 24 random poses", t3.random_pose_errors(None), None, curve=False)
-    add("ISM330DHCX 6-position, 24 random poses", t3.random_pose_errors(s3), 0.05, curve=False)
-    s3r, _ = t3.runtime_run(24)
-    add("ISM330DHCX runtime ellipsoid, 24 random poses", t3.random_pose_errors(s3r), None, curve=False)
-    meas, true = t3.random_pose_ups(s3r)
-    q = t3.best_rotation(meas, true)
+    add("ISM330DHCX uncalibrated, 24 random poses", cases.random_pose_errors(None), None, curve=False)
+    add("ISM330DHCX 6-position, 24 random poses", cases.random_pose_errors(s3), 0.05, curve=False)
+    s3r, _ = cases.runtime_run(24)
+    add("ISM330DHCX runtime ellipsoid, 24 random poses", cases.random_pose_errors(s3r), None, curve=False)
+    meas, true = cases.random_pose_ups(s3r)
+    q = cases.best_rotation(meas, true)
     cos = np.sum((meas @ q.T) * true, 1) / np.linalg.norm(meas, axis=1)
     add("ISM330DHCX runtime ellipsoid, frame rotation removed", np.degrees(np.arccos(np.minimum(1.0, cos))),
         0.05, curve=False)

@@ -11,73 +11,23 @@ import math
 
 import numpy as np
 import pytest
-from calibration_rig import PINNED_2AXIS, concat, rig, tumble, wrap180
+from calibration_cases import (
+    MODEL_2AXIS,
+    circle_errors,
+    predicted_max_error_deg,
+    runtime_stage,
+    stage_for,
+)
+from calibration_rig import concat, rig, tumble
 
-from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
-from gatewayd.calibration.stage import CalibrationStage, settings_from_record
-from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, SensorIdentity
+from gatewayd.calibration.store import AccelCalibration
 from gatewayd.calibration.tumble import TumbleError
-from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.scenarios import FixedPose, PlaneRotation, PoseTrajectory
 from gatewayd.emulator.temperature import PiecewiseTemperature, TemperatureSweep
 from gatewayd.geometry import plane_matrix
 
 RATE_DPS = 1.0  # slow enough that a 0.5 s window moves gravity by 0.5 deg (std ~2.5 mg < still limit)
-MODEL = ErrorModel.ideal("iis2iclx", **PINNED_2AXIS)
-
-
-STEP_DEG, MOVE_S, DWELL_S = 5.0, 0.5, 1.5
-
-
-def circle_errors(
-    stage: CalibrationStage | None,
-    temperature: object = 25.0,
-    model: ErrorModel = MODEL,
-    period_deg: float = 360.0,
-) -> np.ndarray:
-    """Static tilt error (deg) of atan2(X, Y) (AN5551 eq. 3) at every 5 deg of a full turn.
-
-    The fixture steps the angle (0.5 s move, 1.5 s dwell) and each pose is the mean of the middle
-    1.0 s of its dwell (52 samples: 13 µg, 0.0008 deg of noise; 5 sigma over 72 poses 0.004 deg). A
-    continuous turn would add the chip's filter latency (~35 ms, 0.035 deg at 1 deg/s), which is not
-    a calibration error.
-    """
-    angles = np.arange(0.0, period_deg, STEP_DEG)
-    times, rots = [], []
-    for i, ang in enumerate(angles):
-        t0 = i * (MOVE_S + DWELL_S)
-        times += [t0 + MOVE_S, t0 + MOVE_S + DWELL_S]
-        rots += [ang, ang]
-    scn = PoseTrajectory.from_keyframes([0.0, *times], plane_matrix([0.0, *rots])).with_temperature(
-        temperature
-    )
-    r = rig(scn, model, seed=11, temperature_batch_hz=12.5)
-    batches = r.read(times[-1] + 0.5)
-    if stage is not None:
-        batches = [stage.update(b) for b in batches]
-    t, a, _ = concat(batches)
-    errs = []
-    for i, ang in enumerate(angles):
-        start = i * (MOVE_S + DWELL_S) + MOVE_S
-        sel = (t >= start + 0.25) & (t < start + 1.25)
-        x, y = a[sel, 0].mean(), a[sel, 1].mean()
-        errs.append(wrap180(math.degrees(math.atan2(x, y)) - ang))
-    return np.asarray(errs)
-
-
-def predicted_max_error_deg() -> float:
-    """AN5551 section 4: the eq. 3 angle of the reading these errors make, G (I + X) u + b, worst over
-    the circle (the note's Fig. 8 bias, Fig. 14 sensitivity and 4.4 cross-axis cases, combined)."""
-    th = np.radians(np.arange(0.0, 360.0, 0.05))
-    u = np.stack([np.sin(th), np.cos(th)])
-    x = np.array([[1.0, 0.01], [0.0, 1.0]]) @ u
-    r = np.diag([1.02, 0.98]) @ x + np.array([[0.008], [-0.008]])
-    return float(np.max(np.abs(wrap180(np.degrees(np.arctan2(r[0], r[1]) - th)))))
-
-
-def stage_for(record_accel: AccelCalibration) -> CalibrationStage:
-    rec = CalibrationRecord(SensorIdentity("iis2iclx", "emulator", 0x6A), "test", "GOOD", accel=record_accel)
-    return CalibrationStage(settings_from_record(rec))
+MODEL = MODEL_2AXIS
 
 
 def test_uncalibrated_error_matches_the_note() -> None:
@@ -103,14 +53,6 @@ def test_four_point_tumble_max_error_within_0_02_deg() -> None:
 def test_tumble_refuses_a_step_in_the_wrong_pose() -> None:
     with pytest.raises(TumbleError, match=r"180: the sensor reads 17[89].[0-9] deg away.*looks like 0"):
         tumble(MODEL, names=["0", "90", "180"], dwell_s=1.0, wrong={"180": "0"})
-
-
-def runtime_stage(frame: str = "triangular", **kw: object) -> CalibrationStage:
-    cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(frame=frame, min_collection_s=1e4, **kw))
-    r = rig(FixedPose(), MODEL)
-    stage = CalibrationStage(info=r.info, config=cfg)
-    r.close()
-    return stage
 
 
 def test_runtime_calibration_from_a_slow_turn_max_error_within_0_05_deg() -> None:

@@ -6,67 +6,23 @@ import math
 
 import numpy as np
 import pytest
-from calibration_rig import concat, rig, tumble
+from calibration_cases import (
+    MODEL_3AXIS,
+    best_rotation,
+    random_pose_errors,
+    random_pose_ups,
+    runtime_run,
+)
+from calibration_rig import rig, tumble
 
 from gatewayd.calibration.ellipsoid import Ellipsoid3D
 from gatewayd.calibration.gyro import GyroBias
-from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
 from gatewayd.calibration.windows import Windower
-from gatewayd.emulator.errors import ErrorModel
-from gatewayd.emulator.scenarios import FixedPose, PoseTrajectory, SlowSweep
+from gatewayd.emulator.scenarios import FixedPose, SlowSweep
 from gatewayd.emulator.temperature import TemperatureRamp
-from gatewayd.geometry import pose_matrix
 
-# Datasheet-typical device (a seeded draw: bias ~10 mg, sensitivity ~1 %, cross-axis, nonlinearity);
-# the pinned gyro bias makes the at-rest check exact.
-MODEL = ErrorModel.typical(
-    "ism330dhcx",
-    seed=4,
-    gyro_bias_dps=(0.35, -0.2, 0.12),
-    gyro_bias_tempco_dps_per_c=0.0,
-    gyro_bias_rw_dps_per_rt_s=0.0,
-)
-
-
-def random_pose_errors(stage: CalibrationStage | None, n: int = 24, seed: int = 2) -> np.ndarray:
-    """Tilt error (deg: angle between measured and true up) at ``n`` random orientations, 1 s means."""
-    meas, true = random_pose_ups(stage, n, seed)
-    cos = np.sum(meas * true, axis=1) / np.linalg.norm(meas, axis=1)
-    return np.degrees(np.arccos(np.minimum(1.0, cos)))
-
-
-def random_pose_ups(
-    stage: CalibrationStage | None, n: int = 24, seed: int = 2
-) -> tuple[np.ndarray, np.ndarray]:
-    """(measured 1 s mean readings, true up unit vectors), (n, 3) each, at ``n`` random orientations."""
-    rng = np.random.default_rng(seed)
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    rots = np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        1,
-    )
-    times, keys = [0.0], [rots[0]]
-    for i in range(n):
-        times += [2.0 * i + 0.5, 2.0 * i + 2.0]
-        keys += [rots[i], rots[i]]
-    scn = PoseTrajectory.from_keyframes(times, np.asarray(keys))
-    r = rig(scn, MODEL, seed=13)
-    batches = r.read(2.0 * n + 0.5)
-    if stage is not None:
-        batches = [stage.update(b) for b in batches]
-    t, a, _ = concat(batches)
-    ups = []
-    for i in range(n):
-        sel = (t >= 2.0 * i + 0.75) & (t < 2.0 * i + 1.75)
-        ups.append(a[sel].mean(axis=0))
-    return np.asarray(ups), rots[:, :, 2]
+MODEL = MODEL_3AXIS
 
 
 def test_six_position_max_tilt_error_over_random_orientations() -> None:
@@ -149,43 +105,6 @@ def test_gyro_bias_against_temperature_is_learnt() -> None:
         np.array((0.35, -0.2, 0.12)) + np.array((0.004, -0.002, 0.001)) * 15.0,
         atol=0.01,
     )
-
-
-def still_poses(n: int, seed: int, hold_s: float = 2.0, one_plane: bool = False) -> PoseTrajectory:
-    """``n`` orientations (random over the sphere, or all about one axis), each held ``hold_s``."""
-    if one_plane:
-        p, r = np.zeros(n), np.linspace(-180.0, 180.0, n, endpoint=False)
-    else:
-        u = np.random.default_rng(seed).normal(size=(n, 3))
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        p, r = np.degrees(np.arcsin(u[:, 0])), np.degrees(np.arctan2(u[:, 1], u[:, 2]))
-    times, pp, rr = [0.0], [p[0]], [r[0]]
-    for i in range(n):
-        times += [hold_s * i + 0.5, hold_s * (i + 1)]
-        pp += [p[i], p[i]]
-        rr += [r[i], r[i]]
-    return PoseTrajectory.from_keyframes(times, pose_matrix(np.array(pp), np.array(rr)))
-
-
-def runtime_run(n: int, one_plane: bool = False) -> tuple[CalibrationStage, dict[str, object]]:
-    """The stage's runtime (ellipsoid) calibration on the real driver over ``n`` still poses."""
-    r0 = rig(FixedPose(), MODEL)
-    cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(min_collection_s=1e4))
-    stage = CalibrationStage(info=r0.info, config=cfg)
-    r0.close()
-    stage.start_runtime()
-    r = rig(still_poses(n, 3, one_plane=one_plane), MODEL, seed=8)
-    for b in r.read(2.0 * n + 0.5):
-        stage.update(b)
-    r.close()
-    return stage, stage.stop_runtime()
-
-
-def best_rotation(meas: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """Kabsch: the rotation Q minimising sum |Q meas_i - true_i|^2."""
-    u, _, vt = np.linalg.svd(true.T @ meas)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
 @pytest.mark.parametrize(("n", "one_plane", "quality"), [(5, False, "UNKNOWN"), (24, True, "POOR")])
