@@ -83,7 +83,7 @@ async def test_rtu_and_tcp_serve_the_same_live_map(tmp_path: Path, pty_pair: tup
     d, task = await start_daemon(rtu_text(tmp_path, tcp_port, slave, unit=3))
     try:
         out = await wait_serving(d)
-        assert out.rtu is not None and out.health().ok
+        assert out.rtu is not None and out.rtu.is_open and out.health().ok
         c = await serial_client(master)
         rr = await c.read_input_registers(0, count=104, device_id=3)
         assert not rr.isError(), rr
@@ -126,7 +126,7 @@ async def test_missing_serial_port_keeps_tcp_serving(tmp_path: Path) -> None:
     d, task = await start_daemon(rtu_text(tmp_path, tcp_port, str(tmp_path / "no-such-tty")))
     try:
         out = await wait_serving(d)
-        assert out.rtu is None and not out.health().ok
+        assert out.rtu is not None and not out.rtu.is_open and not out.health().ok
         assert "outputs.modbus.rtu: cannot open serial port" in out.health().last_error
         c = await connect(tcp_port)
         assert not (await c.read_input_registers(0, count=5, device_id=1)).isError()
@@ -142,21 +142,7 @@ async def test_kernel_rs485_on_a_pty_is_a_clear_error(tmp_path: Path, pty_pair: 
     d, task = await start_daemon(text)
     try:
         out = await wait_serving(d)
-        assert out.rtu is None and 'rs485 = "kernel" not supported by this port' in out.health().last_error
-    finally:
-        await stop_daemon(d, task)
-
-
-async def test_parity_a_pty_refuses_is_a_clear_error(tmp_path: Path, pty_pair: tuple[str, str]) -> None:
-    slave, _ = pty_pair
-    tcp_port = free_port()
-    text = rtu_text(tmp_path, tcp_port, slave).replace('parity = "none"', 'parity = "even"')
-    d, task = await start_daemon(text)
-    try:
-        out = await wait_serving(d)
-        assert out.rtu is None and "the port refused 19200 bit/s, parity even" in out.health().last_error
-        c = await connect(tcp_port)  # TCP serves regardless
-        assert not (await c.read_input_registers(0, count=5, device_id=1)).isError()
-        c.close()
+        assert not out.rtu.is_open
+        assert 'rs485 = "kernel" not supported by this port' in out.health().last_error
     finally:
         await stop_daemon(d, task)

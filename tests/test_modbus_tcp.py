@@ -254,7 +254,7 @@ async def test_unlock_validated_write_save_and_restart(tmp_path: Path) -> None:
         await wait_serving(d)
         c = await connect(port)
         rr = await c.write_register(11, 8, device_id=1)
-        assert rr.isError() and rr.exception_code == 4  # locked
+        assert rr.isError() and rr.exception_code == 1  # locked: the server is in the wrong state
         rr = await c.write_register(0, 1234, device_id=1)
         assert rr.isError() and rr.exception_code == 3  # wrong key
         assert not (await c.write_register(0, M.UNLOCK_KEY, device_id=1)).isError()
@@ -285,7 +285,7 @@ async def test_unlock_validated_write_save_and_restart(tmp_path: Path) -> None:
         assert (await c.read_input_registers(18, count=1, device_id=1)).registers == [0]
         await asyncio.sleep(1.1)  # the 1 s window closes
         rr = await c.write_register(11, 4, device_id=1)
-        assert rr.isError() and rr.exception_code == 4 and d.config.estimator.average_samples == 16
+        assert rr.isError() and rr.exception_code == 1 and d.config.estimator.average_samples == 16
         c.close()
     finally:
         await stop_daemon(d, task)

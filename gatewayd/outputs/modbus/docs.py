@@ -146,44 +146,76 @@ def render_markdown() -> str:
         *[f"| {c} | {p.modbus_doc} |" for c, p in COMMANDS.items()],
         "",
         "A command whose function is not available in this build (e.g. calibration before the "
-        "calibration feature) gets exception 02; one refused in the current state gets 04.",
+        "calibration feature) gets exception 02; one refused in the current state gets 01; one that "
+        "failed (a save that could not write) gets 04.",
         "",
         "## Writing",
         "",
         "1. Writes are off unless `outputs.modbus.writes_enabled = true`; until then every write gets "
         "exception **01** (illegal function).",
         f"2. Write the key 0x{UNLOCK_KEY:04X} ({UNLOCK_KEY}) to holding register 0: the write window "
-        "opens for `outputs.modbus.unlock_window_s` (default 10 s; one window for the device, TCP and "
-        "RTU alike). A write while locked gets exception **04**; a wrong key gets **03** and locks.",
+        "opens for `outputs.modbus.unlock_window_s` (default 10 s) **on that TCP connection only** (or, "
+        "written over RTU, on the RTU line only). Another connection, or RTU after a TCP unlock, stays "
+        "locked; a wrong key gets **03** and locks only the connection that sent it; closing the "
+        "connection (or reopening the serial port) ends its window. A write while locked gets "
+        "exception **01**.",
         "3. Write the change (FC 06 for one register, FC 16 for several: a block is applied as one "
         "change, all or nothing; the key may be the first register of the same block). Every value is "
         "validated exactly like the config file (type, range, cross-key rules): a bad value gets "
         "exception **03** and changes nothing; an address that is not writable gets **02**. Input "
-        "register 18 holds the code of the last write.",
+        "register 18 holds the code of the last write on the same connection.",
         "4. Write command 1 (save) to make the changes persistent across restarts; command 2 "
         "(restore) returns to the config file.",
         "",
         "Changes to `outputs.modbus.*` (unit ids, RTU line settings, word order) restart the servers "
-        "after the reply is sent: TCP clients reconnect, and the write window closes.",
+        "after the reply is sent: TCP clients reconnect, and the write windows close.",
         "",
-        "Example (mbpoll, TCP; `-r` is 1-based): unlock, set a 10-sample average, save:",
+        "Example (Python, pymodbus; one connection for the unlock and the writes): unlock, set a "
+        "10-sample average, save:",
+        "",
+        "```python",
+        "from pymodbus.client import ModbusTcpClient",
+        "c = ModbusTcpClient(\"127.0.0.1\", port=5020); c.connect()",
+        f"c.write_register(0, {UNLOCK_KEY}, device_id=1)  # unlock this connection",
+        "c.write_register(11, 10, device_id=1)  # average_samples = 10",
+        "c.write_register(1, 1, device_id=1)  # command 1: save",
+        "```",
+        "",
+        "mbpoll opens a new connection per run, so its unlock does not carry to the next run; one FC 16 "
+        "block starting with the key works (`-r` is 1-based): unlock and save in one request:",
         "",
         "```sh",
-        f"mbpoll -m tcp -a 1 -p 5020 -t 4 -r 1 -1 127.0.0.1 {UNLOCK_KEY}",
-        "mbpoll -m tcp -a 1 -p 5020 -t 4 -r 12 -1 127.0.0.1 10",
-        "mbpoll -m tcp -a 1 -p 5020 -t 4 -r 2 -1 127.0.0.1 1",
+        f"mbpoll -m tcp -a 1 -p 5020 -t 4 -r 1 -1 127.0.0.1 {UNLOCK_KEY} 1",
         "```",
         "",
         "## Transports",
         "",
         "- **TCP**: `outputs.modbus.tcp` host, port (embedded default 127.0.0.1:5020; production "
         "0.0.0.0:502, see config/examples/modbus-plc.toml), unit id (default 1; 0 and 255 are "
-        "answered too, another id gets exception 0x0B). Any number of clients; a client that sends "
+        "answered too, another id gets exception 0x0B). Requests may be pipelined: several MBAP frames "
+        "sent without waiting are answered in order, each with its transaction id. A client that sends "
         "garbage or drops mid-frame loses only its own connection.",
+        "- **Connection caps**: at most `tcp.max_connections` (default 32) connections, "
+        "`tcp.max_connections_per_peer` (default 8) from one address; a connection without a request "
+        "for `tcp.idle_timeout_s` (default 60 s) is closed. Beyond the per-peer cap a new connection is "
+        "closed at once; at the total cap it replaces the connection idle the longest if that one has "
+        "been idle 2 s or more, else it is closed at once. So idle sockets cannot lock out a client that "
+        "polls.",
         "- **RTU**: `outputs.modbus.rtu` port, baud rate, parity, stop bits, unit id. A request for "
-        "another unit id (or a broadcast, id 0) gets no answer, as on a multi-drop line. RS-485 "
-        "direction control is optional (`rs485 = \"kernel\"` uses the serial driver's RS-485 mode); "
-        "leave it `off` for an auto-direction transceiver or a pty.",
+        "another unit id gets no answer, as on a multi-drop line. A **broadcast** (address 0) write "
+        "(FC 06 / 16) is executed and not answered (Modbus over Serial Line 2.1); other broadcasts are "
+        "ignored. RS-485 direction control is optional (`rs485 = \"kernel\"` uses the serial "
+        "driver's RS-485 mode); leave it `off` for an auto-direction transceiver or a pty.",
+        "- **RTU framing**: a frame ends at 3.5 character times of silence (11 bits per character; "
+        "above 19200 bit/s the fixed 1.75 ms of the spec) and is checked by its CRC-16. A stray byte "
+        "or a broken frame is dropped and the next request is answered. If a reader under load sees "
+        "two frames in one burst, they are separated by the length their function code defines and "
+        "their CRC; a request whose length is not complete at the silence gets 20 ms more (USB "
+        "adapters deliver in chunks), then it is dropped.",
+        "- **RTU port lost**: a serial adapter that disappears (unplugged: EOF or EIO) or is missing at "
+        "start is reopened with backoff (0.5 s doubling to 5 s) while TCP keeps serving; the loss and "
+        "the return are logged once each, and `gatewayd status` shows `modbus ERROR` until the port is "
+        "back.",
         "- Reading all of the core over TCP: `mbpoll -m tcp -a 1 -p 5020 -t 3 -r 1 -c 5 -1 127.0.0.1`; "
         "over RTU: `mbpoll -m rtu -a 1 -b 19200 -P even -t 3 -r 1 -c 5 -1 /dev/ttyUSB0` "
         "(`-t 3` is FC 04; float pairs: `-t 3:float -B`, mbpoll's `-B` = high word first, as the "
@@ -191,19 +223,50 @@ def render_markdown() -> str:
         "",
         "## Device identification (FC 43 / 14)",
         "",
-        "Basic and regular objects: VendorName `gatewayd`, ProductCode `gatewayd-<chip>`, "
-        "MajorMinorRevision the gatewayd version, VendorUrl, ProductName, ModelName (the chip), "
-        "UserApplicationName (gateway.id).",
+        "Conformity level 0x82 (regular, stream and individual access). Basic objects 0-2: "
+        "VendorName `gatewayd`, ProductCode `gatewayd-<chip>`, MajorMinorRevision the gatewayd "
+        "version; regular objects 3-6: VendorUrl, ProductName, ModelName (the chip), "
+        "UserApplicationName (gateway.id). Read device id code 1 streams 0-2, codes 2 and 3 stream "
+        "0-6 (there are no extended objects); a stream whose first object id is not one of its "
+        "category restarts at object 0 (spec 6.21); code 4 (one object) for an object this device "
+        "does not have is exception 02; a code other than 1-4 is 03, an MEI type other than 14 is 01.",
+        "",
+        "## Conformance (MODBUS Application Protocol V1.1b3)",
+        "",
+        "| function | support |",
+        "|---|---|",
+        "| 03 read holding registers | quantity 1-125 (else 03), range inside the table (else 02) |",
+        "| 04 read input registers | quantity 1-125 (else 03), range inside the table (else 02) |",
+        "| 06 write single register | the reply echoes the request |",
+        "| 16 write multiple registers | quantity 1-123 and byte count = 2 x quantity (else 03) |",
+        "| 23 read/write multiple registers | the write first, then the read; read 1-125, write 1-121 |",
+        "| 43 / 14 read device identification | see above |",
+        "| 01, 02, 05, 15 (coils, discrete inputs) and any other function | exception 01 |",
+        "",
+        "Checks run in the spec's order: function code (01), quantity and byte count against the PDU "
+        "length (03), address range (02), then execution. An exception response is the function code "
+        "with bit 7 set and the code: FC 04 with quantity 0 or 126 answers `84 03`, an unknown "
+        "function 0x41 answers `C1 01`.",
+        "",
+        "## Logging",
+        "",
+        "Everything a peer can cause at will (refused writes, unlocks, bad MBAP frames, refused or "
+        "idle-closed connections, RTU line noise) is logged once per kind and peer, then counted for "
+        "10 s and summarised in one line (\"57 more refused writes from modbus/tcp 127.0.0.1 in 10 s "
+        "(last: ...)\").",
         "",
         "## Exception codes",
         "",
         "| code | when |",
         "|---|---|",
-        "| 01 | function not supported (coils, discrete inputs), or writes disabled |",
+        "| 01 | function not supported (coils, discrete inputs, unknown codes); the server is in the wrong "
+        "state for the write (writes disabled, write window not open on this connection, a command "
+        "refused now) — the spec's \"wrong state to process a request of this type\" |",
         "| 02 | address outside the table, a reserved or read-only address written, a function not "
         "available (unknown command) |",
-        "| 03 | a value the config file would refuse, a wrong unlock key, a code with no meaning |",
-        "| 04 | write while locked, a command refused in the current state or failed (save I/O) |",
+        "| 03 | a quantity or byte count out of range, a value the config file would refuse, a wrong "
+        "unlock key, a code with no meaning |",
+        "| 04 | a command that failed (save I/O) |",
         "| 0B | TCP: request for another unit id |",
         "",
     ]

@@ -52,7 +52,7 @@ STATUS_BITS: tuple[tuple[int, str, str], ...] = (
     (7, "settling", "Filter or estimator still settling after start or recovery."),
     (8, "saturated", "A raw axis hit full scale."),
     (9, "external_acceleration", "Not at rest: external acceleration disturbs the angles."),
-    (10, "writes_unlocked", "The write window is open (holding register 0)."),
+    (10, "writes_unlocked", "The write window of the connection reading it is open (holding register 0)."),
 )
 
 CAL_STATES = ("uncalibrated", "calibrated", "collecting", "invalid", "disabled", "no sensor", "error")
@@ -178,9 +178,10 @@ def _inputs() -> tuple[Register, ...]:
         Register(INPUT, 16, "uptime", "uint32", "Seconds since the daemon started.", "s", 1.0,
                  lambda f: None if f.status is None else f.status.uptime_s),
         Register(INPUT, 18, "last_write_result", "uint16", "Modbus exception code of the last write or "
-                 "command on this device: 0 = accepted (or none yet), 1 disabled, 2 address, 3 value, "
-                 "4 locked or failed.", get=lambda f: f.last_write_code),
-        Register(INPUT, 19, "unlock_remaining", "uint16", "Seconds left in the write window (0 = locked).",
+                 "command on this TCP connection (or the RTU line): 0 = accepted (or none yet), 1 disabled, "
+                 "locked or refused now, 2 address, 3 value, 4 failed.", get=lambda f: f.last_write_code),
+        Register(INPUT, 19, "unlock_remaining", "uint16", "Seconds left in the write window of this TCP "
+                 "connection (or the RTU line); 0 = locked.",
                  "s", 1.0, lambda f: math.ceil(f.unlock_remaining_s) if f.unlocked else 0),
     ]
     for i, (attr, name, doc) in enumerate(ANGLES):
@@ -269,9 +270,9 @@ def _holdings() -> tuple[Register, ...]:
     m = "outputs.modbus"
     r = [
         Register(HOLDING, 0, "unlock", "uint16", f"Write the key 0x{UNLOCK_KEY:04X} ({UNLOCK_KEY}) to open "
-                 "the write window (outputs.modbus.unlock_window_s); any other value closes it. Reads the "
-                 "seconds left (0 = locked).", "s", get=lambda f: math.ceil(f.unlock_remaining_s)
-                 if f.unlocked else 0, action="unlock"),
+                 "the write window of this TCP connection or the RTU line (outputs.modbus.unlock_window_s); "
+                 "any other value closes it. Reads the seconds left (0 = locked).", "s",
+                 get=lambda f: math.ceil(f.unlock_remaining_s) if f.unlocked else 0, action="unlock"),
         Register(HOLDING, 1, "command", "uint16", "Write a command code (table below). Reads 0.",
                  get=lambda f: 0, action="command"),
         Register(HOLDING, 10, "mode", "enum", "Estimator mode (dynamic needs the ISM330DHCX).",

@@ -27,6 +27,13 @@ class ModbusTcpSettings:
                         min=1, max=65535)
     unit_id: int = setting(1, doc="Unit id answered (0 and 255, the Modbus/TCP 'direct' ids, are "
                            "answered too); another id gets exception 0x0B.", min=1, max=247)
+    max_connections: int = setting(32, doc="Connections served at once. At the cap a new one replaces "
+                                   "the connection idle the longest (idle 2 s or more), else it is closed "
+                                   "at once.", min=1, max=1000)
+    max_connections_per_peer: int = setting(8, doc="Connections served at once from one address; more "
+                                            "are closed at once.", min=1, max=1000)
+    idle_timeout_s: float = setting(60.0, doc="A connection without a request for this long is closed.",
+                                    unit="s", min=1.0, max=86400.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,7 +47,8 @@ class ModbusRtuSettings:
                           "for 2 stop bits).", choices=PARITIES)
     stop_bits: int = setting(1, doc="Stop bits.", choices=(1, 2))
     unit_id: int = setting(1, doc="Slave address on the line; requests for any other address get "
-                           "no answer, as on a multi-drop line.", min=1, max=247)
+                           "no answer, as on a multi-drop line; broadcast writes (address 0) are "
+                           "executed without an answer.", min=1, max=247)
     rs485: str = setting("off", doc="RS-485 driver direction control: `off` (auto-direction "
                          "transceiver, RS-232, a pty) or `kernel` (the serial driver toggles RTS, "
                          "TIOCSRS485).", choices=("off", "kernel"))
@@ -63,8 +71,9 @@ class ModbusSettings:
                               "are always big-endian (Modbus).", choices=("big", "little"))
     writes_enabled: bool = setting(False, doc="Allow holding-register writes (configuration, zero-set, "
                                    "preset, save). Off: every write gets exception 01.")
-    unlock_window_s: float = setting(10.0, doc="After the unlock key is written, writes are accepted "
-                                     "for this long.", unit="s", min=1.0, max=3600.0)
+    unlock_window_s: float = setting(10.0, doc="After the unlock key is written, writes on the same TCP "
+                                     "connection (or the RTU line) are accepted for this long.", unit="s",
+                                     min=1.0, max=3600.0)
     tcp: ModbusTcpSettings = section(ModbusTcpSettings, "Modbus TCP.")
     rtu: ModbusRtuSettings = section(ModbusRtuSettings, "Modbus RTU.")
 
