@@ -18,12 +18,13 @@ import gatewayd
 
 PACKAGE_DIR = Path(gatewayd.__file__).resolve().parent
 
-# Bottom to top. A module belongs to the first layer with a matching pattern (fnmatch on the dotted
-# name without the leading "gatewayd.").
+# Bottom to top. A module belongs to the layer naming it exactly, else to the first layer with a
+# matching pattern (fnmatch on the dotted name without the leading "gatewayd.").
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("__init__", "config", "config.fields", "config.toml", "geometry", "persist",
               "codes", "sensors", "sensors.registers", "sensors.datasheet", "sensors.base", "sensors.bus",
-              "sensors.clock", "sensors.settings", "estimators", "estimators.an5551", "estimators.result",
+              "sensors.clock", "sensors.latency", "sensors.settings", "estimators", "estimators.an5551",
+              "estimators.result",
               "calibration.quality", "data*")),
     ("drivers", ("sensors.*", "emulator", "emulator.*")),
     ("open", ("sensors.open",)),
@@ -36,7 +37,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("pipeline", ("pipeline", "replay")),
     ("commands", ("commands", "commands.*", "*.commands")),
     ("outputs", ("outputs", "outputs.*", "status", "systemd")),
-    ("runtime", ("daemon", "runtime", "runtime.*", "cli", "*.cli", "__main__")),
+    ("runtime", ("daemon", "runtime", "runtime.*", "cli", "*.cli", "calibration.cli", "__main__")),
 )
 
 MAX_LINES = 500
@@ -99,6 +100,10 @@ def _graph() -> dict[str, set[str]]:
 
 
 def layer_of(name: str) -> int:
+    """The layer naming ``name`` exactly, else the first whose pattern matches."""
+    for i, (_, patterns) in enumerate(LAYERS):
+        if name in patterns:
+            return i
     for i, (_, patterns) in enumerate(LAYERS):
         if any(fnmatchcase(name, p) for p in patterns):
             return i

@@ -17,7 +17,7 @@ from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.config.fields import section, setting
 from gatewayd.estimators.settings import EstimatorSettings, SlopeAxisSettings, SlopeSettings
 from gatewayd.outputs.canopen.settings import CanOpenSettings
-from gatewayd.outputs.j1939 import J1939Settings
+from gatewayd.outputs.j1939.settings import J1939Settings
 from gatewayd.outputs.modbus.settings import ModbusSettings
 from gatewayd.outputs.web.settings import WebSettings
 from gatewayd.outputs.zenoh_settings import ZenohSettings
