@@ -112,6 +112,8 @@ class DynamicTilt:
         self._w2 = 0.0  # smoothed rotation rate power, dps^2
         self._a2 = 0.0  # smoothed (|a| - 1 g)^2, g^2
         self._w_fast = 0.0
+        self._vel = [0.0, 0.0]  # horizontal velocity from the earth-frame linear acceleration, m/s (leaky)
+        self._v2 = 0.0  # smoothed horizontal velocity power, (m/s)^2
         pb = (s.gyro_bias_init_dps * D2R) ** 2
         pt = (s.init_tilt_deg * D2R) ** 2
         self._P = [[0.0] * 5 for _ in range(5)]
@@ -467,9 +469,12 @@ class DynamicTilt:
         al = min(1.0, s_dt / s.blend_tau_s)
         self._w2 += al * (s_g2 * inv * R2D * R2D - self._w2)
         self._a2 += al * (s_da2 * inv - self._a2)
-        ratio = math.sqrt(self._w2) / (1000.0 * math.sqrt(self._a2) + 1e-6)
-        rp = ratio ** s.blend_sharpness
-        wf = rp / (rp + s.blend_ratio ** s.blend_sharpness)
+        if s.blend_gyro_error > 0.0:
+            wf = self._velocity_blend(s_ex * inv, s_ey * inv, s_dt, al)
+        else:
+            ratio = math.sqrt(self._w2) / (1000.0 * math.sqrt(self._a2) + 1e-6)
+            rp = ratio ** s.blend_sharpness
+            wf = rp / (rp + s.blend_ratio ** s.blend_sharpness)
         self._w_fast = wf
         ly = self._lpy
         yx = wf * ly[3] + (1.0 - wf) * ly[0]
@@ -570,6 +575,37 @@ class DynamicTilt:
         if self._at_rest:
             fl |= int(ResultFlag.AT_REST)
         self._flags_now = fl
+
+    def _velocity_blend(self, mex: float, mey: float, dt: float, al: float) -> float:
+        """Weight of the fast low-pass from the physics of both errors (inverse-variance blend).
+
+        A low-pass of time constant tau in the gyro frame has two errors: gyro errors (scale, cross-axis)
+        turn the frame by ~ e_g * w * tau while it averages (lag), and linear acceleration leaks through
+        as the change of velocity over ~tau, an angle ~ v / (g tau). Horizontal velocity v comes from the
+        block-mean earth-frame linear acceleration, leakily integrated over the slow low-pass time.
+        """
+        s = self.settings
+        ly = self._lpy
+        tau_v = s.accel_lowpass_fast_s
+        k = min(1.0, dt / tau_v)
+        v = self._vel
+        v[0] += (mex - ly[3]) * G_MS2 * dt - k * v[0]
+        v[1] += (mey - ly[4]) * G_MS2 * dt - k * v[1]
+        self._v2 += al * (v[0] * v[0] + v[1] * v[1] - self._v2)
+        w2 = self._w2 * (D2R * D2R)  # rad^2/s^2
+        # frame drift rate while the low-pass averages: rate-proportional gyro errors plus the bias
+        # uncertainty (the horizontal part of the bias covariance, about half its trace)
+        P = self._P
+        eg2 = s.blend_gyro_error ** 2 * w2 + (2.0 / 3.0) * (P[2][2] + P[3][3] + P[4][4])
+        v2g = self._v2 / (G_MS2 * G_MS2)
+        tf2 = s.accel_lowpass_fast_s ** 2
+        ts2 = s.accel_lowpass_s ** 2
+        # the time constant that minimises (e w tau)^2 + (v / (g tau))^2, then the blend that sits there
+        if eg2 <= 0.0:
+            return 0.0
+        tau = (v2g / eg2) ** 0.25
+        tf, ts = math.sqrt(tf2), math.sqrt(ts2)
+        return min(1.0, max(0.0, (ts - tau) / (ts - tf)))
 
     def _rotate_lp(self, ex: float, ey: float) -> None:
         """Rotate the low-pass states by the small correction rotation (exact rotation of vectors)."""

@@ -33,6 +33,12 @@ class DynamicTiltSettings:
     blend_sharpness: float = setting(
         6.0, unit="1", min=0.5, max=20.0,
         doc="Exponent of the blend around the crossover (larger = closer to a hard switch).")
+    blend_gyro_error: float = setting(
+        0.0, unit="1", min=0.0, max=0.5,
+        doc="Relative gyro error (scale + cross-axis) behind the physical fast/slow blend: each low-pass "
+            "gets the variance (e w tau)^2 + (v / (g tau))^2 (frame lag from gyro errors at rate w, leaked "
+            "velocity change at horizontal speed v) and they are blended by inverse variance. "
+            "0 = the older rate / (|a| - 1 g) crossover (blend_ratio, blend_sharpness).")
     blend_tau_s: float = setting(
         5.0, unit="s", min=0.1, max=120.0,
         doc="Averaging time of the rotation-rate and |a| - 1 g powers that drive the blend.")
