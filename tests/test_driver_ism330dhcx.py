@@ -42,9 +42,9 @@ def run(clock: ManualClock, drv: Ism330dhcxDriver, seconds: float, step: float =
 def test_open_writes_the_reference_bytes() -> None:
     clock, chip, drv = setup()
     drv.open()
-    # 104 Hz (4), 4 g (10), 500 dps (0x4), watermark 16 * 2.125 = 34 = 0x22, BDR 104 Hz both
+    # 104 Hz (4), 4 g (10), 500 dps (0x4), derived watermark 1 sample * 2.125 -> 3 words, BDR 104 Hz
     assert chip.writes == [(0x12, 0x05), (0x12, 0x84), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
-                           (0x07, 0x22), (0x08, 0x00), (0x09, 0x44), (0x0A, 0x96), (0x17, 0x00),
+                           (0x07, 0x03), (0x08, 0x00), (0x09, 0x44), (0x0A, 0x96), (0x17, 0x00),
                            (0x11, 0x44), (0x42, 0xAA), (0x10, 0x48)]
     run(clock, drv, 0.4)
     drv.close()
@@ -114,7 +114,7 @@ def test_reset_mid_run_detected() -> None:
     drv.verify_configuration()
     chip.faults.brownout()
     clock.advance(0.05)
-    with pytest.raises(SensorConfigError, match=r"FIFO_CTRL1 reads back 0x00, wrote 0x22"):
+    with pytest.raises(SensorConfigError, match=r"FIFO_CTRL1 reads back 0x00, wrote 0x03"):
         drv.verify_configuration()
     drv.open()
     assert len(run(clock, drv, 0.4)[-1]) > 0

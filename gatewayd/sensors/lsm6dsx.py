@@ -38,6 +38,7 @@ from gatewayd.sensors.base import (
 )
 from gatewayd.sensors.bus import SensorBus
 from gatewayd.sensors.clock import Clock, SystemClock
+from gatewayd.sensors.latency import batch_samples
 
 try:  # the real-bus message type; factory buses may not have smbus2 at all
     from smbus2 import i2c_msg
@@ -72,6 +73,7 @@ class ChipConfig:
     fifo_ctrl3: int
     fifo_ctrl4: int
     watermark_words: int
+    batch_samples: int = 0  # samples per batch the watermark stands for
 
     def written(self) -> dict[int, int]:
         """Configuration registers by address, in the order they are written (CTRL1_XL starts sampling)."""
@@ -153,11 +155,12 @@ class Lsm6dsxDriver(SensorDriver):
             raise ValueError(f"sensor.temperature_batch_hz = {s.temperature_batch_hz}: allowed "
                              f"{sorted(t_codes)}")
         words_per_sample = (2 if cls.HAS_GYRO else 1) + 1.0 / R.TS_DECIMATION[TS_DECIMATION_CODE]
-        wtm = math.ceil(int(s.fifo_watermark) * words_per_sample)
+        samples = batch_samples(s)  # fifo_watermark, or derived from the latency target
+        wtm = math.ceil(samples * words_per_sample)
         limit = R.FIFO_DEPTH_WORDS // 2  # leave half the FIFO as margin against read latency
         if wtm > limit:
             raise ValueError(f"sensor.fifo_watermark = {s.fifo_watermark}: at most "
-                             f"{int(limit / words_per_sample)} on {chip} ({s.fifo_watermark} samples take "
+                             f"{int(limit / words_per_sample)} on {chip} ({samples} samples take "
                              f"{wtm} FIFO words; the limit is {limit}, half the "
                              f"{R.FIFO_DEPTH_WORDS}-word FIFO)")
         bdr_g = odr if cls.HAS_GYRO else 0
@@ -174,6 +177,7 @@ class Lsm6dsxDriver(SensorDriver):
             fifo_ctrl4=(TS_DECIMATION_CODE << R.FIFO_CTRL4_TS_DEC_SHIFT)
             | (t_code << R.FIFO_CTRL4_T_BATCH_SHIFT) | int(R.FifoMode.CONTINUOUS),
             watermark_words=wtm,
+            batch_samples=samples,
         )
 
     # ------------------------------------------------------------------ bus helpers

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from gatewayd.config.fields import section, setting
 from gatewayd.sensors import registers as regs
+from gatewayd.sensors.latency import batch_samples
 
 ALL_ODRS = tuple(sorted({*regs.supported_odrs(regs.IIS2ICLX), *regs.supported_odrs(regs.ISM330DHCX)}))
 ALL_ACCEL_FS = tuple(sorted({fs for table in regs.ACCEL_FS.values() for fs, _ in table.values()}))
@@ -70,11 +71,20 @@ class SensorSettings:
                                          choices=tuple(regs.GYRO_FS))
     lpf2_divisor: int = setting(0, doc="Accelerometer LPF2 cut-off as ODR/divisor; 0 = LPF2 off "
                                 "(bandwidth ODR/2).", choices=(0, *regs.LPF2_DIVISORS))
-    fifo_watermark: int = setting(16, doc="FIFO watermark in samples (the sensor task reads a batch when "
-                                  "this many are waiting).", min=1, max=200)
+    fifo_watermark: int = setting(0, doc="FIFO watermark in samples (the sensor task reads a batch when "
+                                  "this many are waiting); 0 = derived from max_latency_ms within the I2C "
+                                  "and CPU budget (docs/sensors.md, \"Fresh data\").", min=0, max=200)
+    max_latency_ms: float = setting(0.0, doc="Latency target for fresh data when fifo_watermark = 0: the "
+                                    "oldest sample of a batch is at most this old when read; 0 = one sample "
+                                    "period + 5 ms.", unit="ms", min=0.0, max=10000.0)
     temperature_batch_hz: float = setting(1.6, doc="Temperature words batched in the FIFO.", unit="Hz",
                                           choices=(1.6, 12.5, 52.0))
     read_timeout_s: float = setting(0.5, doc="No new sample for this long marks outputs stale and "
                                     "triggers recovery.", unit="s", min=0.01, max=60.0)
     bus: BusSettings = section(BusSettings, "Sensor bus.")
     emulator: EmulatorSettings = section(EmulatorSettings, "Emulated chip (bus kind = \"emulator\").")
+
+    @property
+    def batch_samples(self) -> int:
+        """Samples per FIFO batch: fifo_watermark, or derived from max_latency_ms (ValueError if unmet)."""
+        return batch_samples(self)

@@ -1,0 +1,58 @@
+"""The FIFO batch size from a latency target (``[sensor] max_latency_ms``) within the I2C and CPU budget.
+
+Expected numbers are hand-computed from the rule in gatewayd/sensors/latency.py's docstring:
+W = floor((target - 2 ms) * ODR), target = 1/ODR + 5 ms by default, at least ceil(ODR / 500) and as
+many as keep the stream under 60 % of a 400 kHz bus; at most half the FIFO.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from gatewayd.config.load import ConfigError, loads_config
+from gatewayd.sensors import latency as L
+from gatewayd.sensors.settings import SensorSettings
+
+
+@pytest.mark.parametrize(("chip", "odr", "samples"), [
+    # 1/ODR + 3 ms usable: below 208 Hz that is one sample
+    ("iis2iclx", 12.5, 1), ("iis2iclx", 52.0, 1), ("iis2iclx", 104.0, 1), ("iis2iclx", 208.0, 1),
+    ("iis2iclx", 416.0, 2),  # (2.40 + 3) ms * 416 = 2.2
+    ("iis2iclx", 833.0, 3),  # (1.20 + 3) ms * 833 = 3.5
+    ("ism330dhcx", 104.0, 1), ("ism330dhcx", 833.0, 3),
+    ("ism330dhcx", 1666.0, 8),  # latency allows 5, the 60 % bus budget needs 8
+    ("ism330dhcx", 6667.0, 97),  # more than the bus carries: the largest batch (half the FIFO)
+])
+def test_derived_batch_per_odr(chip: str, odr: float, samples: int) -> None:
+    s = SensorSettings(chip=chip, odr_hz=odr)
+    assert s.fifo_watermark == 0 and s.batch_samples == samples
+
+
+def test_default_meets_one_period_plus_5_ms_at_and_above_104_hz() -> None:
+    # The target of issue 14: oldest sample read within one ODR period + 5 ms, wherever the bus allows
+    for chip in ("iis2iclx", "ism330dhcx"):
+        for odr in (104.0, 208.0, 416.0, 833.0):
+            w = SensorSettings(chip=chip, odr_hz=odr).batch_samples
+            assert L.expected_age_s(odr, w) <= 1 / odr + 0.005, (chip, odr, w)
+            assert L.bus_load(chip, odr, w).utilisation <= 0.6 and odr / w <= 500
+
+
+def test_fixed_watermark_and_explicit_target() -> None:
+    assert SensorSettings(odr_hz=104.0, fifo_watermark=16).batch_samples == 16
+    assert SensorSettings(odr_hz=104.0, max_latency_ms=50.0).batch_samples == 4  # (50 - 2) ms * 104 = 4.99
+
+
+def test_unreachable_target_is_a_config_error_naming_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"sensor\.fifo_watermark = 0: expected a sensor\.max_latency_ms "
+                       r"of at least 5 ms at 833 Hz \(3 ms is below"):
+        loads_config('[sensor]\nchip = "iis2iclx"\nodr_hz = 833\nmax_latency_ms = 3\n', "<test>")
+
+
+def test_bus_load_hand_computed() -> None:
+    # IIS2ICLX 104 Hz, 1 sample per read: ceil(1.125) = 2 FIFO words. Per read: status 5 bytes * 9 + 3 =
+    # 48 bits, FIFO (3 + 14) bytes * 9 + 3 = 156 bits; 104 reads/s -> 21216 bit/s = 5.3 % of 400 kHz
+    b = L.bus_load("iis2iclx", 104.0, 1)
+    assert b.polls_per_s == 104.0 and b.transactions_per_s == 208.0
+    assert b.bits_per_s == pytest.approx(104 * (48 + 156))
+    assert b.utilisation == pytest.approx(104 * 204 / 400_000)
+    assert b.bytes_per_sample == pytest.approx(204 / 9)
