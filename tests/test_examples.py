@@ -162,3 +162,16 @@ def test_readme_service_steps_install_a_production_example() -> None:
     assert "docs/hardware.md" in readme and "docs/troubleshooting.md" in readme
     for doc in ("docs/hardware.md", "docs/troubleshooting.md"):
         assert (ROOT / doc).is_file(), doc
+
+
+def test_readme_says_what_the_embedded_default_runs() -> None:
+    # Issue 17: the README said CANopen/J1939 run in the default while its CANopen section said they
+    # are off. The code is the truth: both run, on the in-process `virtual` channel.
+    default = Config().outputs
+    assert (default.canopen.enabled, default.canopen.interface) == (True, "virtual")
+    assert (default.j1939.enabled, default.j1939.interface) == (True, "virtual")
+    readme = " ".join((ROOT / "README.md").read_text(encoding="utf-8").split())
+    assert "off in the embedded default" not in readme
+    assert "Both run in the embedded default, on the python-can `virtual` channel" in readme
+    assert (default.modbus.tcp.host, default.modbus.tcp.port) == ("127.0.0.1", 5020)
+    assert "Modbus TCP on 127.0.0.1:5020" in readme
