@@ -52,6 +52,8 @@ enabled = false
 enabled = false
 [outputs.zenoh]
 enabled = false
+[outputs.web]
+enabled = false
 [outputs.canopen]
 enabled = true
 channel = "{channel}"
@@ -70,7 +72,14 @@ async def start_daemon(text: str, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]
     await wait_for(lambda: _runner_started(d), 3.0, "canopen output started")
     # the 64-sample average settles in 0.6 s at 104 Hz (results flagged SETTLING until then)
     await wait_for(lambda: d.last_result is not None and d.last_result.valid, 3.0, "a valid result")
+    # ... and the node has it (its mailbox may still hold settling results, which read 0x8000)
+    await wait_for(lambda: _node_valid(d), 3.0, "2100h.4 valid on the node")
     return d, task
+
+
+def _node_valid(d: Daemon) -> bool:
+    device = next((r.output.device for r in d.runners if r.name == "canopen"), None)  # type: ignore[attr-defined]
+    return device is not None and device._raw.get((0x2100, 4)) == 1
 
 
 def _runner_started(d: Daemon) -> bool:
@@ -164,8 +173,9 @@ async def test_nmt_heartbeat_event_timer_and_sync(tmp_path: Path, channel: str, 
         assert 18 <= len(got) <= 21, len(got)
         gaps = [b[0] - a[0] for a, b in itertools.pairwise(got)]
         assert abs(statistics.median(gaps) - 0.050) < 0.005
-        long16, lat16 = struct.unpack("<hh", bytes.fromhex(got[-1][1]))
+        long16, lat16, status = struct.unpack("<hhB", bytes.fromhex(got[-1][1]))  # default TPDO1
         assert abs(long16 - THETA * 100) <= 1 and abs(lat16 - PSI * 100) <= 1
+        assert status == 0x01  # 2100h.8: valid, nothing else
         assert set(data for _, data in frames(master, mark, 0x700 + NODE)) == {"05"}
 
         master.nmt(cmd=0x02)  # STOPPED: no PDO, heartbeat 04, no SDO answer
@@ -256,7 +266,7 @@ async def test_emcy_on_sensor_fault_and_reset(tmp_path: Path, channel: str, mast
         assert u((await call(master.read, index=0x1001, sub=0))["value"]) == 0x81
         assert u((await call(master.read, index=0x1003, sub=0))["value"]) == 1
         assert u((await call(master.read, index=0x1003, sub=1))["value"]) & 0xFFFF == 0xFF01
-        assert i16((await call(master.read, index=0x6010, sub=0))["value"]) == 0x7FFF  # not available
+        assert i16((await call(master.read, index=0x6010, sub=0))["value"]) == -0x8000  # invalid
         keep.bus.faults(d.config.sensor.address).reconnect()
         await wait_for(lambda: len(frames(master, mark, 0x80 + NODE)) >= 2, 5.0, "reset EMCY")
         emcys = frames(master, mark, 0x80 + NODE)
@@ -264,7 +274,7 @@ async def test_emcy_on_sensor_fault_and_reset(tmp_path: Path, channel: str, mast
         code, register = struct.unpack_from("<HB", bytes.fromhex(emcys[1][1]))
         assert code == 0x0000 and register == 0
         assert u((await call(master.read, index=0x1001, sub=0))["value"]) == 0
-        assert (await call(master.write, index=0x1003, sub=0, data="01"))["abort"] == 0x06090031
+        assert (await call(master.write, index=0x1003, sub=0, data="01"))["abort"] == 0x06090030
         assert (await call(master.write, index=0x1003, sub=0, data="00"))["ok"]
         assert u((await call(master.read, index=0x1003, sub=0))["value"]) == 0
     finally:

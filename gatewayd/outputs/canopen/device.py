@@ -29,27 +29,37 @@ from typing import Any
 
 import can
 import canopen
+from canopen.objectdictionary import ODVariable
+from canopen.sdo import SdoAbortedError
 
-from gatewayd.calibration.quality import quality_code
 from gatewayd.commands import Gateway
 from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs import can_bus
 from gatewayd.outputs.base import GatewayStatus
 from gatewayd.outputs.canopen import emcy
 from gatewayd.outputs.canopen.comm import PARK_S, PARKED, Comm, NmtState, Parked
+from gatewayd.outputs.canopen.lss import LSS_MASTER_ID, LssSlave
 from gatewayd.outputs.canopen.od import BY_INDEX, Entry, build_od
 from gatewayd.outputs.canopen.pdo import Tpdo, changed, pack, pdo_data
-from gatewayd.outputs.canopen.profile_objects import profile_raw
-from gatewayd.outputs.canopen.sdo import SdoHandlers
+from gatewayd.outputs.canopen.sdo import ABORT_COMMAND, ABORT_NO_SUB, MalformedLog, SdoHandlers
 from gatewayd.outputs.canopen.settings import CanOpenSettings
+from gatewayd.outputs.canopen.supervision import Supervision
+from gatewayd.outputs.canopen.values import measured_raw
 
 log = logging.getLogger("gatewayd.canopen")
 
-INT16_NA, INT32_NA = 0x7FFF, 0x7FFFFFFF  # slope objects when the angle is not available (NaN)
+_SDO_SPECIFIERS = frozenset({0, 1, 2, 3, 4, 5, 6})  # ccs (bits 5-7): download/upload (segment), abort, block
 
 
-def _rounded(x: float, scale: float, na: int) -> int:
-    return na if not math.isfinite(x) else round(x * scale)
+class _Node(canopen.LocalNode):
+    """canopen's LocalNode with CiA 301's sub-index rule: a VAR has only sub-index 0 (abort 0x06090011);
+    canopen itself ignores the sub-index of a VAR, so 6010h.1 read the slope and 1017h.1 was stored."""
+
+    def _find_object(self, index: int, subindex: int) -> Any:
+        obj = super()._find_object(index, subindex)
+        if isinstance(self.object_dictionary[index], ODVariable) and subindex != 0:
+            raise SdoAbortedError(ABORT_NO_SUB)
+        return obj
 
 
 class CanOpenDevice:
@@ -75,30 +85,21 @@ class CanOpenDevice:
         self.heartbeat_next = math.inf
         self.received_sync = 0
         self.comm = Comm.from_settings(settings)
-        self._hb_msg = can.Message(arbitration_id=0x700 + self.node_id, data=b"\x00", is_extended_id=False)
         self.sdo = SdoHandlers(self)
-
-        self.od = build_od(self.node_id)
-        self.node = canopen.LocalNode(self.node_id, self.od)
-        self.network = canopen.Network(shared.bus)
-        self.network.add_node(self.node)
-        # take NMT and SDO dispatch from canopen: our state machine, SDO silent in STOPPED
-        self.network.unsubscribe(0, self.node.nmt.on_command)
-        self.network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
-        self.node._write_callbacks.remove(self.node.nmt.on_write)  # its own heartbeat task is not used
-        self.network.subscribe(0, self._on_nmt)
-        self.network.subscribe(self.node.sdo.rx_cobid, self._on_sdo)
+        self.malformed = MalformedLog(self.node_id)
+        self.supervision = Supervision(self)
+        self.lss = LssSlave(self)
+        self.network = canopen.Network(shared.bus)  # only for the SDO server's replies
+        self.node: _Node | None = None
+        self._bind(self.node_id)
         self._sync_id = self.comm.sync_cob_id & 0x7FF
-        self.network.subscribe(self._sync_id, self._on_sync)
-        self.node.add_read_callback(self.sdo.on_read)
-        self.node.add_write_callback(self.sdo.on_write)
-        self._listener = _StandardFrames(self.network.listeners[0])
+        self._listener = _Frames(self)
 
         parked = PARKED.pop(self._park_key(), None) if adopt else None
         resume = parked is not None and time.monotonic() - parked.when < PARK_S
         if resume:
             assert parked is not None
-            self.emcy.history, self.emcy.active = parked.history, parked.active
+            self.emcy = parked.emcy  # history, active errors, queue and the 1015h inhibit clock
             if parked.settings_comm == self.stored_comm_config():
                 self.comm = parked.comm  # the rebuild was not about communication: keep SDO changes
                 self.resubscribe_sync()
@@ -122,20 +123,56 @@ class CanOpenDevice:
         """1003h, newest first."""
         return self.emcy.history
 
+    def _bind(self, node_id: int) -> None:
+        """Serve the object dictionary under ``node_id`` (at start, and when LSS changed it)."""
+        store = self.node.data_store if self.node is not None else {}
+        self.node_id = node_id
+        self.emcy.node_id = node_id
+        self.malformed.node_id = node_id
+        self._hb_msg = can.Message(arbitration_id=0x700 + node_id, data=b"\x00", is_extended_id=False)
+        self.od = build_od(node_id)
+        node = _Node(node_id, self.od)
+        node.data_store = store
+        node.network = node.sdo.network = self.network
+        node._write_callbacks.remove(node.nmt.on_write)  # its own heartbeat task is not used
+        node.add_read_callback(self.sdo.on_read)
+        node.add_write_callback(self.sdo.on_write)
+        self.node = node
+
+    def adopt(self, settings: CanOpenSettings, gateway: Gateway | None) -> bool:
+        """Take a rebuilt output's settings in place (the node keeps answering: no SDO gap, no lost
+        EMCY inhibit clock); False when the node must restart (the config changed its node-ID)."""
+        with self.lock:
+            if settings.node_id != self.settings.node_id and settings.node_id != self.node_id:
+                return False
+            before = self.stored_comm_config()
+            self.settings, self.gateway = settings, gateway
+            self.sdo.call.gateway = gateway
+            after = self.stored_comm_config()
+            if after != before and after != self.comm.as_config(self.node_id):
+                self.comm = Comm.from_settings(settings, self.node_id)  # a communication change: take it
+                self.resubscribe_sync()
+                self.supervision.consumers_changed()
+                self._set_state(self.state)
+        return True
+
+    def send_frame(self, can_id: int, data: bytes) -> bool:
+        return self._send(can_id, data)
+
     def _park_key(self) -> tuple[str, str, int]:
         return (*self.shared.key, self.node_id)
 
     def stored_comm_config(self) -> dict[str, Any]:
         """The communication parameters of the settings (what reset communication returns to), as keys."""
-        return Comm.from_settings(self.settings).as_config(self.node_id)
+        return Comm.from_settings(self.settings, self.node_id).as_config(self.node_id)
 
     def close(self, park: bool = True) -> None:
         """Stop sending; leave the state for a replacement started within PARK_S."""
         with self.lock:
             self._closing = True
             if park:
-                PARKED[self._park_key()] = Parked(time.monotonic(), self.state, self.emcy.history,
-                                                  self.emcy.active, self.stored_comm_config(), self.comm)
+                PARKED[self._park_key()] = Parked(time.monotonic(), self.state, self.emcy,
+                                                  self.stored_comm_config(), self.comm)
         self._wake.set()
         self.shared.remove_listener(self._listener)
         self._thread.join(1.0)
@@ -165,11 +202,7 @@ class CanOpenDevice:
         self._wake.set()
 
     def resubscribe_sync(self) -> None:
-        new = self.comm.sync_cob_id & 0x7FF
-        if new != self._sync_id:
-            self.network.unsubscribe(self._sync_id, self._on_sync)
-            self._sync_id = new
-            self.network.subscribe(new, self._on_sync)
+        self._sync_id = self.comm.sync_cob_id & 0x7FF
 
     def wake(self) -> None:
         self._wake.set()
@@ -178,31 +211,18 @@ class CanOpenDevice:
 
     def update(self, r: TiltResult) -> None:
         """A new result: data store, alarms/EMCY, and wake the timer thread for change of state."""
-        res = self.resolution()
-        raw = {
-            (0x6010, 0): _rounded(r.slope_long_deg, 1000 / res, INT16_NA),
-            (0x6020, 0): _rounded(r.slope_lat_deg, 1000 / res, INT16_NA),
-            (0x6110, 0): _rounded(r.slope_long_deg, 1000 / res, INT32_NA),
-            (0x6120, 0): _rounded(r.slope_lat_deg, 1000 / res, INT32_NA),
-            (0x2100, 1): _rounded(r.temperature_c, 100, INT16_NA),
-            (0x2100, 2): _rounded(r.pitch_deg, 1000, INT32_NA),
-            (0x2100, 3): _rounded(r.roll_deg, 1000, INT32_NA),
-            (0x2100, 4): int(r.valid),
-            (0x2100, 5): _rounded(r.error_deg, 1000, 0xFFFF),
-            (0x2100, 6): int(r.flags) & 0xFFFFFFFF,
-            (0x2100, 7): r.sample_count & 0xFFFFFFFF,
-        }
-        calib = self.status.calibration if self.status is not None else {}  # pushed with this result
-        raw[(0x2200, 3)] = quality_code(calib.get("quality", "UNKNOWN"))
-        raw[(0x2200, 4)] = int(bool(calib.get("valid", False)))
         alarm = emcy.limit_alarm(self.settings, r)
-        raw[(0x2300, 3)] = alarm
-        raw.update(profile_raw(r))  # 2400h: [profiles] alarms and quantities
+        raw = measured_raw(r, self.status, self.resolution(), alarm)
+        # a sensor error stays raised while the daemon's fault episode is open (re-open, settling, up to
+        # the confirmed recovery): a chip that comes back stuck is one EMCY, not FF01h/0000h per re-open
+        st = self.status
+        episode = st is not None and (st.fault is not None or st.counters.get("fault_kind") is not None)
+        hold = frozenset({emcy.EMCY_SENSOR}) if episode else frozenset()
         with self.lock:
-            self.emcy.update(emcy.conditions(r, alarm), int(r.flags) & 0xFFFF)
+            self.emcy.update(emcy.conditions(r, alarm), int(r.flags) & 0xFFFF, hold)
             raw[(0x1001, 0)] = self.emcy.error_register()
             self._raw.update(raw)
-            store = self.node.data_store
+            store = self.node.data_store if self.node is not None else {}
             for (index, sub), value in raw.items():
                 store.setdefault(index, {})[sub] = pack(self._entry(index, sub).type, value)
             self._fresh = True
@@ -258,7 +278,10 @@ class CanOpenDevice:
                 self.heartbeat_next = now + hb if late else self.heartbeat_next + hb
         nxt = min(nxt, self.heartbeat_next)
         may_send = self.state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
-        nxt = min(nxt, self.emcy.due(now, may_send, self.comm.emcy_inhibit_100us, self._send))
+        nxt = min(nxt, self.supervision.tick(now))
+        nxt = min(nxt, self.emcy.due(now, may_send, self.comm.emcy_inhibit_100us, self._send,
+                                     self.comm.emcy_valid))
+        self.malformed.flush()
         fresh, self._fresh = self._fresh, False
         if self.state == NmtState.OPERATIONAL:
             for t in self.comm.tpdos:
@@ -305,8 +328,13 @@ class CanOpenDevice:
             elif cmd in (0x81, 0x82):
                 # both reload the stored communication parameters (this table, i.e. file + saved
                 # parameters); reset node also clears the error history (application reset)
-                self.comm = Comm.from_settings(self.settings)
+                new_id = self.lss.activate_node_id()
+                if new_id is not None:
+                    log.info("CANopen node %d: node-ID %d (LSS) active", self.node_id, new_id)
+                    self._bind(new_id)
+                self.comm = Comm.from_settings(self.settings, self.node_id)
                 self.resubscribe_sync()
+                self.supervision.consumers_changed()
                 if cmd == 0x81:
                     self.emcy.history.clear()
                 self.heartbeat_next = math.inf
@@ -315,9 +343,36 @@ class CanOpenDevice:
                 return
         log.info("CANopen node %d: NMT %02Xh -> %s", self.node_id, cmd, self.state.name)
 
+    def dispatch(self, can_id: int, data: bytes, timestamp: float) -> None:
+        """One 11-bit frame from the bus (Notifier thread)."""
+        n = self.node_id
+        if can_id == 0:
+            self._on_nmt(can_id, data, timestamp)
+        elif can_id == 0x600 + n:
+            self._on_sdo(can_id, data, timestamp)
+        elif can_id == self._sync_id:
+            self._on_sync(can_id, data, timestamp)
+        elif can_id == LSS_MASTER_ID:
+            with self.lock:
+                if not self._closing:
+                    self.lss.on_request(data)
+        elif 0x701 <= can_id <= 0x77F:
+            with self.lock:
+                self.supervision.on_heartbeat(can_id - 0x700, time.monotonic())
+        elif can_id in (0x580 + n, 0x80 + n) or any(t.valid and t.can_id == can_id for t in self.comm.tpdos):
+            with self.lock:
+                self.supervision.on_foreign_frame(can_id, time.monotonic())
+
     def _on_sdo(self, can_id: int, data: bytes, timestamp: float) -> None:
-        if self.state == NmtState.STOPPED or self._closing:
+        if self.state == NmtState.STOPPED or self._closing or self.node is None:
             return  # CiA 301: no SDO in STOPPED
+        if len(data) != 8:  # CiA 301: an SDO frame has 8 bytes; a shorter one is not a request
+            self.malformed.note(f"{len(data)}-byte frame {data.hex()}")
+            return
+        if data[0] >> 5 not in _SDO_SPECIFIERS:
+            self.malformed.note(f"command specifier {data[0]:02X}h")
+            self.node.sdo.abort(ABORT_COMMAND)
+            return
         self.node.sdo.on_request(can_id, data, timestamp)
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
@@ -349,18 +404,29 @@ class CanOpenDevice:
             return "CANopen timer thread died"
         if self.stats.failing:
             return self.stats.last_error
-        return None
+        with self.lock:
+            return self.supervision.problem()
 
 
-class _StandardFrames(can.Listener):
-    """canopen's MessageListener, fed 11-bit frames only (J1939 shares the bus)."""
+class _Frames(can.Listener):
+    """The node's receive path: 11-bit data frames only (J1939 shares the bus). Never raises: an
+    exception in a listener would end python-can's Notifier thread, and with it every output's receive."""
 
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
+    def __init__(self, device: CanOpenDevice) -> None:
+        self.device = device
+        self.failures = 0
 
     def on_message_received(self, msg: can.Message) -> None:
-        if not msg.is_extended_id:
-            self.inner.on_message_received(msg)
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return
+        try:
+            self.device.dispatch(msg.arbitration_id, bytes(msg.data), msg.timestamp)
+        except Exception as exc:
+            self.failures += 1
+            self.device.malformed.note(f"frame {msg.arbitration_id:03X}h {bytes(msg.data).hex()}: {exc!r}")
+
+    def on_error(self, exc: Exception) -> None:
+        log.debug("CANopen receive: %r", exc)
 
     def stop(self) -> None:
         pass

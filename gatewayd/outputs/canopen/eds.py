@@ -1,7 +1,8 @@
 """The EDS (CiA 306) and the Markdown object table, both generated from `od.OBJECTS`.
 
-Deterministic text (no creation date), so a test can check that the committed docs/gatewayd.eds
-and docs/canopen.md are current. ``$NODEID`` stays symbolic in the EDS, as CiA 306 allows, so one
+Deterministic text, so a test can check that the committed docs/gatewayd.eds and docs/canopen.md
+are current: the FileInfo creation and modification stamps are constants here (CiA 306 formats
+hh:mm(AM|PM) and mm-dd-yyyy), moved by hand when the object dictionary changes. ``$NODEID`` stays symbolic in the EDS, as CiA 306 allows, so one
 file serves every node-ID.
 """
 
@@ -14,6 +15,8 @@ from gatewayd.outputs.canopen.entries import TYPE_NAMES, Entry, Obj
 from gatewayd.outputs.canopen.od import OBJECTS, group_of
 
 _OBJECT_TYPE = {"VAR": 0x7, "ARRAY": 0x8, "RECORD": 0x9}
+CREATED = ("09:00AM", "01-15-2025")  # (time, date) of the first EDS
+MODIFIED = ("10:00AM", "06-02-2025")  # the last change of the object dictionary (1016h, 2100h.8, 2500h)
 _BAUD_KEYS = {10_000: 10, 20_000: 20, 50_000: 50, 125_000: 125, 250_000: 250, 500_000: 500, 800_000: 800,
               1_000_000: 1000}
 
@@ -22,7 +25,10 @@ def _value(v: int | str, typ: int) -> str:
     """Unsigned values in hex, signed ones in decimal (both are valid CiA 306 numbers)."""
     if isinstance(v, str):
         return v
-    return str(v) if TYPE_NAMES.get(typ, "").startswith("INTEGER") else f"0x{v:X}"
+    name = TYPE_NAMES.get(typ, "")
+    if name.startswith("INTEGER"):
+        return str(v)
+    return f"0x{v:08X}" if name == "UNSIGNED32" else f"0x{v:X}"  # full width: what CiA 306 tools expect
 
 
 def _entry_lines(e: Entry, name: str) -> list[str]:
@@ -53,7 +59,8 @@ def generate_eds() -> str:
         "[FileInfo]", "FileName=gatewayd.eds", "FileVersion=1", "FileRevision=1", "EDSVersion=4.0",
         "Description=gatewayd tilt gateway: CiA 410 inclinometer (generated from "
         "gatewayd/outputs/canopen/od.py; do not edit)",
-        "CreatedBy=gatewayd", "",
+        f"CreationTime={CREATED[0]}", f"CreationDate={CREATED[1]}", "CreatedBy=gatewayd",
+        f"ModificationTime={MODIFIED[0]}", f"ModificationDate={MODIFIED[1]}", "ModifiedBy=gatewayd", "",
         "[DeviceInfo]", "VendorName=gatewayd", "VendorNumber=0x0", "ProductName=gatewayd tilt gateway",
         "ProductNumber=0x410", f"RevisionNumber=0x{_revision():X}", f"OrderCode=gatewayd-{__version__}",
     ]
@@ -62,7 +69,7 @@ def generate_eds() -> str:
             lines.append(f"BaudRate_{_BAUD_KEYS[rate]}=1")
     lines += ["SimpleBootUpMaster=0", "SimpleBootUpSlave=1", "Granularity=8",
               "DynamicChannelsSupported=0", "GroupMessaging=0", "NrOfRXPDO=0", "NrOfTXPDO=4",
-              "LSS_Supported=0", "",
+              "LSS_Supported=1", "",
               "[DummyUsage]", *(f"Dummy000{i}=0" for i in range(1, 8)), "",
               "[Comments]", "Lines=0", ""]
     mandatory = [o for o in OBJECTS if o.index in (0x1000, 0x1001, 0x1018)]

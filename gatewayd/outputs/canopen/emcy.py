@@ -27,9 +27,12 @@ EMCY_TEMPERATURE = 0x4200
 EMCY_ALARM_LONG = 0x5010  # longitudinal slope beyond the 2300h.1 limit (ifm: X out of range)
 EMCY_ALARM_LAT = 0x5020
 EMCY_BUS_RECOVERED = 0x8140
+EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard error or heartbeat error (a consumer 1016h timed out)
+EMCY_COLLISION = 0x8150  # CiA 301: CAN-ID collision (a foreign node sends on our COB-IDs)
 EMCY_BITS = {EMCY_SENSOR: ERR_MANUFACTURER, EMCY_CALIBRATION: ERR_MANUFACTURER,
              EMCY_TEMPERATURE: ERR_TEMPERATURE, EMCY_ALARM_LONG: ERR_PROFILE, EMCY_ALARM_LAT: ERR_PROFILE,
-             EMCY_BUS_RECOVERED: ERR_COMMUNICATION,
+             EMCY_BUS_RECOVERED: ERR_COMMUNICATION, EMCY_HEARTBEAT: ERR_COMMUNICATION,
+             EMCY_COLLISION: ERR_COMMUNICATION,
              EMCY_PROFILE_TRIP: ERR_PROFILE}  # any [profiles] alarm at trip (docs/profiles.md)
 # every invalidating sensor condition (a saturated or stuck reading is as wrong as no reading)
 SENSOR_FLAGS = ResultFlag.SENSOR_FAULT | ResultFlag.STALE | ResultFlag.SATURATED | ResultFlag.STUCK
@@ -76,13 +79,14 @@ class EmcyProducer:
             bits |= EMCY_BITS.get(code, 0) | ERR_GENERIC
         return bits
 
-    def update(self, states: dict[int, bool], info: int) -> bool:
-        """Raise the codes that turned on, clear those that turned off; True if a frame was queued."""
+    def update(self, states: dict[int, bool], info: int, hold: frozenset[int] = frozenset()) -> bool:
+        """Raise the codes that turned on, clear those that turned off (except those in ``hold``: still
+        active by another account, e.g. the daemon's open fault episode); True if a frame was queued."""
         before = len(self.queue)
         for code, on in states.items():
             if on and code not in self.active:
                 self.raise_error(code, info)
-            elif not on and code in self.active:
+            elif not on and code in self.active and code not in hold:
                 self.clear_error(code)
         return len(self.queue) != before
 
@@ -106,8 +110,12 @@ class EmcyProducer:
                            + b"\x00\x00\x00"))
 
     def due(self, now: float, may_send: bool, inhibit_100us: int,
-            send: Callable[[int, bytes], object]) -> float:
-        """Send queued EMCYs the 1015h inhibit time allows (only if ``may_send``); the next due time."""
+            send: Callable[[int, bytes], object], valid: bool = True) -> float:
+        """Send queued EMCYs the 1015h inhibit time allows (only if ``may_send``); the next due time.
+        With 1014h bit 31 set (``valid`` False) the frames are dropped: no EMCY, 1003h still records."""
+        if not valid:
+            self.queue.clear()
+            return math.inf
         gap = inhibit_100us / 10_000
         while self.queue and may_send:
             if now - self.last_sent < gap:

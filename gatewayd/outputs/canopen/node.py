@@ -1,19 +1,66 @@
 """``[outputs.canopen]``: the daemon's handle on one CiA 410 node (`device.CanOpenDevice`) and its shared bus.
 
 The node itself is split by concern: `device` (NMT, timer thread, data store), `pdo`, `emcy`, `sdo`,
-`comm` (communication parameters, parking across rebuilds), over the one object dictionary `od`.
+`comm` (communication parameters, parking across rebuilds), `lss`, `supervision` (heartbeat consumer,
+node-ID clash), `values` (what a result reads as), over the one object dictionary `od`.
+
+Rebuilds without a gap: an SDO write to an object of ``[outputs.canopen]`` (6000h, 2300h, a 1010h save)
+makes the daemon stop this output and start a new one. A stopped node stays on the bus, answering SDO
+and NMT and sending heartbeats, for LIVE_PARK_S; the new output adopts it with its new settings (the
+same node, its SDO server, EMCY queue and inhibit clock). So an SDO sent right after such a write is
+answered (it was lost in the gap before). Not adopted in time (daemon shutdown), it closes itself.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 
 from gatewayd.outputs import can_bus
 from gatewayd.outputs.base import Output, Snapshot
+from gatewayd.outputs.canopen.comm import LIVE_PARK_S
 from gatewayd.outputs.canopen.device import CanOpenDevice
 from gatewayd.outputs.canopen.settings import CanOpenSettings
 
 log = logging.getLogger("gatewayd.canopen")
+
+_LIVE: dict[tuple[str, str], tuple[CanOpenDevice, can_bus.SharedBus, threading.Timer]] = {}
+_LIVE_LOCK = threading.Lock()
+
+
+def _park_live(key: tuple[str, str], device: CanOpenDevice, shared: can_bus.SharedBus) -> None:
+    timer = threading.Timer(LIVE_PARK_S, _expire, args=(key, device))
+    timer.daemon = True
+    timer.name = "canopen-park"
+    with _LIVE_LOCK:
+        old = _LIVE.pop(key, None)
+        _LIVE[key] = (device, shared, timer)
+    if old is not None:
+        _close(*old[:2])
+    timer.start()
+
+
+def _take_live(key: tuple[str, str]) -> tuple[CanOpenDevice, can_bus.SharedBus] | None:
+    with _LIVE_LOCK:
+        entry = _LIVE.pop(key, None)
+    if entry is None:
+        return None
+    entry[2].cancel()
+    return entry[0], entry[1]
+
+
+def _expire(key: tuple[str, str], device: CanOpenDevice) -> None:
+    with _LIVE_LOCK:
+        entry = _LIVE.get(key)
+        if entry is None or entry[0] is not device:
+            return
+        del _LIVE[key]
+    _close(entry[0], entry[1])
+
+
+def _close(device: CanOpenDevice, shared: can_bus.SharedBus) -> None:
+    device.close(park=True)
+    can_bus.release(shared, linger_s=0)
 
 
 class CanOpenOutput(Output):
@@ -29,6 +76,17 @@ class CanOpenOutput(Output):
 
     async def start(self) -> None:
         s = self.settings
+        live = _take_live((s.interface, s.channel))
+        if live is not None:
+            device, shared = live
+            if device.adopt(s, self.gateway):
+                self.device, self.shared = device, shared
+                if self.last_status is not None:
+                    device.status = self.last_status
+                self._health.ok = True
+                log.info("CANopen node %d: new settings taken in place (no gap)", device.node_id)
+                return
+            _close(device, shared)  # a new node-ID from the config: a fresh node (boot-up)
         self.shared = can_bus.acquire(s.interface, s.channel, s.bitrate, s.open_delay_s)
         try:
             self.device = CanOpenDevice(s, self.shared, self.gateway, status=self.last_status)
@@ -53,12 +111,12 @@ class CanOpenOutput(Output):
             h.last_error = problem
 
     async def stop(self) -> None:
-        if self.device is not None:
-            self.device.close(park=True)
-            self.device = None
-        if self.shared is not None:
+        if self.device is not None and self.shared is not None:
+            _park_live((self.settings.interface, self.settings.channel), self.device, self.shared)
+        elif self.shared is not None:
             can_bus.release(self.shared)
-            self.shared = None
+        self.device = None
+        self.shared = None
 
 
 __all__ = ["CanOpenDevice", "CanOpenOutput"]  # CanOpenDevice re-exported for benchmarks/can_latency.py

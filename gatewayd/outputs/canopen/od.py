@@ -11,8 +11,8 @@ validation (type, access, range) and the link of each object to its data:
 - ``comm``: a communication parameter held by the running node (CiA 301 objects 1005h-1A03h).
 
 Device type 1000h = 0x0004019A: low word 0x019A = profile 410; high word 0x0004 = "two axes, up to
-32 bit", the coding of Baumer's GNAMG (the profile's own table was not available, see
-docs/canopen.md).
+32 bit", the coding of Baumer's GNAMG (CiA 410's own table of the additional information could not be
+checked against a public copy; see docs/canopen.md).
 """
 
 from __future__ import annotations
@@ -32,10 +32,23 @@ from canopen.objectdictionary import (
     ODVariable,
 )
 
+from gatewayd import __version__
 from gatewayd.calibration.quality import codes_text as quality_codes_text
 from gatewayd.codes import CANOPEN_COMMANDS, ENUM_CODES
-from gatewayd.outputs.canopen.entries import RES, TYPE_BITS, TYPE_NAMES, TYPE_RANGE, Entry, Obj, count, var
+from gatewayd.outputs.canopen.entries import (
+    RES,
+    TYPE_BITS,
+    TYPE_NAMES,
+    TYPE_RANGE,
+    TYPES_BY_NAME,
+    Entry,
+    Obj,
+    count,
+    var,
+)
 from gatewayd.outputs.canopen.profile_objects import objects as profile_objects
+from gatewayd.outputs.canopen.values import COUNTERS, status_bits_text
+from gatewayd.sensors.settings import SensorSettings
 
 # 2200h.1: the CANopen column of the one protocol command table
 COMMAND_DOC = ", ".join(f"{code} {c.canopen_doc}" for code, c in CANOPEN_COMMANDS.items()) + \
@@ -44,6 +57,9 @@ DEVICE_TYPE = 0x0004019A
 SAVE_SIGNATURE = 0x65766173  # "save", 's' in the least significant byte (CiA 301 1010h)
 LOAD_SIGNATURE = 0x64616F6C  # "load" (CiA 301 1011h)
 ERROR_HISTORY_LEN = 8  # 1003h entries kept (Baumer keeps 8)
+HEARTBEAT_CONSUMERS = 4  # 1016h entries
+TPDO1_MAPPING = (0x60100010, 0x60200010, 0x21000808)  # slopes + the 2100h.8 status byte
+HARDWARE_VERSION_DEFAULT = SensorSettings().chip.upper()  # 1009h of the default configuration
 
 
 def _tpdo_comm(n: int) -> Obj:
@@ -98,8 +114,9 @@ OBJECTS: tuple[Obj, ...] = (
     var(0x1001, "Error register", UNSIGNED8, "ro", 0, pdo=True, source="error_register",
          doc="bit 0 generic, 3 temperature, 4 communication, 5 profile, 7 manufacturer"),
     Obj(0x1003, "Pre-defined error field", "ARRAY", (
-        Entry(0, "Number of errors", UNSIGNED8, "rw", 0, comm="errors.count", low=0, high=0,
-              doc="write 0 to clear the history"),
+        Entry(0, "Number of errors", UNSIGNED8, "rw", 0, comm="errors.count", low=0, high=ERROR_HISTORY_LEN,
+              choices=(0,), doc="reads the number of entries; write 0 to clear the history (any other "
+              "value aborts 0x06090030)"),
         *(Entry(i, f"Standard error field {i}", UNSIGNED32, "ro", 0, comm=f"errors.{i}",
                 doc="newest first: low 16 bits EMCY code, high 16 bits extra info")
           for i in range(1, ERROR_HISTORY_LEN + 1)),
@@ -107,9 +124,10 @@ OBJECTS: tuple[Obj, ...] = (
     var(0x1005, "COB-ID SYNC", UNSIGNED32, "rw", 0x80, comm="sync_cob_id",
          doc="bits 0-10 the CAN-ID; the node consumes SYNC (bit 30 generate = 0)"),
     var(0x1008, "Manufacturer device name", VISIBLE_STRING, "const", "gatewayd tilt gateway"),
-    var(0x1009, "Manufacturer hardware version", VISIBLE_STRING, "const", "",
-         source="hardware_version", doc="the sensor chip"),
-    var(0x100A, "Manufacturer software version", VISIBLE_STRING, "const", "",
+    var(0x1009, "Manufacturer hardware version", VISIBLE_STRING, "const", HARDWARE_VERSION_DEFAULT,
+         source="hardware_version", doc="the configured sensor chip (sensor.chip; the EDS default is the "
+         "default configuration's)"),
+    var(0x100A, "Manufacturer software version", VISIBLE_STRING, "const", __version__,
          source="software_version", doc="gatewayd version"),
     Obj(0x1010, "Store parameters", "ARRAY", (
         count(4),
@@ -130,8 +148,15 @@ OBJECTS: tuple[Obj, ...] = (
               comm="restore.manufacturer"),
     ), group="communication"),
     var(0x1014, "COB-ID EMCY", UNSIGNED32, "rw", "$NODEID+0x80", comm="emcy_cob_id",
-         doc="bit 31 = EMCY not valid"),
+         doc="bit 31 = EMCY not valid (no EMCY is sent while set; 1003h still records); the CAN-ID is "
+         "fixed at 80h + node-ID"),
     var(0x1015, "Inhibit time EMCY", UNSIGNED16, "rw", 0, comm="emcy_inhibit", doc="100 us"),
+    Obj(0x1016, "Consumer heartbeat time", "ARRAY", (
+        count(HEARTBEAT_CONSUMERS),
+        *(Entry(i, f"Consumer heartbeat time {i}", UNSIGNED32, "rw", 0, comm=f"hb_consumer.{i}",
+                doc="bits 16-23 node-ID, bits 0-15 time in ms (0 = off); a timeout raises EMCY 8130h")
+          for i in range(1, HEARTBEAT_CONSUMERS + 1)),
+    ), group="communication"),
     var(0x1017, "Producer heartbeat time", UNSIGNED16, "rw", 1000, comm="heartbeat", doc="ms; 0 = off"),
     Obj(0x1018, "Identity object", "RECORD", (
         count(4),
@@ -152,7 +177,7 @@ OBJECTS: tuple[Obj, ...] = (
         Entry(2, "COB-ID server to client", UNSIGNED32, "ro", "$NODEID+0x580"),
     ), group="communication"),
     *(_tpdo_comm(n) for n in range(4)),
-    _tpdo_map(0, (0x60100010, 0x60200010)),
+    _tpdo_map(0, TPDO1_MAPPING),
     _tpdo_map(1, (0x61100020, 0x61200020)),
     _tpdo_map(2, (0x21000220, 0x21000320)),
     _tpdo_map(3, (0x10010008, 0x21000408, 0x21000110, 0x21000510, 0x23000308)),
@@ -169,7 +194,7 @@ OBJECTS: tuple[Obj, ...] = (
               doc="0 AN5551 dual plane (theta/psi), 1 pitch/roll"),
     ), group="manufacturer"),
     Obj(0x2100, "Measurement", "RECORD", (
-        count(7),
+        count(8),
         Entry(1, "Temperature", INTEGER16, "ro", 0, pdo=True, source="temperature", doc="0.01 degC"),
         Entry(2, "Euler pitch", INTEGER32, "ro", 0, pdo=True, source="pitch", doc="0.001 deg"),
         Entry(3, "Euler roll", INTEGER32, "ro", 0, pdo=True, source="roll", doc="0.001 deg"),
@@ -180,6 +205,7 @@ OBJECTS: tuple[Obj, ...] = (
               doc="ResultFlag bits (docs/canopen.md)"),
         Entry(7, "Sample count", UNSIGNED32, "ro", 0, pdo=True, source="sample_count",
               doc="samples since start, modulo 2^32"),
+        Entry(8, "Status", UNSIGNED8, "ro", 0, pdo=True, source="status_byte", doc=status_bits_text()),
     ), group="manufacturer"),
     Obj(0x2200, "Calibration", "RECORD", (
         count(4),
@@ -200,6 +226,11 @@ OBJECTS: tuple[Obj, ...] = (
               doc="bit 0 longitudinal, bit 1 lateral"),
     ), group="manufacturer"),
     *profile_objects(),  # 2400h/2401h: [profiles] (docs/profiles.md)
+    Obj(0x2500, "Daemon counters", "RECORD", (
+        count(len(COUNTERS)),
+        *(Entry(sub, name, TYPES_BY_NAME[t], "ro", 0, pdo=True, source=f"counter:{sub}", doc=doc)
+          for sub, name, t, _, _, _, doc in COUNTERS),
+    ), group="manufacturer"),
     # --- CiA 410 device profile ------------------------------------------------------------------
     var(0x6000, "Resolution", UNSIGNED16, "rw", 10, key="outputs.canopen.resolution",
          choices=(1, 10, 100, 1000),

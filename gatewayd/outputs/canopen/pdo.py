@@ -21,7 +21,7 @@ from gatewayd.outputs.canopen.sdo import (
     ABORT_STATE,
     ABORT_VALUE,
 )
-from gatewayd.outputs.canopen.settings import TRANSMISSION_TYPES, TpdoSettings
+from gatewayd.outputs.canopen.settings import TRANSMISSION_TYPES, TpdoSettings, restricted_can_id
 
 
 @dataclass(slots=True)
@@ -71,6 +71,8 @@ class Tpdo:
         if what == "cob_id":
             if value & 0x20000000 or value & 0x1FFFF800:
                 raise SdoAbortedError(ABORT_VALUE)  # 29-bit CAN-IDs are not supported
+            if not value & 0x80000000 and restricted_can_id(value & 0x7FF):
+                raise SdoAbortedError(ABORT_VALUE)  # CiA 301 7.3.5: NMT, SDO, heartbeat, LSS, reserved
             if self.valid and not value & 0x80000000 and (value & 0x7FF) != self.can_id:
                 raise SdoAbortedError(ABORT_VALUE)  # CiA 301: change the CAN-ID only while not valid
             self.cob_id = value & 0x800007FF  # valid with nothing mapped is allowed: sends nothing

@@ -10,6 +10,8 @@ table in `gatewayd.codes`); 1010h "save" / 1011h "load" call its save/restore.
 from __future__ import annotations
 
 import logging
+import math
+import threading
 import time
 import zlib
 from collections.abc import Callable, Mapping
@@ -42,6 +44,46 @@ ABORT_TOO_LOW = 0x06090032
 ABORT_STORE = 0x08000020  # data cannot be transferred or stored (also: wrong signature)
 ABORT_STATE = 0x08000022  # not in the present device state
 ABORT_GENERAL = 0x08000000
+ABORT_PARAMETER = 0x06040043  # general parameter incompatibility (1016h: two entries for one node)
+ABORT_COMMAND = 0x05040001  # client/server command specifier not valid or unknown
+
+IDENTITY = ("vendor_id", "product_code", "revision", "serial_number")
+MALFORMED_LOG_S = 10.0  # s over which malformed SDO frames are aggregated into one log line
+
+
+class MalformedLog:
+    """Counts malformed SDO requests (short frames, bad specifiers, handler failures) and logs at most
+    one aggregated line per MALFORMED_LOG_S: a flood of bad frames never becomes a flood of log lines."""
+
+    def __init__(self, node_id: int) -> None:
+        self.node_id = node_id
+        self.total = 0
+        self._pending = 0
+        self._since = -math.inf
+        self._last = ""
+        self._lock = threading.Lock()
+
+    def note(self, what: str) -> None:
+        with self._lock:
+            self.total += 1
+            self._pending += 1
+            self._last = what
+            now = time.monotonic()
+            if now - self._since < MALFORMED_LOG_S:
+                return
+            n, self._pending, self._since = self._pending, 0, now
+        log.warning("CANopen node %d: %d malformed SDO request(s) in %g s (last: %s); ignored or aborted",
+                    self.node_id, n, MALFORMED_LOG_S, what)
+
+    def flush(self) -> None:
+        """Log what was counted since the last line (called from the timer thread)."""
+        with self._lock:
+            if not self._pending or time.monotonic() - self._since < MALFORMED_LOG_S:
+                return
+            n, self._pending, self._since = self._pending, 0, time.monotonic()
+            what = self._last
+        log.warning("CANopen node %d: %d malformed SDO request(s) in the last %g s (last: %s)",
+                    self.node_id, n, MALFORMED_LOG_S, what)
 
 
 class CommandCall:
@@ -66,6 +108,15 @@ class SdoHandlers:
     # --- reads ---------------------------------------------------------------------------------------
 
     def on_read(self, index: int, subindex: int, od: Any) -> Any:
+        try:
+            return self._on_read(index, subindex)
+        except SdoAbortedError:
+            raise
+        except Exception as exc:  # as on_write
+            self.device.malformed.note(f"read {index:04X}h.{subindex}: {exc!r}")
+            raise SdoAbortedError(ABORT_GENERAL) from None
+
+    def _on_read(self, index: int, subindex: int) -> Any:
         dev = self.device
         obj = BY_INDEX.get(index)
         e = obj.entry(subindex) if obj else None
@@ -80,16 +131,8 @@ class SdoHandlers:
             return self._status_value(lambda s: s.chip.upper())
         if src == "software_version":
             return __version__
-        if src == "vendor_id":
-            return dev.settings.vendor_id
-        if src == "product_code":
-            return dev.settings.product_code
-        if src == "revision":
-            major, minor = ([int(p) for p in __version__.split(".")[:2]] + [0, 0])[:2]
-            return major << 16 | minor
-        if src == "serial_number":
-            return dev.settings.serial_number or self._status_value(
-                lambda s: zlib.crc32(s.gateway_id.encode()), 0)
+        if src in IDENTITY:
+            return self.identity()[IDENTITY.index(src)]
         if src == "calibration_state":
             return str(self._status_value(lambda s: s.calibration.get("state", "unknown"), "unknown"))
         if src in ("preset_lon", "preset_lat", "calibration_command"):
@@ -98,6 +141,13 @@ class SdoHandlers:
             with dev.lock:
                 return dev.emcy.error_register()
         return None  # measured values: the data store
+
+    def identity(self) -> tuple[int, int, int, int]:
+        """1018h.1-4 (also the LSS address): vendor-ID, product code, revision, serial number."""
+        s = self.device.settings
+        major, minor = ([int(p) for p in __version__.split(".")[:2] if p.isdigit()] + [0, 0])[:2]
+        serial = s.serial_number or self._status_value(lambda st: zlib.crc32(st.gateway_id.encode()), 0)
+        return s.vendor_id, s.product_code, major << 16 | minor, int(serial)
 
     def _status_value(self, f: Callable[[Any], Any], default: Any = "") -> Any:
         """A value of the newest pushed status (the daemon's, never polled)."""
@@ -118,7 +168,9 @@ class SdoHandlers:
             if name == "sync_cob_id":
                 return c.sync_cob_id & 0x7FF
             if name == "emcy_cob_id":
-                return 0x80 + dev.node_id
+                return 0x80 + dev.node_id | (0 if c.emcy_valid else 0x80000000)
+            if name.startswith("hb_consumer."):
+                return c.consumers[int(name.split(".")[1]) - 1]
             if name == "emcy_inhibit":
                 return c.emcy_inhibit_100us
             if name == "error_behaviour":
@@ -164,6 +216,15 @@ class SdoHandlers:
     # --- writes --------------------------------------------------------------------------------------
 
     def on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        try:
+            self._on_write(index, subindex, od, data)
+        except SdoAbortedError:
+            raise
+        except Exception as exc:  # a bug must not become a traceback per frame: abort, log rate-limited
+            self.device.malformed.note(f"write {index:04X}h.{subindex}: {exc!r}")
+            raise SdoAbortedError(ABORT_GENERAL) from None
+
+    def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
         obj = BY_INDEX.get(index)
         e = obj.entry(subindex) if obj else None
         if e is None:
@@ -257,8 +318,18 @@ class SdoHandlers:
                 c.sync_cob_id = value & 0x7FF
                 dev.resubscribe_sync()
             elif name == "emcy_cob_id":
-                if value != 0x80 + dev.node_id:
-                    raise SdoAbortedError(ABORT_VALUE)  # fixed at 80h + node-ID (no "EMCY invalid" bit)
+                if value & 0x7FFFFFFF != 0x80 + dev.node_id:
+                    raise SdoAbortedError(ABORT_VALUE)  # the CAN-ID is fixed at 80h + node-ID
+                c.emcy_valid = not value & 0x80000000
+            elif name.startswith("hb_consumer."):
+                node, ms = value >> 16 & 0xFF, value & 0xFFFF
+                if value >> 24 or (ms and not 1 <= node <= 127):
+                    raise SdoAbortedError(ABORT_VALUE)
+                others = [x for i, x in enumerate(c.consumers) if i != int(name.split(".")[1]) - 1]
+                if ms and any(x >> 16 & 0xFF == node and x & 0xFFFF for x in others):
+                    raise SdoAbortedError(ABORT_PARAMETER)  # CiA 301: one entry per node-ID
+                c.consumers[int(name.split(".")[1]) - 1] = value
+                dev.supervision.consumers_changed()
             elif name == "emcy_inhibit":
                 c.emcy_inhibit_100us = value
             elif name == "error_behaviour":
@@ -266,6 +337,8 @@ class SdoHandlers:
             elif name.startswith("tpdo"):
                 pdo, _, what = name.partition(".")
                 state = dev.state.name
+                if what == "cob_id" and not value & 0x80000000 and (value & 0x7FF) == c.sync_cob_id & 0x7FF:
+                    raise SdoAbortedError(ABORT_VALUE)  # a TPDO on the SYNC COB-ID would be taken as SYNC
                 c.tpdos[int(pdo[4:])].write(what, value, time.monotonic(), state == "OPERATIONAL",
                                             state == "PRE_OPERATIONAL")
             dev.wake()

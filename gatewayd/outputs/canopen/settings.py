@@ -8,6 +8,7 @@ node only, until a 1010h "save" writes them back here (into state_dir/parameters
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from gatewayd.config.fields import Rule, section, setting
 from gatewayd.outputs.can_bus import BITRATES
@@ -39,10 +40,11 @@ class TpdoSettings:
 
 @dataclass(frozen=True, slots=True)
 class TpdoSettings1(TpdoSettings):
-    """TPDO1 (default: the 16-bit slopes 6010h/6020h every 100 ms, like SICK TMM and DIS QG65D)."""
+    """TPDO1 (default: the 16-bit slopes 6010h/6020h every 100 ms, like SICK TMM and DIS QG65D, and the
+    2100h.8 status byte, so a master reading only TPDO1 sees whether the slopes are valid)."""
 
     enabled: bool = setting(True, doc="PDO valid (COB-ID bit 31 clear); sent only in OPERATIONAL.")
-    mapping: tuple[str, ...] = setting(default_factory=lambda: ("6010", "6020"),
+    mapping: tuple[str, ...] = setting(default_factory=lambda: ("6010", "6020", "2100.8"),
                                        doc="Mapped objects, \"index\" or \"index.sub\" in hex.")
 
 
@@ -109,6 +111,10 @@ class CanOpenSettings:
                                     "EMCY 5010h); 0 = off.", unit="deg", min=0.0, max=360.0)
     alarm_lat_deg: float = setting(0.0, doc="Alarm when |lateral slope| exceeds this (2300h.2, EMCY "
                                    "5020h); 0 = off.", unit="deg", min=0.0, max=360.0)
+    heartbeat_consumers: tuple[str, ...] = setting(
+        default_factory=tuple, doc="Consumer heartbeat 1016h: nodes whose heartbeat is supervised, as "
+        "\"NODE:MS\" (node-ID 1-127, timeout in ms); a missing heartbeat raises EMCY 8130h.",
+        example='["1:1500"]')
     tpdo1: TpdoSettings1 = section(TpdoSettings1, "TPDO1 (1800h/1A00h).")
     tpdo2: TpdoSettings2 = section(TpdoSettings2, "TPDO2 (1801h/1A01h).")
     tpdo3: TpdoSettings3 = section(TpdoSettings3, "TPDO3 (1802h/1A02h).")
@@ -123,10 +129,31 @@ class CanOpenSettings:
 # one check of a mapping entry serves the config file and the SDO writes of 1A00h+n alike.
 
 
+def restricted_can_id(can_id: int) -> bool:
+    """CiA 301 7.3.5 restricted CAN-IDs (not for SYNC, TIME, EMCY, PDO, SDO): 000h-07Fh, 101h-180h,
+    581h-5FFh, 601h-67Fh, 6E0h-6FFh, 701h-77Fh, 780h-7FFh."""
+    return (can_id <= 0x7F or 0x101 <= can_id <= 0x180 or 0x581 <= can_id <= 0x5FF
+            or 0x601 <= can_id <= 0x67F or 0x6E0 <= can_id <= 0x6FF or can_id >= 0x701)
+
+
+def parse_consumer(text: str) -> tuple[int, int]:
+    """``"20:500"`` -> (node-ID, ms); ValueError naming what is wrong."""
+    node_s, _, ms_s = text.partition(":")
+    try:
+        node, ms = int(node_s, 0), int(ms_s, 0)
+    except ValueError:
+        raise ValueError(f"heartbeat consumer {text!r}: expected \"NODE:MS\"") from None
+    if not 1 <= node <= 127 or not 0 <= ms <= 65535:
+        raise ValueError(f"heartbeat consumer {text!r}: node-ID 1-127 and 0-65535 ms")
+    return node, ms
+
+
 def tpdo_settings_problem(s: TpdoSettings) -> str | None:
     """What is wrong with a [outputs.canopen.tpdoN] table, None if fine."""
     from gatewayd.outputs.canopen.od import TYPE_BITS, mappable, parse_mapping
 
+    if s.cob_id and restricted_can_id(s.cob_id):
+        return f"cob_id 0x{s.cob_id:X} is a CiA 301 restricted CAN-ID (NMT, SYNC range, SDO, heartbeat, LSS)"
     total = 0
     if len(s.mapping) > 8:
         return f"at most 8 mapped objects (got {len(s.mapping)})"
@@ -148,4 +175,16 @@ def rules() -> list[Rule]:
         return Rule(f"outputs.canopen.tpdo{n + 1}.mapping", (), "Existing PDO-mappable objects "
                     "(docs/canopen.md), at most 8 and 64 bits.",
                     lambda c: tpdo_settings_problem(c.outputs.canopen.tpdos()[n]))
-    return [tpdo(n) for n in range(4)]
+    def consumers(c: Any) -> str | None:
+        problems = []
+        for text in c.outputs.canopen.heartbeat_consumers:
+            try:
+                parse_consumer(text)
+            except ValueError as exc:
+                problems.append(str(exc))
+        if len(c.outputs.canopen.heartbeat_consumers) > 4:
+            problems.append("at most 4 heartbeat consumers (1016h.1-4)")
+        return "; ".join(problems) or None
+
+    return [*(tpdo(n) for n in range(4)),
+            Rule("outputs.canopen.heartbeat_consumers", (), "\"NODE:MS\" entries, at most 4.", consumers)]
