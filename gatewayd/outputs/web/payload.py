@@ -131,7 +131,7 @@ def endpoints(cfg: Any) -> dict[str, str]:
     if (s := on("j1939")) is not None:
         out["j1939"] = f"{s.interface} {s.channel} address {s.source_address}"
     if (s := on("web")) is not None:
-        from gatewayd.outputs.web.server import page_url
+        from gatewayd.outputs.web.settings import page_url
 
         out["web"] = page_url(s.host, s.port)
     return out

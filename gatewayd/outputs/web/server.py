@@ -32,7 +32,7 @@ from gatewayd.outputs.base import Output
 from gatewayd.outputs.web import payload
 from gatewayd.outputs.web.metrics import WebMetrics
 from gatewayd.outputs.web.security import load_or_create_token, same_origin, token_ok, token_path
-from gatewayd.outputs.web.settings import TOKEN_HEADER, WebSettings
+from gatewayd.outputs.web.settings import TOKEN_HEADER, WebSettings, page_url
 
 log = logging.getLogger("gatewayd.outputs.web")
 
@@ -50,11 +50,6 @@ DOWNLOADS = {
     "modbus-map.csv": "text/csv",
     "gatewayd.toml": "application/toml",
 }
-
-
-def page_url(host: str, port: int) -> str:
-    shown = "127.0.0.1" if host in ("", "0.0.0.0") else host
-    return f"http://[{shown}]:{port}/" if ":" in shown else f"http://{shown}:{port}/"
 
 
 class WebOutput(Output):

@@ -47,3 +47,9 @@ class WebSettings:
     allowed_origins: tuple[str, ...] = setting((), doc="Extra origins allowed to write besides the page's "
                                                "own (scheme://host[:port] of a reverse proxy whose Host "
                                                "header differs).", example='["https://gw1.plant.example"]')
+
+
+def page_url(host: str, port: int) -> str:
+    """The page's address as a browser on this machine opens it (0.0.0.0 is reached via loopback)."""
+    shown = "127.0.0.1" if host in ("", "0.0.0.0", "::") else host
+    return f"http://[{shown}]:{port}/" if ":" in shown else f"http://{shown}:{port}/"
