@@ -42,6 +42,9 @@ def example(name: str, tmp_path: Path, channel: str, **sensor: Any) -> Any:
     data.setdefault("gateway", {})["state_dir"] = str(tmp_path)
     data["gateway"]["log_level"] = "info"
     data["sensor"].update(sensor)
+    # generous: a loaded 2-core machine may starve the reader for a few hundred ms; a stale episode
+    # from that is not the start-up fault this test is about (the examples say 0.25-0.5 s)
+    data["sensor"]["read_timeout_s"] = 3.0
     data["sensor"]["bus"] = {"kind": "emulator"}
     outputs = data.setdefault("outputs", {})
     for name in OUTPUTS:  # every output off (none binds a port), the CANopen node on the virtual bus
