@@ -18,8 +18,8 @@ from gatewayd.commands import (
     register_command,
 )
 from gatewayd.config.load import loads_config
-from gatewayd.runtime.daemon import Daemon
 from gatewayd.persist import atomic_write_text
+from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.systemd import Notifier
 from tests.test_daemon import Collect, config_text
 

@@ -24,11 +24,11 @@ import pytest
 
 from gatewayd.config.load import loads_config
 from gatewayd.config.schema import Config
-from gatewayd.runtime.daemon import Daemon
-from gatewayd.runtime.fanout import Mailbox, OutputRunner
 from gatewayd.estimators.result import ResultFlag, TiltResult
 from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
 from gatewayd.pipeline import fault_result
+from gatewayd.runtime.daemon import Daemon
+from gatewayd.runtime.fanout import Mailbox, OutputRunner
 from gatewayd.runtime.systemd import Notifier
 from tests.helpers import KeepBus
 

@@ -27,8 +27,8 @@ import can
 import pytest
 
 from gatewayd.config.load import loads_config
-from gatewayd.runtime.daemon import Daemon
 from gatewayd.outputs import can_bus
+from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.systemd import Notifier
 from tests.helpers import KeepBus, free_port
 

@@ -23,13 +23,13 @@ from pymodbus.client import AsyncModbusTcpClient
 from zenoh_procs import free_port
 
 from gatewayd.config.load import loads_config
-from gatewayd.runtime.daemon import Daemon
 from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature, pose_matrix
 from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs import build_outputs, can_bus
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.profiles.rollover import EVENTS_FILE
 from gatewayd.profiles.solar import parse_utc
+from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.systemd import Notifier
 from tests.helpers import stop_daemon, wait_for
 

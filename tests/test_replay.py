@@ -215,12 +215,13 @@ hysteresis = 0.5
     proc = run_cli(src, "-o", out, "--config", cfg)
     assert proc.returncode == 0, proc.stderr
     o = read_out(out)
-    assert {"slope_long_deg", "slope_lat_deg", "alarm_level", "warn_bits", "trip_bits", "alarm_pitch"} <= set(o)
+    assert {"slope_long_deg", "slope_lat_deg", "alarm_level", "warn_bits", "trip_bits",
+            "alarm_pitch"} <= set(o)
     level, pitch = o["alarm_pitch"], np.abs(truth[:, 0])
     # Bounds: the replayed pitch is within ~0.3 deg of the truth (5-sigma noise on 1 g, see above), and
     # the hysteresis is 0.5 deg, so 1 deg away from a threshold the level is decided by the truth alone.
     assert np.all(level[pitch > 16.0] == 2)  # TRIP
-    assert np.all(level[(pitch > 11.0) & (pitch < 14.0)] >= 1)  # at least WARN (TRIP may hold on the way down)
+    assert np.all(level[(pitch > 11.0) & (pitch < 14.0)] >= 1)  # at least WARN (TRIP holds to 14.5 down)
     rising = np.r_[True, np.diff(pitch) > 0]
     assert np.all(level[(pitch > 11.0) & (pitch < 14.0) & rising] == 1)  # WARN on the way up
     assert np.all(level[pitch < 9.0] == 0)  # OK

@@ -9,16 +9,11 @@ One asyncio loop runs:
 - one **output task** per output, fed through its own latest-value `Mailbox`: a slow output drops
   intermediate results (counted in its health), a raising one is counted and logged, and neither
   blocks the sensor task or the other outputs;
-- supervision: sensor faults (SensorError/OSError, a bus call that hangs, no sample for
-  ``sensor.read_timeout_s``, a stuck output) publish an invalid result at once, are counted by kind
-  (`fault_kind`) and logged once per episode, and are recovered from by re-opening with exponential
-  backoff; a relapse before the recovery is confirmed (`CONFIRM_SAMPLES` good samples) continues
-  the same episode. Data faults the chip reports in the batch (saturation, temperature out of
-  range, FIFO overrun) invalidate the affected rows and are counted and logged once per episode
-  without a re-open (the chip is fine, the physics is not). A **stale watchdog** task flags the
-  outputs STALE when the read itself stalls (the sensor task cannot, it is waiting for the bus).
+- supervision: sensor and data faults are episodes (`gatewayd.runtime.faults`); a **stale
+  watchdog** task flags the outputs STALE when the read itself stalls (the sensor task cannot, it
+  is waiting for the bus); the status, STATUS= line and watchdog are in `gatewayd.runtime.status`.
   Signals (TERM/INT stop, HUP reloads); sd_notify READY/STATUS/WATCHDOG/RELOADING/STOPPING; a
-  local status socket (`gatewayd.status`) for `gatewayd status`.
+  local status socket for `gatewayd status`.
 
 Time: sensor-side durations (ODR, watermark, read timeout) are seconds of sensor time; with the
 emulator at ``speed`` s they pass s times faster on the wall clock, so the daemon divides them by
@@ -33,7 +28,6 @@ import logging
 import os
 import signal
 import time
-from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -41,7 +35,7 @@ from typing import Any
 from gatewayd.calibration.stage import CalibrationStage
 from gatewayd.commands import CommandLayer, DaemonHost, load_saved_parameters
 from gatewayd.config.load import ConfigError, load_config
-from gatewayd.config.schema import Config, SensorSettings
+from gatewayd.config.schema import Config
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.outputs import REGISTRY, build_outputs
 from gatewayd.outputs.base import Output, Snapshot
@@ -50,34 +44,22 @@ from gatewayd.profiles.stage import ProfileStage
 from gatewayd.runtime.fanout import STOP_TIMEOUT_S, OutputRunner
 from gatewayd.runtime.faults import CONFIRM_SAMPLES, FaultEpisodes, Stale, Stuck, fault_kind
 from gatewayd.runtime.logs import set_log_level, setup_logging
+from gatewayd.runtime.sensor import (
+    OPEN_TIMEOUT_S,
+    VERIFY_INTERVAL_S,
+    BusOpener,
+    DriverMaker,
+    open_blocking,
+    step,
+    timing,
+)
 from gatewayd.runtime.status import DaemonStats, StatusReports
 from gatewayd.runtime.systemd import Notifier
 from gatewayd.runtime.worker import Worker, settle
 from gatewayd.sensors import open as sensor_open
-from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorDriver, SensorError, SensorInfo, SensorIOError
+from gatewayd.sensors.base import BatchFlag, SensorDriver, SensorError, SensorInfo, SensorIOError
 
 log = logging.getLogger("gatewayd.daemon")
-
-VERIFY_INTERVAL_S = 1.0  # wall s between verify_configuration() calls: a chip reset is caught within ~1 s
-MIN_POLL_S = 0.002  # wall s: a sped-up emulator at 833 Hz would otherwise wake the loop every 1-2 ms
-MIN_TIMEOUT_S = 0.1  # wall s floor of the read timeout: scheduling jitter is not a dead sensor
-OPEN_TIMEOUT_S = 10.0  # wall s for open() (reset, boot waits, settling): longer means a hung bus
-BusOpener = Callable[[SensorSettings, Any], Any]
-DriverMaker = Callable[[SensorSettings, Any, Any], SensorDriver]
-
-
-# --- the daemon ------------------------------------------------------------------------------------
-
-
-def time_scale(sensor: SensorSettings) -> float:
-    """Sensor seconds per wall second: the emulator's speed, 1 for real hardware."""
-    return float(sensor.emulator.speed) if sensor.bus.kind == "emulator" else 1.0
-
-
-def make_clock(sensor: SensorSettings) -> Any:
-    """A ScaledClock at the emulator's speed, the system clock on hardware."""
-    return sensor_open.default_clock(sensor)
-
 
 class Daemon(FaultEpisodes, StatusReports, DaemonHost):
     """Wires sensor -> pipeline -> outputs and supervises them (see the module docstring).
@@ -246,11 +228,7 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
 
     def _timing(self) -> tuple[float, float]:
         """(poll period, read timeout) in wall seconds for the current sensor settings."""
-        s = self.config.sensor
-        scale = time_scale(s)
-        poll = max(s.fifo_watermark / s.odr_hz / scale, MIN_POLL_S)
-        timeout = max(s.read_timeout_s / scale, MIN_TIMEOUT_S, 3 * poll)
-        return poll, timeout
+        return timing(self.config.sensor)
 
     async def _sleep(self, seconds: float) -> None:
         """Sleep, but return early on stop or a sensor restart (a bare timer: no task per poll)."""
@@ -324,7 +302,8 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         settings = self.config.sensor
         worker = self._worker
         try:
-            driver, info = await worker.call(self._open_blocking, settings, timeout=OPEN_TIMEOUT_S)
+            driver, info = await worker.call(open_blocking, settings, self._open_bus, self._make_driver,
+                                             timeout=OPEN_TIMEOUT_S)
         except TimeoutError:
             self._replace_worker()
             raise SensorIOError(f"sensor open did not finish within {OPEN_TIMEOUT_S:g} s (bus hung?)",
@@ -339,18 +318,6 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
             r.configure(info.odr_hz, settings.fifo_watermark)
         log.info("sensor open: %s at 0x%02X on %s, %g Hz, +-%g g", info.chip, info.address, info.bus,
                  info.odr_hz, info.accel_full_scale_g)
-
-    def _open_blocking(self, settings: SensorSettings) -> tuple[SensorDriver, SensorInfo]:
-        clock = make_clock(settings)
-        bus = self._open_bus(settings, clock)
-        try:
-            driver = self._make_driver(settings, bus, clock)
-            info = driver.open()
-        except BaseException:
-            with contextlib.suppress(Exception):
-                bus.close()
-            raise
-        return driver, info
 
     async def _close_driver(self) -> None:
         driver, self.driver = self.driver, None
@@ -369,20 +336,6 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         self._worker.close()
         self._worker = Worker("gatewayd-sensor")
 
-    @staticmethod
-    def _step(driver: SensorDriver, pipeline: Pipeline, verify: bool) -> tuple[SampleBatch, TiltBatch | None]:
-        """One blocking round on the worker thread: verify (now and then, and on an empty FIFO), read
-        the FIFO, compute."""
-        if verify:
-            driver.verify_configuration()
-        batch = driver.read_batch()
-        if len(batch) == 0:
-            # a watermark period passed and nothing came: a chip that lost its configuration (reset,
-            # brown-out) stops sampling, so look now instead of at the next once-a-second check
-            driver.verify_configuration()
-            return batch, None
-        return batch, pipeline.update(batch)
-
     async def _read_loop(self) -> None:
         driver = self.driver
         assert driver is not None
@@ -395,7 +348,7 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
             if verify:
                 next_verify = t0 + VERIFY_INTERVAL_S
             try:
-                batch, tb = await self._worker.call(self._step, driver, self.pipeline, verify,
+                batch, tb = await self._worker.call(step, driver, self.pipeline, verify,
                                                     timeout=timeout + 1.0)
             except TimeoutError:
                 self._replace_worker()
@@ -429,21 +382,6 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
                 raise Stale(f"no sample for {now - self._last_sample_wall:.2f} s "
                              f"(sensor.read_timeout_s = {self.config.sensor.read_timeout_s:g})")
             await self._sleep(poll - (time.monotonic() - t0))
-
-    async def _stale_main(self) -> None:
-        """Flag outputs STALE when no batch arrived within the read timeout, even while a read hangs."""
-        while True:
-            poll, timeout = self._timing()
-            await asyncio.sleep(max(poll, MIN_POLL_S))
-            # not while stopping: the sensor task has left on purpose, that is no fault
-            if (self.ready.is_set() and self.fault is None and not self._stale_flagged
-                    and not self._stop.is_set() and time.monotonic() - self._last_sample_wall > timeout):
-                self._stale_flagged = True
-                self._stale_since = self._last_sample_wall
-                self.stats.count_fault("stale")
-                log.error("sensor fault [stale]: no sample for %.2f s; outputs flagged STALE",
-                          time.monotonic() - self._last_sample_wall)
-                self._publish_urgent(self._fault_result(ResultFlag.STALE))
 
     # --- commands (DaemonHost) ---------------------------------------------------------------------
 

@@ -12,6 +12,7 @@ only user (it provides the attributes declared below).
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import errno
 import logging
@@ -23,6 +24,7 @@ import numpy as np
 
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.pipeline import faulted
+from gatewayd.runtime.sensor import MIN_POLL_S
 from gatewayd.sensors.base import SensorConfigError, SensorIdentityError, SensorIOError, SensorNotFound
 
 if TYPE_CHECKING:
@@ -96,6 +98,10 @@ class FaultEpisodes:
     # provided by the daemon's fan-out and status parts (annotations only: no attribute shadows them)
     _publish_urgent: Callable[[TiltResult], None]
     _status_text: Callable[..., str]
+    _timing: Callable[[], tuple[float, float]]
+    ready: asyncio.Event
+    _stop: asyncio.Event
+    _last_sample_wall: float
 
     def _enter_fault(self, reason: str, flags: ResultFlag, kind: str = "other") -> None:
         """Outputs invalid at once; count and log once per episode, and once per new kind within it
@@ -163,3 +169,18 @@ class FaultEpisodes:
     def _fault_result(self, flags: ResultFlag) -> TiltResult:
         """Where the data stopped (last sensor time and count), NaN angles, the fault flags."""
         return faulted(self.profiles, self.last_result, flags, self.config.estimator.mode).latest()
+
+    async def _stale_main(self) -> None:
+        """Flag outputs STALE when no batch arrived within the read timeout, even while a read hangs."""
+        while True:
+            poll, timeout = self._timing()
+            await asyncio.sleep(max(poll, MIN_POLL_S))
+            # not while stopping: the sensor task has left on purpose, that is no fault
+            if (self.ready.is_set() and self.fault is None and not self._stale_flagged
+                    and not self._stop.is_set() and time.monotonic() - self._last_sample_wall > timeout):
+                self._stale_flagged = True
+                self._stale_since = self._last_sample_wall
+                self.stats.count_fault("stale")
+                log.error("sensor fault [stale]: no sample for %.2f s; outputs flagged STALE",
+                          time.monotonic() - self._last_sample_wall)
+                self._publish_urgent(self._fault_result(ResultFlag.STALE))
