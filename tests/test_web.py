@@ -87,7 +87,7 @@ async def start(text: str, **kw: Any) -> tuple[Daemon, asyncio.Task[int], WebOut
 
 
 def base(web: WebOutput) -> str:
-    return f"http://127.0.0.1:{web.settings.port}"
+    return f"http://127.0.0.1:{web.port}"
 
 
 async def read_events(resp: aiohttp.ClientResponse, seconds: float) -> list[tuple[str, Any]]:
@@ -233,7 +233,8 @@ async def test_writes_need_token_same_origin_and_writes_on(tmp_path: Path) -> No
 
 async def test_read_only_page_refuses_writes_even_with_a_token(tmp_path: Path) -> None:
     (tmp_path / "web-token").write_text("secret\n")
-    d, task, web = await start(config_text(tmp_path, free_port(), writes=False))
+    d, task, web = await start(config_text(tmp_path, 0, writes=False))  # port 0: any free port
+    assert web.port > 0 and web.url == f"http://127.0.0.1:{web.port}/"
     try:
         async with aiohttp.ClientSession() as http, http.post(
                 base(web) + "/api/command/zero_set", json={}, headers={TOKEN_HEADER: "secret"}) as r:
@@ -245,7 +246,7 @@ async def test_read_only_page_refuses_writes_even_with_a_token(tmp_path: Path) -
 async def test_client_caps_and_a_stalled_browser_does_not_slow_the_sensor_loop(tmp_path: Path) -> None:
     extra = "max_clients = 2\nmax_clients_per_address = 2\nrate_hz = 50\nsend_timeout_s = 0.5"
     d, task, web = await start(config_text(tmp_path, free_port(), writes=False, extra=extra, odr=833.0))
-    port = web.settings.port
+    port = web.port
     stalled = socket.create_connection(("127.0.0.1", port))
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     stalled.sendall(f"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())  # never read

@@ -61,6 +61,7 @@ class WebOutput(Output):
         super().__init__()
         self.settings = settings
         self.metrics = WebMetrics(self._status)
+        self.port = settings.port  # the bound port once started (port = 0 picks one)
         self.url = page_url(settings.host, settings.port)
         self.token: str | None = None
         self.history: deque[tuple[float, float | None, float | None, float | None, bool]] = deque(
@@ -101,6 +102,8 @@ class WebOutput(Output):
             await runner.cleanup()
             raise  # OSError naming the address: the daemon reports it and retries start()
         self._runner = runner
+        self.port = int(runner.addresses[0][1]) if runner.addresses else s.port
+        self.url = page_url(s.host, self.port)
         self._health.ok = True
         log.info("web: commissioning page at %s (%s)%s", self.url,
                  "writes with the token" if s.writes and self.token else "read-only",

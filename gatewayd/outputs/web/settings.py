@@ -24,7 +24,8 @@ class WebSettings:
     host: str = setting("127.0.0.1", doc="Address to bind. Loopback by default; to reach the page from "
                         "another machine put it behind a TLS reverse proxy (docs/web.md) rather than "
                         "binding 0.0.0.0 on a plant network.", example="0.0.0.0")
-    port: int = setting(8080, doc="TCP port of the page and /metrics.", min=1, max=65535)
+    port: int = setting(8080, doc="TCP port of the page and /metrics; 0 = any free port (the log line "
+                        "at start names it).", min=0, max=65535)
     rate_hz: float = setting(10.0, doc="Live view updates per second of sensor time (the results this "
                              "output takes, and the most events a browser is sent per second).",
                              unit="Hz", min=0.1, max=50.0)
