@@ -119,11 +119,11 @@ class Pipeline:
         return rebuilt
 
     def update(self, batch: SampleBatch) -> TiltBatch:
-        result = self.estimator.update(self.calibration.update(batch))
-        seed = self.calibration.gyro_seed
-        if seed is not None:  # the stage subtracts its bias: the EKF starts from the residual it leaves
-            self.calibration.gyro_seed = None
-            self.estimator.set_gyro_bias(*seed)
+        calibrated = self.calibration.update(batch)
+        result = self.estimator.update(calibrated)
+        if calibrated.gyro_seed is not None:
+            # the stage subtracts its bias: the EKF starts, after this batch, from the residual it leaves
+            self.estimator.set_gyro_bias(*calibrated.gyro_seed)
         extra = int(self.calibration.flags)
         long_deg, lat_deg = slope_axes(result, self.config.slope)
         src_long, src_lat = source_angles(result, self.config.slope)
