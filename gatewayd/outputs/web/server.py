@@ -30,6 +30,7 @@ from aiohttp import web
 from gatewayd.commands import COMMANDS, CommandError, CommandErrorKind
 from gatewayd.outputs.base import Output
 from gatewayd.outputs.web import payload
+from gatewayd.outputs.web.endpoints import endpoints
 from gatewayd.outputs.web.metrics import WebMetrics
 from gatewayd.outputs.web.security import load_or_create_token, same_origin, token_ok, token_path
 from gatewayd.outputs.web.settings import TOKEN_HEADER, WebSettings, page_url
@@ -227,7 +228,7 @@ class WebOutput(Output):
             "tumble": payload.tumble_doc(chip),
             "flag_words": payload.FLAG_WORDS,
             "status": status_block,
-            "endpoints": payload.endpoints(self.gateway.config()) if self.gateway is not None else {},
+            "endpoints": endpoints(self.gateway.config()) if self.gateway is not None else {},
             "live": payload.live(snap.result if snap else None, status, time.time()),
             "history": list(self.history),
             "downloads": list(DOWNLOADS),
