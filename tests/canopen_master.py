@@ -40,22 +40,73 @@ class Master:
         self.network.connect(**kwargs)
         self.node = self.network.add_node(node_id, eds)
         self.node_id = node_id
+        self.eds = eds
 
-    def read(self, index: int, sub: int) -> dict[str, Any]:
+    def read(self, index: int, sub: int, node: int | None = None) -> dict[str, Any]:
+        target = self.node if node is None else self._other(node)
         try:
-            return {"value": self.node.sdo.upload(index, sub).hex()}
+            return {"value": target.sdo.upload(index, sub).hex()}
         except SdoAbortedError as exc:
             return {"abort": exc.code}
 
-    def write(self, index: int, sub: int, data: str) -> dict[str, Any]:
+    def _other(self, node_id: int) -> Any:
+        if node_id not in self.network:
+            self.network.add_node(node_id, self.eds)
+        return self.network[node_id]
+
+    def write(self, index: int, sub: int, data: str, node: int | None = None) -> dict[str, Any]:
+        target = self.node if node is None else self._other(node)
         try:
-            self.node.sdo.download(index, sub, bytes.fromhex(data))
+            target.sdo.download(index, sub, bytes.fromhex(data))
             return {"ok": True}
         except SdoAbortedError as exc:
             return {"abort": exc.code}
 
-    def nmt(self, cmd: int) -> dict[str, Any]:
-        self.network.send_message(0, bytes([cmd, self.node_id]))
+    def write_then_read(self, index: int, sub: int, data: str, rindex: int, rsub: int,
+                        timeout: float = 1.5) -> dict[str, Any]:
+        """A write and, at once (no pause, no SDO retry), a read: what 'write then verify' masters do."""
+        sdo = self.node.sdo
+        retries, response = sdo.MAX_RETRIES, sdo.RESPONSE_TIMEOUT
+        sdo.MAX_RETRIES, sdo.RESPONSE_TIMEOUT = 0, timeout
+        try:
+            sdo.download(index, sub, bytes.fromhex(data))
+            t = time.monotonic()
+            try:
+                value = sdo.upload(rindex, rsub).hex()
+            except SdoAbortedError as exc:
+                return {"abort": exc.code}
+            except Exception as exc:  # no answer: SdoCommunicationError
+                return {"error": repr(exc), "after_s": time.monotonic() - t}
+            return {"value": value}
+        finally:
+            sdo.MAX_RETRIES, sdo.RESPONSE_TIMEOUT = retries, response
+
+    def send(self, can_id: int, data: str, count: int = 1, gap_s: float = 0.0) -> dict[str, Any]:
+        """Raw frames (foreign heartbeats, malformed SDO requests, ...)."""
+        for _ in range(count):
+            self.network.send_message(can_id, bytes.fromhex(data))
+            if gap_s:
+                time.sleep(gap_s)
+        return {"ok": True}
+
+    def lss(self, service: str, **kw: Any) -> dict[str, Any]:
+        """python canopen's LSS master (network.lss): ``service`` is one of its methods."""
+        from canopen import lss
+
+        master = self.network.lss
+        master.RESPONSE_TIMEOUT = 0.5
+        if service == "inquire":
+            codes = {"vendor": lss.CS_INQUIRE_VENDOR_ID, "product": lss.CS_INQUIRE_PRODUCT_CODE,
+                     "revision": lss.CS_INQUIRE_REVISION_NUMBER, "serial": lss.CS_INQUIRE_SERIAL_NUMBER}
+            return {"value": master.inquire_lss_address(codes[kw["what"]])}
+        try:
+            out = getattr(master, service)(**kw)
+        except lss.LssError as exc:
+            return {"lss_error": str(exc)}
+        return {"value": list(out) if isinstance(out, tuple) else out}
+
+    def nmt(self, cmd: int, node: int | None = None) -> dict[str, Any]:
+        self.network.send_message(0, bytes([cmd, self.node_id if node is None else node]))
         return {"ok": True}
 
     def sync(self) -> dict[str, Any]:

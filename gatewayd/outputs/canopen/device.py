@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 from typing import Any
@@ -143,8 +144,8 @@ class CanOpenDevice:
         """Take a rebuilt output's settings in place (the node keeps answering: no SDO gap, no lost
         EMCY inhibit clock); False when the node must restart (the config changed its node-ID)."""
         with self.lock:
-            if settings.node_id != self.settings.node_id and settings.node_id != self.node_id:
-                return False
+            if settings.node_id not in (self.settings.node_id, self.node_id, self.lss.pending_node):
+                return False  # the config file changed the node-ID (LSS store: active at reset comm)
             before = self.stored_comm_config()
             self.settings, self.gateway = settings, gateway
             self.sdo.call.gateway = gateway
@@ -353,9 +354,8 @@ class CanOpenDevice:
         elif can_id == self._sync_id:
             self._on_sync(can_id, data, timestamp)
         elif can_id == LSS_MASTER_ID:
-            with self.lock:
-                if not self._closing:
-                    self.lss.on_request(data)
+            if not self._closing:  # not under the lock: "store" waits for the command layer, which
+                self.lss.on_request(data)  # rebuilds the output, whose adopt() takes the lock
         elif 0x701 <= can_id <= 0x77F:
             with self.lock:
                 self.supervision.on_heartbeat(can_id - 0x700, time.monotonic())
@@ -371,7 +371,8 @@ class CanOpenDevice:
             return
         if data[0] >> 5 not in _SDO_SPECIFIERS:
             self.malformed.note(f"command specifier {data[0]:02X}h")
-            self.node.sdo.abort(ABORT_COMMAND)
+            index, sub = struct.unpack_from("<HB", data, 1)
+            self._send(0x580 + self.node_id, struct.pack("<BHBI", 0x80, index, sub, ABORT_COMMAND))
             return
         self.node.sdo.on_request(can_id, data, timestamp)
 

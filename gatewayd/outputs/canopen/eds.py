@@ -2,8 +2,8 @@
 
 Deterministic text, so a test can check that the committed docs/gatewayd.eds and docs/canopen.md
 are current: the FileInfo creation and modification stamps are constants here (CiA 306 formats
-hh:mm(AM|PM) and mm-dd-yyyy), moved by hand when the object dictionary changes. ``$NODEID`` stays symbolic in the EDS, as CiA 306 allows, so one
-file serves every node-ID.
+hh:mm(AM|PM) and mm-dd-yyyy), moved by hand when the object dictionary changes. ``$NODEID`` stays
+symbolic in the EDS, as CiA 306 allows, so one file serves every node-ID.
 """
 
 from __future__ import annotations

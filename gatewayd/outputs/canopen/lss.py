@@ -124,7 +124,7 @@ class LssSlave:
             return
         self._reply(0x4F)
         if bit_check == 0:  # this part is complete: go on to the next, or configuration after the last
-            if lss_next <= lss_sub:
+            if lss_next < lss_sub:
                 self.state = CONFIGURATION
                 self._fs_pos = 0
             else:
