@@ -8,13 +8,22 @@ nothing. Tests pin exact errors by keyword (``accel_bias_mg=(8, -8, 0)``, ``gyro
 
 Accelerometer, per axis i, with ``dT = T - 25 degC`` and ``x = (I + X) f`` (X: cross-axis matrix):
 
-    a_i = (1 + s_i + s'_i·dT) · (x_i + k_i·x_i^3 + q_i·x_i^2) + (b_i + b'_i·dT + walk_i(t)) + n_i
+    a_i = (1 + s_i + s'_i·dT + age·L_i) · (x_i + k_i·x_i^3 + q_i·x_i^2)
+          + (b_i + b'_i·dT + age·B_i + walk_i(t)) + n_i
 
 ``k_i = nl_i / FSref^2`` makes the cubic deviate by ``nl_i · FSref`` at ``±FSref`` (AN5551 defines
 nonlinearity as the largest deviation from constant sensitivity in % of full scale); ``q_i`` is the
 vibration rectification (VRE): a 2nd-order term that turns vibration of RMS ``a`` into a DC shift
 ``q·a^2``. The gyro is the same without the polynomial terms. White noise ``n`` has the per-sample
 sigma ``density · sqrt(1.6 · BW)``, ``BW = ODR/2`` (AN5551 eq. 13).
+
+Every term of AN5551 Table 2 and §4 is drawn per device by `ErrorModel.typical`: offset b, offset
+tempco b', sensitivity s, sensitivity tempco s', the changes over life B and L (applied in proportion
+to ``age``: 0 = the device as calibrated, 1 = at the end of its life, so a test ages a calibrated
+device by ``accel_age=1``), nonlinearity k, VRE q, the cross-axis matrix X (every off-diagonal
+element drawn on its own: x seeing y and y seeing x are independent, so the matrix has a random
+shape, not a symmetric one) and the noise density. Draws are clipped at a file's ``max`` where it
+gives one (offset tempco, cross-axis).
 """
 
 from __future__ import annotations
@@ -86,6 +95,9 @@ class AccelErrors:
     nonlinearity: Vec3 = ZERO3  # signed fraction of nonlinearity_ref_fs_g at ±ref (cubic term)
     nonlinearity_ref_fs_g: float = NONLINEARITY_REFERENCE_FS_G
     vre_mg_per_g2: Vec3 = ZERO3  # DC shift per (g RMS)^2 of vibration (quadratic term)
+    bias_life_mg: Vec3 = ZERO3  # offset change over life (AN5551 Table 2), applied times ``age``
+    sensitivity_life: Vec3 = ZERO3  # sensitivity change over life (fraction), applied times ``age``
+    age: float = 0.0  # fraction of the life elapsed since calibration: 0 = new, 1 = end of life
     reference_temp_c: float = REFERENCE_TEMPERATURE_C
 
     def __post_init__(self) -> None:
@@ -93,8 +105,9 @@ class AccelErrors:
             v = getattr(self, f.name)
             if f.name == "cross_axis":
                 object.__setattr__(self, f.name, _mat(f"accel_{f.name}", v))
-            elif f.name in ("nonlinearity_ref_fs_g", "reference_temp_c"):
-                if not math.isfinite(v) or (f.name == "nonlinearity_ref_fs_g" and v <= 0):
+            elif f.name in ("nonlinearity_ref_fs_g", "reference_temp_c", "age"):
+                if not math.isfinite(v) or (f.name == "nonlinearity_ref_fs_g" and v <= 0) or (
+                        f.name == "age" and v < 0):
                     raise ValueError(f"accel_{f.name}: invalid value {v!r}")
             else:
                 object.__setattr__(self, f.name, _vec(f"accel_{f.name}", v))
@@ -109,8 +122,10 @@ class AccelErrors:
         q = np.asarray(self.vre_mg_per_g2) * 1e-3
         if k.any() or q.any():
             x = x + k * x**3 + q * x**2
-        gain = 1.0 + np.asarray(self.sensitivity_error) + np.asarray(self.sensitivity_tempco_per_c) * dt
-        return gain * x + (np.asarray(self.bias_mg) + np.asarray(self.bias_tempco_mg_per_c) * dt) * 1e-3
+        gain = (1.0 + np.asarray(self.sensitivity_error) + self.age * np.asarray(self.sensitivity_life)
+                + np.asarray(self.sensitivity_tempco_per_c) * dt)
+        bias = np.asarray(self.bias_mg) + self.age * np.asarray(self.bias_life_mg)
+        return gain * x + (bias + np.asarray(self.bias_tempco_mg_per_c) * dt) * 1e-3
 
     def noise_sigma_g(self, odr_hz: float) -> np.ndarray:
         """Per-sample white-noise sigma, g, at bandwidth ODR/2 (AN5551 eq. 13)."""
@@ -162,10 +177,19 @@ BIAS_TEMPCO_MAX_MG_PER_C = {
     chip: (SPECS[chip]["accel.bias_tempco_mg_per_c"].maximum or math.inf) for chip in SPECS}
 
 
+def spec_maximum(chip: str, key: str) -> float:
+    """The file's ``max`` of ``key`` (inf when it gives none): where `ErrorModel.typical` clips its draws."""
+    spec = SPECS[chip].get(key)
+    return math.inf if spec is None or spec.maximum is None else spec.maximum
+
+
 ACCEL_FIELDS = tuple(f.name for f in dataclasses.fields(AccelErrors))
 GYRO_FIELDS = tuple(f.name for f in dataclasses.fields(GyroErrors))
-# The parameter files' figure keys (datasheet.py) are these fields, without the per-file constants.
-_FILE_CONSTANTS = ("nonlinearity_ref_fs_g", "reference_temp_c")
+# The parameter files' figure keys (datasheet.py) are these fields, without the per-file constants
+# and the changes over life (datasheet.EXTRA_SPEC_KEYS) and the age that scales them.
+_FILE_CONSTANTS = ("nonlinearity_ref_fs_g", "reference_temp_c", "age", "bias_life_mg", "sensitivity_life")
+if not {f"accel.{f}" for f in ("bias_life_mg", "sensitivity_life")} <= EXTRA_SPEC_KEYS:
+    raise ImportError("datasheet.EXTRA_SPEC_KEYS lacks the changes over life AccelErrors draws")
 if (tuple(f for f in ACCEL_FIELDS if f not in _FILE_CONSTANTS) != ACCEL_SPEC_FIELDS
         or tuple(f for f in GYRO_FIELDS if f not in _FILE_CONSTANTS) != GYRO_SPEC_FIELDS):
     raise ImportError("datasheet.{ACCEL,GYRO}_SPEC_FIELDS differ from AccelErrors/GyroErrors")
@@ -231,9 +255,10 @@ class ErrorModel:
     def typical(cls, chip: str, seed: int = 1, **overrides: Any) -> ErrorModel:
         """A seeded draw of one device off the reel: each error ~ N(0, typical) per axis.
 
-        Noise density and bias random walk are not drawn (they are the typical values); the bias
-        tempco is clipped at the datasheet maximum where there is one. The same (chip, seed) always
-        gives the same device.
+        Noise density and bias random walk are not drawn (they are the typical values); draws are
+        clipped at the file's maximum where it gives one (offset tempco, cross-axis). The changes over
+        life are drawn too but act only with ``accel_age`` > 0. The same (chip, seed) always gives
+        the same device.
         """
         _check_chip(chip)
         rng = np.random.default_rng([int(seed), CHIPS.index(chip), 0x5EED_E770])
@@ -244,9 +269,13 @@ class ErrorModel:
         def cross(key: str) -> np.ndarray:
             m = rng.normal(0.0, _typ(chip, key), (3, 3))
             np.fill_diagonal(m, 0.0)
-            return m
+            cap = spec_maximum(chip, key)
+            return np.clip(m, -cap, cap)
 
         tc_max = BIAS_TEMPCO_MAX_MG_PER_C[chip]
+        # drawn after every other term from their own generator, so adding them kept each earlier
+        # seed's device as it was (offset, sensitivity, cross-axis, ... unchanged)
+        life = np.random.default_rng([int(seed), CHIPS.index(chip), 0x11FE])
         acc = AccelErrors(
             noise_density_ug=_typ(chip, "accel.noise_density_ug"),
             bias_mg=draw("accel.bias_mg"),
@@ -256,6 +285,8 @@ class ErrorModel:
             cross_axis=cross("accel.cross_axis"),
             nonlinearity=draw("accel.nonlinearity"),
             vre_mg_per_g2=draw("accel.vre_mg_per_g2"),
+            bias_life_mg=life.normal(0.0, _typ(chip, "accel.bias_life_mg"), 3),
+            sensitivity_life=life.normal(0.0, _typ(chip, "accel.sensitivity_life"), 3),
             nonlinearity_ref_fs_g=SENSOR_FILES[chip].nonlinearity_reference_fs_g,
             reference_temp_c=SENSOR_FILES[chip].reference_temperature_c,
         )
