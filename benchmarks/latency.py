@@ -1,0 +1,411 @@
+"""Data age on the wire: physical time of a sample to the first bytes that carry it, per output and ODR.
+
+    python benchmarks/latency.py [--seconds 8] [--quick]
+
+The real daemon runs in this process on the emulated chip (speed 1, real time) with every output a
+device would use at once: the CANopen node (TPDO1 6010h/6020h, change of state, no timer) and J1939
+SSI2 (10 ms) on `slcan` over a socat pty pair, Modbus TCP and zenoh on loopback. Separate reader
+processes sit on the other side of each: a python-can `slcan` bus on the other pty, a pymodbus TCP
+client reading the pitch input register in a tight loop, a zenoh subscriber in its own session. Each
+stamps what it receives with `time.monotonic()` (one clock for every process on the machine).
+
+The emulated pose steps between pitch 5 deg and 15 deg every `STEP_S` (ideal chip: white noise and
+quantisation only; static tilt with no averaging: the first sample after a step carries the new pose
+in full, so a value past the midpoint of the two poses is that sample). The physical time of that
+sample is the chip's own grid instant (`Lsm6dsxChip` t0 + k / ODR, mapped to monotonic time through
+the emulator's clock). Age = first arrival showing the new value - that instant: FIFO wait (the batch
+size from `[sensor] max_latency_ms`, default one period + 5 ms), read, decode, pipeline, output task,
+protocol (SSI2 period, Modbus poll), the reader. Median and p99 over the steps of a run.
+
+Reported beside it: this process's CPU (daemon + emulator; the emulator's own share from
+`EmulatedBus.busy_s`), I2C transactions per second counted on the emulated bus, and the bus load and
+bytes per sample of the driver's read pattern against a 400 kHz bus (`gatewayd.sensors.latency`).
+Target (issue 14): p99 age <= one ODR period + 5 ms at >= 104 Hz on every output.
+Writes benchmarks/results/latency.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+HERE = Path(__file__).resolve()
+RESULTS = HERE.with_name("results") / "latency.json"
+STEP_S = 0.25  # pose held this long between steps
+LEAD_S = 0.3  # after every reader is ready, before the first step
+MODBUS_POLL_S = 0.002  # the Modbus client reads the pitch register every 2 ms (adds up to 2 ms of age)
+POSES = (5.0, 15.0)  # pitch, deg
+NODE_ID = 10
+CASES = [("iis2iclx", odr) for odr in (12.5, 26.0, 52.0, 104.0, 208.0, 416.0, 833.0)] + [
+    ("ism330dhcx", odr) for odr in (104.0, 208.0, 416.0, 833.0, 1666.0)]
+QUICK = [("iis2iclx", 104.0), ("ism330dhcx", 833.0)]
+OUTPUTS = ("canopen_tpdo", "j1939_ssi2", "modbus_tcp", "zenoh")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ------------------------------------------------------------------------------------- readers
+def reader_main(kind: str, arg: str, out: str, seconds: float) -> None:
+    """One reader process: record (monotonic arrival, value key) for ``seconds``, write JSON, exit."""
+    rec: list[tuple[float, Any]] = []
+    end = time.monotonic() + seconds
+
+    def stop(*_: Any) -> None:
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, stop)  # the benchmark ends a run with SIGTERM
+    try:
+        _read(kind, arg, end, rec, Path(out + ".ready"))
+    except SystemExit:
+        pass
+    except Exception as exc:  # the daemon went away first: keep what was recorded
+        print(f"reader {kind}: stopped early: {exc!r}", file=sys.stderr)
+    Path(out).write_text(json.dumps(rec))
+
+
+def _read(kind: str, arg: str, end: float, rec: list[tuple[float, Any]], ready: Path) -> None:
+    if kind == "can":
+        import can
+
+        bus = can.Bus(interface="slcan", channel=arg, bitrate=250000)
+        ready.touch()
+        try:
+            while time.monotonic() < end:
+                msg = bus.recv(0.05)
+                if msg is None:
+                    continue
+                t = time.monotonic()
+                if not msg.is_extended_id and msg.arbitration_id == 0x180 + NODE_ID:
+                    rec.append((t, ["tpdo", int.from_bytes(msg.data[0:2], "little", signed=True)]))
+                elif msg.is_extended_id and (msg.arbitration_id >> 8) & 0xFFFF == 0xF029:
+                    rec.append((t, ["ssi2", int.from_bytes(msg.data[0:3], "little"), msg.data[7]]))
+        finally:
+            bus.shutdown()
+    elif kind == "modbus":
+        from pymodbus.client import ModbusTcpClient
+
+        client = ModbusTcpClient("127.0.0.1", port=int(arg))
+        deadline = time.monotonic() + 10
+        while not client.connect():
+            if time.monotonic() > deadline:
+                raise SystemExit("modbus reader: no server")
+            time.sleep(0.1)
+        last = None
+        ready.touch()
+        try:
+            while time.monotonic() < end:
+                time.sleep(MODBUS_POLL_S)
+                r = client.read_input_registers(1, count=1)
+                t = time.monotonic()
+                if not r.isError():
+                    v = r.registers[0] - (r.registers[0] >> 15 << 16)  # int16
+                    if v != last:
+                        rec.append((t, v))
+                        last = v
+        finally:
+            client.close()
+    elif kind == "zenoh":
+        import zenoh
+
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps("peer"))
+        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{arg}"]))
+        c.insert_json5("listen/endpoints", json.dumps([]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", "false")
+        session = zenoh.open(c)
+
+        def on(sample: Any) -> None:
+            t = time.monotonic()
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                rec.append((t, float(json.loads(bytes(sample.payload.to_bytes()))["pitch_deg"])))
+        sub = session.declare_subscriber("gatewayd/**", on)
+        ready.touch()
+        try:
+            while time.monotonic() < end:
+                time.sleep(0.05)
+        finally:
+            sub.undeclare()
+            session.close()
+
+
+# ------------------------------------------------------------------------------------- the daemon side
+class StepSource:
+    """Pitch steps between POSES every STEP_S of chip time from t_first, plus white noise."""
+
+    def __init__(self, noise_g: float = 2e-4) -> None:
+        self.t_first = math.inf  # set once the readers are ready
+        self.noise_g = noise_g  # white noise, as the element has (identical words would read as stuck)
+        self._rng = np.random.default_rng(1)
+
+    def pose_index(self, t: np.ndarray) -> np.ndarray:
+        out = np.zeros(t.shape[0], dtype=np.int64)
+        after = t >= self.t_first
+        out[after] = (np.floor((t[after] - self.t_first) / STEP_S).astype(np.int64) + 1) % 2
+        return out
+
+    def sample(self, t: np.ndarray, odr_hz: float) -> Any:
+        from gatewayd.emulator.source import AnalogSample
+
+        p = np.radians(np.asarray(POSES))[self.pose_index(t)]
+        accel = np.stack([np.sin(p), np.zeros_like(p), np.cos(p)], axis=1)
+        accel += self._rng.standard_normal(accel.shape) * self.noise_g
+        return AnalogSample(accel_g=accel, gyro_dps=np.zeros((t.shape[0], 3)),
+                            temperature_c=np.full(t.shape[0], 25.0))
+
+
+class StepBus:
+    """``open_bus`` for the daemon: the configured chip on a StepSource; keeps what the benchmark needs."""
+
+    def __init__(self) -> None:
+        self.bus: Any = None
+        self.chip: Any = None
+        self.offset = 0.0  # monotonic - chip clock
+        self.source: StepSource | None = None
+
+    def __call__(self, settings: Any, clock: Any) -> Any:
+        from gatewayd.emulator import make_emulated_bus
+
+        self.offset = time.monotonic() - clock.now()
+        self.source = StepSource()
+        self.bus = make_emulated_bus(settings, clock, self.source)
+        self.chip = self.bus.chips[settings.address]
+        return self.bus
+
+    def grid(self) -> tuple[float, float]:
+        """(t0, trimmed ODR) of the chip's accelerometer sample grid, while it runs."""
+        return self.chip._t0, self.chip._xl.f
+
+    def step_instants(self, until_chip: float, grid: tuple[float, float]) -> list[tuple[float, int]]:
+        """(monotonic time of the first sample after each step, pose index after it)."""
+        assert self.source is not None
+        out: list[tuple[float, int]] = []
+        t0, f = grid
+        k = 0
+        while True:
+            ts = self.source.t_first + k * STEP_S
+            if ts > until_chip - STEP_S:
+                return out
+            first = t0 + math.ceil((ts - t0) * f - 1e-9) / f  # first grid instant at or after the step
+            out.append((first + self.offset, (k + 1) % 2))
+            k += 1
+
+
+def config(chip: str, odr: float, pty: str, modbus_port: int, zenoh_port: int, state: str) -> Any:
+    from gatewayd.config.load import parse_config
+
+    data = {
+        "gateway": {"id": "bench", "state_dir": state, "log_level": "warning"},
+        "sensor": {"chip": chip, "odr_hz": odr, "accel_full_scale_g": 2.0 if chip == "iis2iclx" else 4.0,
+                   "read_timeout_s": 3.0, "bus": {"kind": "emulator"},
+                   "emulator": {"scenario": "fixed", "errors": "ideal"}},
+        "estimator": {"mode": "static"},
+        "outputs": {
+            "jsonlines": {"enabled": False}, "web": {"enabled": False},
+            "canopen": {"enabled": True, "interface": "slcan", "channel": pty, "node_id": NODE_ID,
+                        "start_operational": True, "rate_hz": 0.0, "resolution": 100,
+                        "tpdo1": {"enabled": True, "transmission_type": 254, "event_timer_ms": 0,
+                                  "change_threshold": 1, "inhibit_time_100us": 0,
+                                  "mapping": ["6010", "6020"]}},
+            "j1939": {"enabled": True, "interface": "slcan", "channel": pty, "ssi2_period_ms": 10},
+            "modbus": {"enabled": True, "rate_hz": 0.0, "tcp": {"host": "127.0.0.1", "port": modbus_port}},
+            "zenoh": {"enabled": True, "listen": [f"tcp/127.0.0.1:{zenoh_port}"], "rate_hz": 0.0,
+                      "multicast_scouting": False, "gossip": False},
+        },
+    }
+    cfg = parse_config(data, f"benchmark {chip} {odr:g} Hz")
+    # The derived batch as a fixed watermark: what the daemon's poll period uses until it reads
+    # SensorSettings.batch_samples itself (runtime/sensor.py timing(); the same batch either way).
+    sensor = dataclasses.replace(cfg.sensor, fifo_watermark=cfg.sensor.batch_samples)
+    return dataclasses.replace(cfg, sensor=sensor)
+
+
+def ages(steps: list[tuple[float, int]], rec: list[tuple[float, float]]) -> list[float]:
+    """For each step, the first record past the midpoint of the two poses' values, minus the sample instant.
+
+    The two poses' values on this output (its units: no protocol scaling assumed) are the 5th and 95th
+    percentile of everything it sent; 10 deg apart, far beyond the noise. Pose 1 is the larger pitch.
+    """
+    if len(rec) < 2:
+        return []
+    times = np.array([r[0] for r in rec])
+    vals = np.array([float(r[1]) for r in rec])
+    lo, hi = float(np.percentile(vals, 5)), float(np.percentile(vals, 95))
+    mid = (lo + hi) / 2
+    out = []
+    for t_s, pose in steps:
+        i = int(np.searchsorted(times, t_s))
+        j = int(np.searchsorted(times, t_s + STEP_S))
+        past = (vals[i:j] > mid) if pose == 1 else (vals[i:j] < mid)
+        k = np.flatnonzero(past)
+        if k.size:
+            out.append(float(times[i + k[0]] - t_s))
+    return out
+
+
+def stats(a: list[float]) -> dict[str, float]:
+    if not a:
+        return {"n": 0}
+    x = np.asarray(a) * 1e3
+    return {"n": len(a), "median_ms": float(np.median(x)), "p99_ms": float(np.percentile(x, 99)),
+            "max_ms": float(x.max())}
+
+
+async def run_case(chip: str, odr: float, seconds: float, tmp: Path) -> dict[str, Any]:
+    from gatewayd.runtime.daemon import Daemon
+    from gatewayd.runtime.systemd import Notifier
+    from gatewayd.sensors.latency import bus_load
+
+    a, b = tmp / f"pty-a-{os.getpid()}", tmp / f"pty-b-{os.getpid()}"
+    socat = subprocess.Popen(["socat", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        deadline = time.monotonic() + 5
+        while not (a.exists() and b.exists()):
+            if time.monotonic() > deadline:
+                raise SystemExit("socat did not create the pty pair (apt install socat)")
+            time.sleep(0.02)
+        mport, zport = free_port(), free_port()
+        cfg = config(chip, odr, str(a), mport, zport, str(tmp / "state"))
+        step_bus = StepBus()
+        d = Daemon(cfg, None, notifier=Notifier(env={}), open_bus=step_bus)
+        task = asyncio.create_task(d.run(install_signals=False))
+        await asyncio.wait_for(d.ready.wait(), 20.0)
+        run_s = seconds + LEAD_S
+        outs = {k: tmp / f"{k}.json" for k in ("can", "modbus", "zenoh")}
+        for kind, arg in (("can", str(b)), ("modbus", str(mport)), ("zenoh", str(zport))):
+            procs.append(subprocess.Popen([sys.executable, str(HERE), "reader", kind, arg, str(outs[kind]),
+                                           str(run_s + 30)]))
+        deadline = time.monotonic() + 30
+        while not all(Path(f"{o}.ready").exists() for o in outs.values()):
+            if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                raise SystemExit("a reader did not start")
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.5)  # the zenoh subscriber's route to the publisher
+        assert step_bus.source is not None
+        step_bus.source.t_first = step_bus.chip.clock.now() + LEAD_S
+        stop_at = time.monotonic() + run_s
+        cpu0, wall0, busy0 = time.process_time(), time.monotonic(), step_bus.bus.busy_s
+        tr0 = step_bus.bus.transfers
+        await asyncio.sleep(stop_at - time.monotonic() + 0.3)
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        busy, transfers = step_bus.bus.busy_s - busy0, step_bus.bus.transfers - tr0
+        until_chip = step_bus.chip.clock.now() - 0.5
+        grid = step_bus.grid()
+        samples = d.stats.samples
+        d.request_stop()
+        await asyncio.wait_for(task, 20.0)
+        for p in procs:
+            p.terminate()  # SIGTERM: the reader writes what it has (below) and exits
+        for p in procs:
+            p.wait(timeout=30)
+        recs = {k: json.loads(v.read_text()) if v.exists() else [] for k, v in outs.items()}
+        if os.environ.get("LATENCY_DEBUG"):
+            Path("/tmp/latency-debug.json").write_text(json.dumps({"recs": recs, "grid": step_bus.grid()
+                                                                   if step_bus.chip._xl.f else None}))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        socat.terminate()
+        socat.wait(timeout=5)
+    steps = step_bus.step_instants(until_chip, grid)
+    per_out: dict[str, list[tuple[float, Any]]] = {
+        "canopen_tpdo": [(t, v[1]) for t, v in recs["can"] if v[0] == "tpdo"],
+        "j1939_ssi2": [(t, v[1]) for t, v in recs["can"] if v[0] == "ssi2"],
+        "modbus_tcp": [(t, v) for t, v in recs["modbus"]],
+        "zenoh": [(t, v) for t, v in recs["zenoh"]],
+    }
+    w = cfg.sensor.batch_samples
+    load = bus_load(chip, odr, w)
+    result: dict[str, Any] = {
+        "chip": chip, "odr_hz": odr, "batch_samples": w, "steps": len(steps), "samples": samples,
+        "target_p99_ms": (1 / odr + 0.005) * 1e3,
+        "cpu_pct": 100 * cpu / wall, "emulator_cpu_pct": 100 * busy / wall,
+        "i2c_transactions_per_s": transfers / wall, "i2c_transactions_per_s_model": load.transactions_per_s,
+        "i2c_bytes_per_sample": load.bytes_per_sample, "i2c_bus_load_400k": load.utilisation,
+        "outputs": {},
+    }
+    for name, rec in per_out.items():
+        a_ = ages(steps, rec)
+        result["outputs"][name] = {**stats(a_), "messages": len(rec),
+                                   "ages_ms": [round(x * 1e3, 2) for x in a_]}
+    lat = [v[2] * 0.5 for _, v in recs["can"] if v[0] == "ssi2" and v[2] <= 250]
+    if lat:  # what the node itself says (SSI2 PitchRollExtRangeLatency, 0.5 ms/bit), for comparison
+        result["outputs"]["j1939_ssi2"]["latency_byte_median_ms"] = float(np.median(lat))
+    return result
+
+
+def table(results: list[dict[str, Any]]) -> str:
+    head = ("| chip | ODR Hz | W | target p99 ms | " + " | ".join(f"{o} med / p99 ms" for o in OUTPUTS)
+            + " | CPU % (emu) | I2C tr/s | B/sample | bus % |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in results:
+        cells = []
+        for o in OUTPUTS:
+            s = r["outputs"][o]
+            if not s.get("n"):
+                cells.append("—")
+                continue
+            ok = "" if r["odr_hz"] < 104 or s["p99_ms"] <= r["target_p99_ms"] else " ✗"
+            cells.append(f"{s['median_ms']:.1f} / {s['p99_ms']:.1f}{ok}")
+        lines.append(f"| {r['chip']} | {r['odr_hz']:g} | {r['batch_samples']} | {r['target_p99_ms']:.1f} | "
+                     + " | ".join(cells) + f" | {r['cpu_pct']:.0f} ({r['emulator_cpu_pct']:.0f}) | "
+                     f"{r['i2c_transactions_per_s']:.0f} | {r['i2c_bytes_per_sample']:.1f} | "
+                     f"{100 * r['i2c_bus_load_400k']:.0f} |")
+    return "\n".join(lines)
+
+
+async def main_async(args: argparse.Namespace) -> None:
+    results = []
+    cases = QUICK if args.quick else CASES
+    for chip, odr in cases:
+        with tempfile.TemporaryDirectory() as tmp:
+            r = await run_case(chip, odr, args.seconds, Path(tmp))
+        results.append(r)
+        got = {o: r["outputs"][o] for o in OUTPUTS}
+        print(f"{chip} {odr:g} Hz: " + ", ".join(
+            f"{o} {g.get('median_ms', math.nan):.1f}/{g.get('p99_ms', math.nan):.1f}"
+            for o, g in got.items()), flush=True)
+    RESULTS.parent.mkdir(exist_ok=True)
+    RESULTS.write_text(json.dumps({"step_s": STEP_S, "seconds": args.seconds, "cases": results}, indent=1))
+    print(table(results))
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "reader":
+        reader_main(sys.argv[2], sys.argv[3], sys.argv[4], float(sys.argv[5]))
+        return
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=8.0, help="stepping time per case (default 8 s)")
+    p.add_argument("--quick", action="store_true", help="two cases, 4 s each")
+    args = p.parse_args()
+    if args.quick:
+        args.seconds = min(args.seconds, 4.0)
+    with contextlib.suppress(KeyboardInterrupt):
+        asyncio.run(main_async(args))
+
+
+if __name__ == "__main__":
+    main()
