@@ -80,3 +80,22 @@ def test_shared_tables_feed_the_object_dictionary() -> None:
     for f in ResultFlag:
         if f:
             assert f"0x{int(f):04X} " in text, f.name
+
+
+def test_eds_validate_passes_without_a_message() -> None:
+    """eds-utils' `eds-validate` (an independent CiA 306 reader) finds nothing to fix or warn about:
+    FileInfo stamps, full-width mapping values, limits, sections."""
+    import shutil
+    import subprocess
+    import sys
+
+    tool = shutil.which("eds-validate") or str(Path(sys.executable).with_name("eds-validate"))
+    assert Path(tool).exists(), "eds-validate missing: pip install eds-utils (the test extra)"
+    out = subprocess.run([tool, str(DOCS / "gatewayd.eds")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout == "" and out.stderr == "", out.stdout + out.stderr
+    text = (DOCS / "gatewayd.eds").read_text(encoding="utf-8")
+    for key in ("CreationTime=", "CreationDate=", "ModificationTime=", "ModificationDate=",
+                "LSS_Supported=1"):
+        assert key in text, key
+    od = canopen.import_od(str(DOCS / "gatewayd.eds"), node_id=10)
+    assert od[0x1003][0].max == 8 and od[0x1A00][3].default == 0x21000808  # 2100h.8 in TPDO1

@@ -30,8 +30,16 @@ stack with no hardware. CANopen and J1939 on the same interface and channel shar
 - **Values**: the data store holds the latest measured values (every result), so an SDO read of
   6010h is the current slope. Slopes are the `[slope]` axes (source dual-plane or pitch/roll,
   inversion, offset, differential offset: the CiA 410 arithmetic, computed once for every
-  output) in units of 6000h (0.001 deg x resolution), rounded. A slope that is not available
-  (sensor fault: NaN) reads 0x7FFF (16 bit) / 0x7FFFFFFF (32 bit); 2100h.4 and EMCY say why.
+  output) in units of 6000h (0.001 deg x resolution), rounded. An invalid result (the rule of
+  every protocol: any invalidating flag - sensor fault, saturated, settling, stale, calibration
+  invalid, temperature range, stuck - or stale by the daemon's watchdog) reads the error value
+  0x8000 (-32768, 16 bit) / 0x80000000 (32 bit) on 6010h/6020h/6110h/6120h and 2100h.2/.3, the
+  sentinel of the Modbus map; a valid value beyond the type saturates at +-0x7FFF(FFFF), short of
+  it. CiA 410 defines no error value; the most negative number is the usual CANopen "no valid
+  measurement" (CiA 404 uses it so). So at +3 g (saturated) TPDO1 carries 0x8000, never a
+  clipped 80.44 deg. The default TPDO1 is 6010h, 6020h and the 2100h.8 status byte (bit 0
+  valid, 1 sensor fault, 2 stale, 3 saturated, 4 settling, 5 calibration invalid, 6 temperature
+  range, 7 disturbed), so a master reading only TPDO1 sees validity.
 - **Profile writes**: 6011h bit 0 = invert (`slope.<axis>.invert`); bit 1 (scaling) is always on,
   its written value is ignored. 6012h preset: the axis reads the preset now (the named command
   `preset`, which recomputes 6013h). 6013h/6014h: `slope.<axis>.offset_deg` /
@@ -54,11 +62,54 @@ stack with no hardware. CANopen and J1939 on the same interface and channel shar
 - **Bus trouble**: send errors and bus-off are counted in the output's health, never raised;
   1029h.1 decides what happens in OPERATIONAL (0 pre-operational, 1 nothing, 2 stopped).
 - **Rebuilds**: writing an object of `[outputs.canopen]` (6000h, 2300h, 1010h communication save)
-  restarts the output with the new table; the node keeps its NMT state, error history and
-  running communication parameters across that restart (no boot-up).
+  restarts the output with the new table. The stopped node keeps answering (SDO, NMT,
+  heartbeat) until the new output adopts it with the new settings, so an SDO sent right after
+  such a write is answered (a master that writes and verifies at once works); the node keeps
+  its NMT state, error history, active errors, EMCY queue and 1015h inhibit clock and its
+  running communication parameters (no boot-up).
+- **Sub-indices**: a VAR object has only sub-index 0; any other aborts 0x06090011 (read or write).
+- **1014h**: the CAN-ID is fixed at 80h + node-ID; bit 31 (EMCY not valid) is accepted: no EMCY
+  is sent while it is set (1001h/1003h still record), other values abort 0x06090030. 1003h.0:
+  only 0 may be written (clears the history), anything else aborts 0x06090030.
+- **EMCY across sensor re-opens**: FF01h stays raised while the daemon's fault episode is open
+  (re-open, settling, until the recovery is confirmed), so a chip that comes back stuck is one
+  EMCY and one 1003h entry, and 0000h follows only the confirmed recovery.
+- **Heartbeat consumer 1016h.1-4** (node-ID << 16 | ms; config `heartbeat_consumers`
+  "NODE:MS"): supervision of a node starts with its first heartbeat; a late one raises EMCY
+  8130h (info = node-ID), logs one warning and shows in the output's health; the node's return
+  sends 0000h. Two entries for one node abort 0x06040043.
+- **Node-ID clash**: a frame on 700h/580h/80h + our node-ID or a valid TPDO COB-ID comes from
+  another node (our frames are not received back): EMCY 8150h (CAN-ID collision, info =
+  COB-ID) once, one ERROR line, the health shows it; it clears 10 s after the last such frame.
+- **Restricted COB-IDs** (CiA 301 7.3.5: 000h-07Fh, 101h-180h, 581h-5FFh, 601h-67Fh, 6E0h-6FFh,
+  701h-77Fh, 780h-7FFh) and the SYNC COB-ID are refused for a valid TPDO (0x06090030; the config
+  file's `cob_id` the same); with bit 31 set any CAN-ID may be prepared.
+- **Malformed SDO requests**: a frame on 600h + node-ID shorter than 8 bytes is not an SDO
+  request (CiA 301) and is ignored; an unknown command specifier gets abort 0x05040001; a failure
+  inside a handler gets 0x08000000. None logs a traceback: they are counted and logged as at
+  most one line per 10 s ("N malformed SDO request(s) in 10 s").
+- **LSS (CiA 305)** on 7E5h/7E4h: switch state global and selective (1018h.1-4), configure
+  node-ID (1-127; FFh accepted, not storable) and bit timing (table 0), store configuration
+  (`outputs.canopen.node_id` / `bitrate` through the command layer into
+  `state_dir/parameters.toml`, as 1010h does), inquire vendor/product/revision/serial and
+  node-ID, identify remote slave, fastscan. A configured node-ID is active after the next reset
+  communication / reset node (boot-up on the new ID); activate bit timing is logged only (the
+  interface's bit rate is the host's, `ip link`; a stored rate applies at the next start). The
+  node takes part in fastscan although it always has a node-ID (CiA 305 lets only unconfigured
+  nodes answer): so a master can find a node whose identity it does not know.
+- **2500h daemon counters** (read-only, mappable): dropped samples, output errors, recoveries,
+  loop latency max/mean (0.01 ms), faults, samples: the list of Modbus input registers 150-156
+  plus faults and samples, from the status the daemon pushes.
 
-Device type 1000h = 0x0004019A: profile 410 in the low word, 0x0004 = "two axes, up to 32 bit"
-in the high word (Baumer GNAMG's coding; the profile's own table was not available).
+Device type 1000h = 0x0004019A: profile 410 (0x019A) in the low word, 0x0004 = "two axes, up to
+32 bit" in the high word. Source: Baumer GNAMG's manual (a CiA 410 two-axis inclinometer). CiA
+410's own table of the additional information could not be checked against a public copy of the
+profile; a master that matches on the profile number only (low word) is unaffected.
+
+The EDS (docs/gatewayd.eds) passes `eds-validate` (eds-utils) without a message: FileInfo carries
+creation and modification stamps, UNSIGNED32 values are full width (0x00000000), 1003h.0 has
+LowLimit 0 / HighLimit 8, 1009h and 100Ah defaults are what the device answers in the default
+configuration, `LSS_Supported=1`.
 
 ## Objects
 
