@@ -80,7 +80,10 @@ def reader_main(kind: str, arg: str, out: str, seconds: float) -> None:
         pass
     except Exception as exc:  # the daemon went away first: keep what was recorded
         print(f"reader {kind}: stopped early: {exc!r}", file=sys.stderr)
-    Path(out).write_text(json.dumps(rec))
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a late SIGTERM must not cut the file short
+    tmp = Path(out + ".tmp")
+    tmp.write_text(json.dumps(rec))
+    tmp.replace(out)
 
 
 def _read(kind: str, arg: str, end: float, rec: list[tuple[float, Any]], ready: Path) -> None:
@@ -341,6 +344,7 @@ async def run_case(chip: str, odr: float, seconds: float, tmp: Path) -> dict[str
     load = bus_load(chip, odr, w)
     result: dict[str, Any] = {
         "chip": chip, "odr_hz": odr, "batch_samples": w, "steps": len(steps), "samples": samples,
+        "load_average_1min": os.getloadavg()[0],
         "target_p99_ms": (1 / odr + 0.005) * 1e3,
         "cpu_pct": 100 * cpu / wall, "emulator_cpu_pct": 100 * busy / wall,
         "i2c_transactions_per_s": transfers / wall, "i2c_transactions_per_s_model": load.transactions_per_s,
@@ -379,7 +383,7 @@ def table(results: list[dict[str, Any]]) -> str:
 
 async def main_async(args: argparse.Namespace) -> None:
     results = []
-    cases = QUICK if args.quick else CASES
+    cases = QUICK if args.quick else [c for c in CASES if args.chip in ("", c[0]) and c[1] >= args.odr_min]
     for chip, odr in cases:
         with tempfile.TemporaryDirectory() as tmp:
             r = await run_case(chip, odr, args.seconds, Path(tmp))
@@ -389,8 +393,12 @@ async def main_async(args: argparse.Namespace) -> None:
             f"{o} {g.get('median_ms', math.nan):.1f}/{g.get('p99_ms', math.nan):.1f}"
             for o, g in got.items()), flush=True)
     RESULTS.parent.mkdir(exist_ok=True)
-    RESULTS.write_text(json.dumps({"step_s": STEP_S, "seconds": args.seconds, "cases": results}, indent=1))
+    RESULTS.write_text(json.dumps({"step_s": STEP_S, "seconds": args.seconds, "cpus": os.cpu_count(),
+                                   "cases": results}, indent=1))
     print(table(results))
+    loads = [r["load_average_1min"] for r in results]
+    print(f"machine: {os.cpu_count()} cores, 1-min load average {min(loads):.1f} ... {max(loads):.1f} "
+          "during the runs")
 
 
 def main() -> None:
@@ -400,6 +408,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=8.0, help="stepping time per case (default 8 s)")
     p.add_argument("--quick", action="store_true", help="two cases, 4 s each")
+    p.add_argument("--chip", default="", choices=("", "iis2iclx", "ism330dhcx"), help="one chip only")
+    p.add_argument("--odr-min", type=float, default=0.0, help="only ODRs from this one up")
     args = p.parse_args()
     if args.quick:
         args.seconds = min(args.seconds, 4.0)
