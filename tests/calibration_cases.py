@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from calibration_rig import PINNED_2AXIS, concat, rig, wrap180
 
 from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
 from gatewayd.calibration.stage import CalibrationStage, settings_from_record
@@ -20,6 +19,7 @@ from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, Sens
 from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.scenarios import FixedPose, PoseTrajectory
 from gatewayd.geometry import plane_matrix, pose_matrix
+from tests.calibration_rig import PINNED_2AXIS, concat, rig, wrap180
 
 MODEL_2AXIS = ErrorModel.ideal("iis2iclx", **PINNED_2AXIS)
 

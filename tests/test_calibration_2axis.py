@@ -11,20 +11,20 @@ import math
 
 import numpy as np
 import pytest
-from calibration_cases import (
-    MODEL_2AXIS,
-    circle_errors,
-    predicted_max_error_deg,
-    runtime_stage,
-    stage_for,
-)
-from calibration_rig import concat, rig, tumble
 
 from gatewayd.calibration.store import AccelCalibration
 from gatewayd.calibration.tumble import TumbleError
 from gatewayd.emulator.scenarios import FixedPose, PlaneRotation, PoseTrajectory
 from gatewayd.emulator.temperature import PiecewiseTemperature, TemperatureSweep
 from gatewayd.geometry import plane_matrix
+from tests.calibration_cases import (
+    MODEL_2AXIS,
+    circle_errors,
+    predicted_max_error_deg,
+    runtime_stage,
+    stage_for,
+)
+from tests.calibration_rig import concat, rig, tumble
 
 RATE_DPS = 1.0  # slow enough that a 0.5 s window moves gravity by 0.5 deg (std ~2.5 mg < still limit)
 MODEL = MODEL_2AXIS

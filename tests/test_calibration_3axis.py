@@ -6,14 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from calibration_cases import (
-    MODEL_3AXIS,
-    best_rotation,
-    random_pose_errors,
-    random_pose_ups,
-    runtime_run,
-)
-from calibration_rig import rig, tumble
 
 from gatewayd.calibration.ellipsoid import Ellipsoid3D
 from gatewayd.calibration.gyro import GyroBias
@@ -21,6 +13,14 @@ from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
 from gatewayd.calibration.windows import Windower
 from gatewayd.emulator.scenarios import FixedPose, SlowSweep
 from gatewayd.emulator.temperature import TemperatureRamp
+from tests.calibration_cases import (
+    MODEL_3AXIS,
+    best_rotation,
+    random_pose_errors,
+    random_pose_ups,
+    runtime_run,
+)
+from tests.calibration_rig import rig, tumble
 
 MODEL = MODEL_3AXIS
 

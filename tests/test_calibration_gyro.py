@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from calibration_rig import rig
 
 from gatewayd.calibration import store
 from gatewayd.calibration.stage import identity_of
@@ -21,6 +20,7 @@ from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.scenarios import FixedPose
 from gatewayd.emulator.temperature import TemperatureRamp
 from gatewayd.pipeline import Pipeline
+from tests.calibration_rig import rig
 
 BIAS = np.array([0.35, -0.2, 0.12])  # dps at 25 degC, pinned (no random walk: the checks are exact)
 TEMPCO = np.array([0.004, -0.002, 0.001])  # dps/degC (datasheet: +-0.005 dps/degC typical)

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from calibration_rig import rig
 
 from gatewayd.calibration.mounting import mounting_matrix
 from gatewayd.calibration.settings import MountingSettings
@@ -21,6 +20,7 @@ from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.scenarios import PoseTrajectory
 from gatewayd.geometry import pose_matrix
 from gatewayd.pipeline import Pipeline
+from tests.calibration_rig import rig
 from tests.test_commands import start, stop
 
 MACHINE_POSES = [(10.0, -20.0), (-25.0, 5.0), (3.0, 40.0)]  # (pitch, roll) of the machine, deg

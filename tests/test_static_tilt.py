@@ -246,3 +246,41 @@ def test_empty_batch_and_counts() -> None:
 def test_bad_settings_name_the_key() -> None:
     with pytest.raises(ValueError, match="average_samples"):
         StaticTilt(EstimatorSettings(average_samples=0), info(3))
+
+
+# --- singular poses (issue 15) -------------------------------------------------------------------
+
+def test_phi_does_not_toggle_when_the_xy_plane_is_vertical() -> None:
+    # 3 axes with the XY plane vertical (Z = 0): eq. 6's sign(Z) asin(Vxy) would jump between +90 and
+    # -90 deg on every sign change of Z's noise. The held sign keeps phi on one side: its largest step
+    # between consecutive rows stays at the noise's size (a few hundredths of a degree), not 180 deg.
+    est = StaticTilt(EstimatorSettings(), info(3))
+    sigma = est.internal_states.noise_sigma_g
+    rng = np.random.default_rng(5)
+    u = up_of(0.0, 90.0)  # up along y: Z = 0
+    a = u + rng.normal(0.0, sigma, (20000, 3))
+    assert np.mean(a[:, 2] < 0) == pytest.approx(0.5, abs=0.02)  # Z's sign does toggle
+    res = est.update(batch(a))
+    assert np.max(np.abs(np.diff(res.phi_deg))) < 1.0
+    assert np.all(np.abs(res.phi_deg) > 89.0)
+    # tilting through vertical for real does wrap phi, once, when Z is clearly negative
+    z = np.linspace(0.05, -0.05, 2001)
+    ups = np.stack([np.zeros_like(z), np.sqrt(1 - z * z), z], axis=1)
+    res = est.update(batch(ups + rng.normal(0.0, sigma, ups.shape), t0=1000.0))
+    jumps = np.flatnonzero(np.abs(np.diff(res.phi_deg)) > 90.0)
+    assert jumps.size == 1
+    assert z[jumps[0] + 1] < 0.0  # wrapped only after the plane went past vertical
+    assert res.phi_deg[0] > 87.0 and res.phi_deg[-1] < -87.0
+
+
+def test_two_axis_reading_over_1g_is_flagged_not_silently_rescaled() -> None:
+    est = StaticTilt(EstimatorSettings(rest_tolerance_g=0.05), info(2))
+    a = np.array([[0.0, 0.99, 0.0], [0.3, 0.98, 0.0], [0.0, 1.03, 0.0], [0.6, 0.86, 0.0], [0.0, 1.07, 0.0]])
+    res = est.update(batch(a, axes=2))
+    over = [bool(f & ResultFlag.OVER_1G) for f in res.flags]
+    rest = [bool(f & ResultFlag.NOT_AT_REST) for f in res.flags]
+    # |xy| 0.99, 1.025, 1.03, 1.049 (flag: rescaled), 1.07 (beyond the tolerance: NOT_AT_REST only)
+    assert over == [False, True, True, True, False]
+    assert rest == [False, False, False, False, True]
+    np.testing.assert_allclose(np.linalg.norm(res.up[1:4], axis=1), 1.0)  # the rescale the flag reports
+    assert np.all(res.valid[:4])  # informational: the angle is still the best the reading gives

@@ -100,6 +100,30 @@ def phi_3axis_deg(z: ArrayLike, vxy: ArrayLike | None = None) -> np.ndarray:
     return np.where(z < 0.0, -1.0, 1.0) * tilt_asin_deg(v)
 
 
+PHI_SIGN_BAND_SIGMA = 5.0  # `phi_3axis_held_deg`: the sign of Z is taken beyond this many noise sigmas
+
+
+def phi_3axis_held_deg(z: np.ndarray, vxy: np.ndarray, band: float, prev_sign: float = 1.0
+                       ) -> tuple[np.ndarray, float]:
+    """Eq. 6 signed like `phi_3axis_deg`, with the sign of Z held inside +-band (g) of Z = 0.
+
+    phi = sign(Z) asin(Vxy) jumps from +90 to -90 deg where the XY plane is vertical (Z = 0), so on
+    noise it would toggle by 180 deg. Here the sign changes only once Z is beyond ``band`` on the other
+    side (hysteresis; the caller passes a few sigmas of its filtered noise); inside the band phi keeps
+    the sign it had (``prev_sign`` before the first row), i.e. reads +-(90 - a little) without toggling.
+    +90 and -90 are the same physical pose (the plane vertical): the wrap is a representation limit like
+    +-180 deg of an atan2 angle. Returns the angles and the sign after the last row.
+    """
+    z = np.asarray(z, dtype=float)
+    s = np.where(z > band, 1.0, np.where(z < -band, -1.0, 0.0))
+    if s.size and not s.all():
+        idx = np.where(s != 0.0, np.arange(s.size), -1)
+        last = np.maximum.accumulate(idx)
+        s = np.where(last >= 0, s[np.maximum(last, 0)], prev_sign)
+    sign_end = float(s[-1]) if s.size else float(prev_sign)
+    return s * tilt_asin_deg(vxy), sign_end
+
+
 def pitch_deg(x: ArrayLike) -> np.ndarray:
     """Eq. 8: pitch = asin(X), [-90, 90]."""
     return tilt_asin_deg(x)
@@ -198,6 +222,46 @@ def noise_rms_g(noise_density_g: float, bandwidth_hz: float, lsb_g: float = 0.0)
     return math.sqrt(noise_density_g ** 2 * NOISE_BANDWIDTH_FACTOR * bandwidth_hz + lsb_g * lsb_g / 12.0)
 
 
+# --- LPF2: the one description of the chip's second low-pass (the chip model and the estimators) ----
+#
+# LPF2 (CTRL1_XL LPF2_XL_EN, cut-off ODR / divisor, HPCF_XL) is modelled as a first-order digital
+# low-pass y[k] = beta y[k-1] + (1 - beta) x[k] with beta = exp(-2 pi / divisor), run on the LPF1
+# output (white noise at eq. 13 with BW = ODR/2). ST's settling table is ~4.7 time constants of
+# exactly this filter. Its noise variance factor is (1 - beta)/(1 + beta) = a/(2 - a): 0.304 at
+# ODR/10, not the 2/divisor = 0.2 that eq. 13 with BW = ODR/divisor would give (the single-pole
+# 1.6 factor is already in the LPF1 figure). `sample_noise_rms_g` is what a sample then carries.
+
+def lpf2_pole(divisor: int) -> float:
+    """beta of LPF2 at cut-off ODR/divisor (0 = off: no filter, beta 0)."""
+    if not divisor:
+        return 0.0
+    if divisor < 1:
+        raise ValueError(f"LPF2 divisor must be >= 1 or 0 (off), not {divisor}")
+    return math.exp(-2.0 * math.pi / divisor)
+
+
+def lpf2_variance_factor(divisor: int) -> float:
+    """Per-sample white-noise variance after LPF2 over before: a/(2 - a), a = 1 - beta (1 when off)."""
+    beta = lpf2_pole(divisor)
+    return (1.0 - beta) / (1.0 + beta)
+
+
+def lpf2_filter(x: np.ndarray, y_prev: np.ndarray | float, divisor: int) -> np.ndarray:
+    """LPF2 along axis 0 from state ``y_prev`` (the input unchanged when off)."""
+    x = np.asarray(x, dtype=float)
+    if not divisor:
+        return x.copy()
+    return lowpass(x, 1.0 - lpf2_pole(divisor), y_prev)
+
+
+def sample_noise_rms_g(noise_density_g: float, odr_hz: float, lpf2_divisor: int = 0,
+                       lsb_g: float = 0.0) -> float:
+    """Per-sample RMS noise the chip delivers: eq. 13 at the LPF1 bandwidth ODR/2, through LPF2 when
+    on (`lpf2_variance_factor`), plus the LSB rounding (LSB / sqrt(12)) in quadrature."""
+    white = noise_density_g ** 2 * NOISE_BANDWIDTH_FACTOR * odr_hz / 2.0
+    return math.sqrt(white * lpf2_variance_factor(lpf2_divisor) + lsb_g * lsb_g / 12.0)
+
+
 def moving_average(x: np.ndarray, n: int) -> np.ndarray:
     """Eq. 10: mean over the last n samples along axis 0 (expanding mean for the first n - 1).
 
@@ -288,10 +352,10 @@ def variance_reduction(n_avg: int, alpha: float, lpf2_divisor: int = 0) -> float
 
     With LPF2 off the samples' noise is white (the chip's ODR/2 bandwidth folds into the Nyquist band)
     and the factor is sum(h^2) of the digital filters: 1/n for the average alone (eq. 10), alpha/(2 -
-    alpha) for the low-pass alone. With LPF2 on, the samples' noise is correlated: it is modelled as
-    white noise through a first-order filter whose variance factor is 2/divisor, so that the per-sample
-    RMS is eq. 13 with BW = ODR/divisor; averaging correlated samples reduces the noise less.
-    Computed as the ratio of integrals of the power spectra over [0, pi].
+    alpha) for the low-pass alone. With LPF2 on, the samples' noise is that white noise through LPF2
+    itself (`lpf2_pole`: the filter the chip model runs), so it is correlated and averaging reduces it
+    less. Computed as the ratio of integrals of the power spectra over [0, pi]; the input is the
+    per-sample noise `sample_noise_rms_g` (after LPF2).
     """
     if n_avg == 1 and alpha >= 1.0:
         return 1.0
@@ -301,8 +365,7 @@ def variance_reduction(n_avg: int, alpha: float, lpf2_divisor: int = 0) -> float
     dig = ma * _lp_power(w, alpha)
     if not lpf2_divisor:
         return float(np.trapezoid(dig, w) / math.pi)
-    f = 2.0 / lpf2_divisor  # alpha_s / (2 - alpha_s) = f
-    src = _lp_power(w, 2.0 * f / (1.0 + f))
+    src = _lp_power(w, 1.0 - lpf2_pole(lpf2_divisor))
     return float(np.trapezoid(src * dig, w) / np.trapezoid(src, w))
 
 

@@ -40,6 +40,9 @@ class ResultFlag(IntFlag):
     STUCK = 0x0800
     EXTERNAL_ACCEL = 0x1000  # dynamic: external (linear) acceleration detected
     AT_REST = 0x2000  # dynamic mode: rest detected (gyro bias being learnt); informational
+    # 2 axes: x^2 + y^2 over 1 g but within the rest tolerance: (x, y) rescaled to unit length (phi 90,
+    # up_z 0); informational (beyond the tolerance it is NOT_AT_REST)
+    OVER_1G = 0x4000
 
 
 # The short label of every flag, defined once beside the flags: the protocol docs (Modbus input
@@ -59,6 +62,7 @@ FLAG_LABELS: dict[ResultFlag, str] = {
     ResultFlag.STUCK: "stuck",
     ResultFlag.EXTERNAL_ACCEL: "external acceleration",
     ResultFlag.AT_REST: "at rest",
+    ResultFlag.OVER_1G: "2-axis reading over 1 g (rescaled)",
 }
 
 

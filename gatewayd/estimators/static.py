@@ -5,14 +5,21 @@ Per batch: moving average over ``average_samples`` (eq. 10), then the first-orde
 filters keep their state across batches, so the output does not depend on how the FIFO was chunked.
 
 ``error_deg`` is the 1-sigma error of the tilt direction (the up vector) that the chip's noise
-predicts: noise density * sqrt(1.6 * BW) (eq. 13), reduced by the two filters, turned into an angle
-at the current pose. It is the error of pitch, theta, psi, phi and inclination; roll's own error is
-``error_deg / cos(pitch)`` on 3 axes (roll is undefined at pitch +-90), and the single-plane angles of an
-upright 2-axis sensor are better than it (tilt_atan: sigma / Vxy).
+predicts: noise density * sqrt(1.6 * ODR/2) (eq. 13 at the LPF1 bandwidth) through LPF2 when it is
+on (`an5551.sample_noise_rms_g`, the filter the chip model runs), reduced by the two filters, turned
+into an angle at the current pose. It is the error of pitch, theta, psi, phi and inclination; roll's
+own error is ``error_deg / cos(pitch)`` on 3 axes (roll is undefined at pitch +-90), and the
+single-plane angles of an upright 2-axis sensor are better than it (tilt_atan: sigma / Vxy).
+
+The 3-axis phi holds the sign of Z within 5 sigmas of the filtered noise of Z = 0
+(`an5551.phi_3axis_held_deg`): where the XY plane is vertical eq. 6's sign(Z) would toggle phi between
++90 and -90 deg on noise.
 
 Flags: SETTLING until the averaging window is full (after start or `reset`); NOT_AT_REST when the
 filtered |a| is more than ``rest_tolerance_g`` from 1 g (3 axes), or on 2 axes when x^2 + y^2 alone
-exceeds (1 g + tolerance)^2 (the only rest violation a 2-axis sensor can see); and the batch's
+exceeds (1 g + tolerance)^2 (the only rest violation a 2-axis sensor can see); OVER_1G on 2 axes when
+x^2 + y^2 is over 1 g but within that tolerance (the reading is rescaled to unit length, phi reads 90:
+said, not silent); and the batch's
 conditions (saturation, overrun, timestamp gap, temperature range, stuck output) on the rows whose
 filter memory holds an affected sample.
 """
@@ -44,6 +51,7 @@ _CARRIED_BATCH_BITS = sum(b for b, _ in _BATCH_TO_RESULT_INT)
 _ACCEL_SATURATED = int(BatchFlag.ACCEL_SATURATED)
 _SETTLING = int(ResultFlag.SETTLING)
 _NOT_AT_REST = int(ResultFlag.NOT_AT_REST)
+_OVER_1G = int(ResultFlag.OVER_1G)
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,10 +90,13 @@ class StaticTilt:
         if density is None:
             raise ValueError(f"no noise density known for chip {info.chip!r} "
                              f"(known: {sorted(an5551.NOISE_DENSITY_G_PER_SQRT_HZ)})")
-        self._sigma = an5551.noise_rms_g(density, info.bandwidth_hz, info.accel_sensitivity_g_per_lsb)
+        # per-sample noise from the one LPF2 description the chip model runs (not eq. 13 at ODR/div)
+        self._sigma = an5551.sample_noise_rms_g(density, info.odr_hz, info.lpf2_divisor,
+                                                info.accel_sensitivity_g_per_lsb)
         self._reduction = an5551.variance_reduction(self._n, self._alpha, info.lpf2_divisor)
         self._sigma_f = self._sigma * math.sqrt(self._reduction)
         self._settle = an5551.settle_samples(self._n, self._alpha)
+        self._phi_band = an5551.PHI_SIGN_BAND_SIGMA * self._sigma_f
         self._rest_tol = float(settings.rest_tolerance_g)
         self.reset()
 
@@ -100,6 +111,7 @@ class StaticTilt:
         self._pending = {rf: 0 for _, rf in _BATCH_TO_RESULT_INT}
         self._last_flags = ResultFlag.SETTLING if self._n > 1 else ResultFlag.NONE
         self._last_norm = math.nan
+        self._phi_sign = 1.0  # the held sign of the 3-axis phi
 
     # -- Fusion-style diagnostics -----------------------------------------------------------------
 
@@ -169,7 +181,7 @@ class StaticTilt:
         ux, uy, uz = up[:, 0], up[:, 1], up[:, 2]
         vxy = np.hypot(ux, uy)
         if axes == 3:
-            phi = an5551.phi_3axis_deg(uz, vxy)
+            phi, self._phi_sign = an5551.phi_3axis_held_deg(uz, vxy, self._phi_band, self._phi_sign)
             with np.errstate(divide="ignore", invalid="ignore"):
                 err = np.degrees(self._sigma_f / norm)
         else:
@@ -210,6 +222,9 @@ class StaticTilt:
             off = np.abs(norm - 1.0) > self._rest_tol
         else:
             off = norm > 1.0 + self._rest_tol
+            over = (norm > 1.0) & ~off
+            if over.any():
+                flags[over] |= _OVER_1G
         if off.any():
             flags[off] |= _NOT_AT_REST
         bflags = int(batch.flags)
