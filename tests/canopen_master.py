@@ -18,6 +18,8 @@ import can
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError
 
+SDO_TIMEOUT_S = 2.0  # generous: a loaded 2-core box (canopen's 0.3 s default gave false "no answer")
+
 
 class _Recorder(can.Listener):
     def __init__(self) -> None:
@@ -39,6 +41,7 @@ class Master:
             kwargs.update(bitrate=250000, sleep_after_open=0)
         self.network.connect(**kwargs)
         self.node = self.network.add_node(node_id, eds)
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
         self.node_id = node_id
         self.eds = eds
 
@@ -51,7 +54,7 @@ class Master:
 
     def _other(self, node_id: int) -> Any:
         if node_id not in self.network:
-            self.network.add_node(node_id, self.eds)
+            self.network.add_node(node_id, self.eds).sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
         return self.network[node_id]
 
     def write(self, index: int, sub: int, data: str, node: int | None = None) -> dict[str, Any]:
@@ -63,13 +66,15 @@ class Master:
             return {"abort": exc.code}
 
     def write_then_read(self, index: int, sub: int, data: str, rindex: int, rsub: int,
-                        timeout: float = 1.5) -> dict[str, Any]:
+                        timeout: float = 1.5, delay_s: float = 0.0) -> dict[str, Any]:
         """A write and, at once (no pause, no SDO retry), a read: what 'write then verify' masters do."""
         sdo = self.node.sdo
         retries, response = sdo.MAX_RETRIES, sdo.RESPONSE_TIMEOUT
         sdo.MAX_RETRIES, sdo.RESPONSE_TIMEOUT = 0, timeout
         try:
             sdo.download(index, sub, bytes.fromhex(data))
+            if delay_s:
+                time.sleep(delay_s)
             t = time.monotonic()
             try:
                 value = sdo.upload(rindex, rsub).hex()
@@ -94,7 +99,7 @@ class Master:
         from canopen import lss
 
         master = self.network.lss
-        master.RESPONSE_TIMEOUT = 0.5
+        master.RESPONSE_TIMEOUT = 1.5  # generous for a loaded box (each absent reply in fastscan costs it)
         if service == "inquire":
             codes = {"vendor": lss.CS_INQUIRE_VENDOR_ID, "product": lss.CS_INQUIRE_PRODUCT_CODE,
                      "revision": lss.CS_INQUIRE_REVISION_NUMBER, "serial": lss.CS_INQUIRE_SERIAL_NUMBER}

@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from canopen_master import RemoteMaster
-from test_canopen_device import NODE, PSI, THETA, KeepBus, config_text, i16, start_daemon, stop_daemon
-from test_canopen_slcan import call, ids, ptys, remote  # noqa: F401  (fixtures)
 
 from gatewayd.daemon import Daemon
+from tests.canopen_master import RemoteMaster
 from tests.helpers import wait_for
+from tests.test_canopen_device import NODE, PSI, THETA, KeepBus, config_text, i16, start_daemon, stop_daemon
+from tests.test_canopen_slcan import call, ids, ptys, remote  # noqa: F401  (fixtures)
 
 pytestmark = pytest.mark.skipif(__import__("shutil").which("socat") is None, reason="socat not installed")
 
@@ -50,18 +50,20 @@ async def test_sdo_right_after_a_rebuilding_write_is_answered(tmp_path: Path, pt
     timeout) must be answered. Before, the request fell into the gap between the old and the new node."""
     d, task = await start_daemon(slcan_config(tmp_path, ptys[0]))
     try:
-        for resolution, scale in ((100, 10), (10, 100), (100, 10), (10, 100)):
+        # the read at once and 1, 2, 5, 10 ms later: the old node's gap lasted a few ms
+        for delay, (resolution, scale) in zip((0, 0.001, 0.002, 0.005, 0.01, 0.02),
+                                              ((100, 10), (10, 100)) * 3, strict=True):
             got = await call(remote, "write_then_read", index=0x6000, sub=0,
-                             data=struct.pack("<H", resolution).hex(), rindex=0x6010, rsub=0)
-            assert "value" in got, got
+                             data=struct.pack("<H", resolution).hex(), rindex=0x6010, rsub=0, delay_s=delay)
+            assert "value" in got, (delay, got)
             assert u((await call(remote, "read", index=0x6000, sub=0))["value"]) == resolution
             await asyncio.sleep(0.2)
             long16 = i16((await call(remote, "read", index=0x6010, sub=0))["value"])
             assert abs(long16 - THETA * scale) <= 1, (resolution, long16)  # the new unit is served
-        for limit in (4000, 0, 4000, 0):  # 2300h.1 in 0.01 deg
+        for delay, limit in zip((0, 0.002, 0.005, 0.01), (4000, 0, 4000, 0), strict=True):  # 0.01 deg
             got = await call(remote, "write_then_read", index=0x2300, sub=1,
-                             data=struct.pack("<H", limit).hex(), rindex=0x2300, rsub=1)
-            assert got == {"value": struct.pack("<H", limit).hex()}, got
+                             data=struct.pack("<H", limit).hex(), rindex=0x2300, rsub=1, delay_s=delay)
+            assert got == {"value": struct.pack("<H", limit).hex()}, (delay, got)
         assert d.config.outputs.canopen.alarm_long_deg == 0.0
     finally:
         await stop_daemon(d, task)
@@ -301,7 +303,8 @@ async def test_malformed_sdo_frames_are_ignored_or_aborted_without_a_log_flood(
         for data in ("40", "4010", "401060", "40106000", "4010600000", "401060000000", "40106000000000"):
             remote.send(can_id=0x600 + NODE, data=data, count=100)
         remote.send(can_id=0x600 + NODE, data="e010600000000000", count=3, gap_s=0.05)  # ccs 7
-        await asyncio.sleep(1.0)
+        await wait_for(lambda: len(ids(remote, mark, 0x580 + NODE)) >= 3, 10.0, "three abort replies")
+        await asyncio.sleep(0.5)  # nothing more (the short frames get no reply)
         replies = [bytes.fromhex(x) for _, x in ids(remote, mark, 0x580 + NODE)]
         assert len(replies) == 3 and all(r[0] == 0x80 and u(r[4:].hex()) == 0x05040001 for r in replies), \
             [r.hex() for r in replies]

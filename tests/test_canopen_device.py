@@ -15,12 +15,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from canopen_master import Master
 
 from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
 from gatewayd.systemd import Notifier
+from tests.canopen_master import Master
 from tests.helpers import KeepBus, stop_daemon, wait_for
 
 EDS = str(Path(__file__).resolve().parents[1] / "docs" / "gatewayd.eds")

@@ -17,8 +17,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from canopen_master import RemoteMaster
-from test_canopen_device import EDS, NODE, PSI, THETA, KeepBus, config_text, i16, start_daemon, stop_daemon
+
+from tests.canopen_master import RemoteMaster
+from tests.test_canopen_device import (
+    EDS,
+    NODE,
+    PSI,
+    THETA,
+    KeepBus,
+    config_text,
+    i16,
+    start_daemon,
+    stop_daemon,
+)
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (apt socat)")
 
