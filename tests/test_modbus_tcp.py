@@ -58,6 +58,8 @@ source = "pitch_roll"
 enabled = false
 [outputs.zenoh]
 enabled = false
+[outputs.web]
+enabled = false
 [outputs.modbus]
 writes_enabled = {"true" if writes else "false"}
 unlock_window_s = {window_s}
@@ -115,7 +117,7 @@ async def fresh_valid(out: ModbusOutput, seconds: float = 0.6, timeout: float = 
 
 
 async def connect(port: int) -> AsyncModbusTcpClient:
-    c = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+    c = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=3, retries=0)  # 3 s: a loaded 2-core box
     for _ in range(50):
         if await c.connect():
             return c

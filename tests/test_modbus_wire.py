@@ -340,8 +340,9 @@ async def test_register_image_is_encoded_once_per_snapshot(tmp_path: Path) -> No
         encodings = out.registers.encodings - enc0
         published = out.health().published - pub0
         c.close()
-        # one encoding per published snapshot (+1: a publish racing the counters), none per request
-        assert encodings <= published + 1, (encodings, published)
+        # at most one encoding per published snapshot (+1: a publish racing the counters), none per
+        # request: 800 requests over fewer snapshots
+        assert encodings <= published + 1 and encodings < 800, (encodings, published)
         assert out.registers.reads >= 800
     finally:
         await stop_daemon(d, task)

@@ -1,9 +1,10 @@
 """The live register map of one Modbus output: the register image of the newest sample and the writes.
 
-- **Reads** slice a register image encoded once per snapshot (`publish`, from `map.encode_inputs`), so
-  a request costs a list slice, never an encoding, and a block read never mixes two samples. The
-  holding image (configuration values, the preset registers' current slope) is encoded at most once
-  per snapshot or configuration, on the first holding read.
+- **Reads** slice a register image encoded at most once per snapshot (`map.encode_inputs`, on the
+  first read after `publish`), so a request costs a list slice, never an encoding, a block read never
+  mixes two samples, and snapshots nobody reads cost nothing (encoding the whole table takes
+  milliseconds; the daemon pushes up to a snapshot per sample). The holding image (configuration
+  values, the preset registers' current slope) is encoded at most once per snapshot or configuration.
 - **Sessions**: the write window (holding register 0) and the last write result (input register 18)
   belong to the `Session` that wrote them: one TCP connection, or the RTU line. An unlock on one
   connection does not open another connection or RTU, and a wrong key relocks only its own session.
@@ -83,16 +84,16 @@ class LiveRegisters:
         self._holdings: tuple[int, Any, list[int]] | None = None  # (seq, config, image)
         self.reads = 0
         self.writes = 0
-        self.encodings = 0  # input images encoded (one per snapshot, whatever the request rate)
+        self.encodings = 0  # input images encoded (at most one per snapshot, whatever the request rate)
 
     # --- the data side -----------------------------------------------------------------------------
 
     def publish(self, snapshot: Snapshot) -> None:
-        """The daemon's push: encode the input image of this result and status once, now."""
+        """The daemon's push: the result and status the next image shows (encoded on its first read)."""
         self.result = snapshot.result
         self._status = snapshot.status
         self._seq += 1
-        self._inputs = self._encode_inputs()
+        self._inputs = None
 
     def _frame(self) -> M.Frame:
         gw = self._gateway()
