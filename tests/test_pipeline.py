@@ -12,8 +12,8 @@ import pytest
 from gatewayd import pipeline as pl
 from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage
 from gatewayd.config.schema import Config, EstimatorSettings
-from gatewayd.estimators.result import ResultFlag
 from gatewayd.estimators.dynamic import DynamicTilt
+from gatewayd.estimators.result import ResultFlag
 from gatewayd.estimators.static import StaticTilt
 from gatewayd.sensors.base import SampleBatch, SensorInfo
 
