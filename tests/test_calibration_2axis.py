@@ -82,29 +82,44 @@ def test_runtime_with_too_little_diversity_is_not_applied() -> None:
 
 
 def test_temperature_compensation_over_the_full_range() -> None:
-    """Tumble at 25 degC, then AN5551's 2-point bias slope (eq. 11) from a fixed pose at -40 and 105
-    degC; error over a turn in a -40..105 degC sweep."""
+    """Tumble at 25 degC, then AN5551's 2-point slope (eq. 11) at -40 and 105 degC; error over a turn in
+    a -40..105 degC sweep. One pose (Y up) fits x's offset drift only (y reads 1 g: its slope mixes
+    offset and sensitivity drift); the same temperatures in a second pose (X up) fit y's too."""
     tb, r = tumble(MODEL)
     r.close()
     fit, _ = tb.fit()
     from gatewayd.calibration.temperature import TemperatureCalibration
 
     tc = TemperatureCalibration(reference_temp_c=25.0)
-    for temp in (-40.0, 105.0):
-        rr = rig(FixedPose(0.0, 90.0).with_temperature(temp), MODEL, seed=9, temperature_batch_hz=12.5)
-        _, a, _ = concat(rr.read(10.0))
-        tc.add(temp, a.mean(axis=0))
-    kb, _ = tc.fit()
-    np.testing.assert_allclose(kb[:2], (2e-5, -2e-5), atol=1e-6)  # 0.02 mg/degC; 10 s means: 7 µg / 145 degC
-    sweep = TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
+    for pose, (pitch, roll) in (("0", (0.0, 90.0)), ("90", (90.0, 0.0))):
+        for temp in (-40.0, 105.0):
+            rr = rig(FixedPose(pitch, roll).with_temperature(temp), MODEL, seed=9, temperature_batch_hz=12.5)
+            _, a, _ = concat(rr.read(10.0))
+            tc.add(temp, a.mean(axis=0), pose)
+        if pose == "0":
+            one = tc.report()
+    assert one.fitted[:2] == ("offset", "none") and "axis y: not compensated" in one.notes[1]
+    two = tc.report()
+    assert two.fitted[:2] == ("offset+sensitivity", "offset+sensitivity") and two.complete
+    for rep in (one, two):  # 0.02 mg/degC; 10 s means: 7 µg / 145 degC
+        np.testing.assert_allclose(rep.bias_tempco_g_per_c[0], 2e-5, atol=1e-6)
+    np.testing.assert_allclose(two.bias_tempco_g_per_c[:2], (2e-5, -2e-5), atol=1e-6)
     base = dict(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix)))
-    uncomp = np.max(np.abs(circle_errors(stage_for(AccelCalibration(**base)), sweep)))
-    comp = np.max(
-        np.abs(circle_errors(stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep))
-    )
-    assert uncomp > 0.08  # 1.6 mg at 105 degC on each axis with opposite signs: ~0.13 deg uncompensated
-    assert comp <= 0.05  # acceptance bound
-    assert math.isfinite(comp)
+    stages = {"none": stage_for(AccelCalibration(**base))}
+    for name, rep in (("one", one), ("two", two)):
+        stages[name] = stage_for(AccelCalibration(
+            **base, bias_tempco_g_per_c=tuple(rep.bias_tempco_g_per_c),
+            sensitivity_tempco_per_c=tuple(rep.sensitivity_tempco_per_c)))
+    # worst over the full turn at each end of the range (the same noise for every stage: circle_errors
+    # keys it by time). "No worse" is over angle x temperature: a sweep that sees each angle at one
+    # temperature only is not the device's error (an offset's error flips sign under a 180 deg turn)
+    err = {name: max(float(np.max(np.abs(circle_errors(st, temp)))) for temp in (-40.0, 105.0))
+           for name, st in stages.items()}
+    assert err["none"] > 0.1  # 1.6 mg at 105 degC on each axis with opposite signs: 0.13 deg uncompensated
+    assert err["one"] <= err["none"]  # no compensation makes the device worse (here 0.09 deg: y's left)
+    assert err["two"] <= 0.05  # acceptance bound
+    sweep = TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
+    assert float(np.max(np.abs(circle_errors(stages["two"], sweep)))) <= 0.05
 
 
 def test_runtime_calibration_learns_temperature_coefficients_per_bin() -> None:

@@ -85,6 +85,8 @@ def test_factory_temperature_run_two_point_and_n_point(
     assert main([*base, "temperature", "--fit"]) == 0
     out = capsys.readouterr().out
     assert "AN5551 2-point (eq. 11)" in out
+    # one pose: x reads 1 g (offset and sensitivity drift mixed): not fitted, and the CLI says how
+    assert "axis x: not compensated" in out and "--pose 0 and --pose 90" in out
     two = store.load(tmp_path / "state")
     assert two is not None and two.method == "tumble4"  # the tumble's bias and matrix are kept
     assert two.accel.bias_g == before.accel.bias_g and two.accel.matrix == before.accel.matrix
@@ -93,10 +95,12 @@ def test_factory_temperature_run_two_point_and_n_point(
 
     dev = ErrorModel.typical("iis2iclx", 1).accel
     kb_true = np.asarray(dev.bias_tempco_mg_per_c[:2]) * 1e-3
-    # pose 90 (X up): x reads 1 g, so its slope is bias drift + sensitivity drift * 1 g; y reads 0
-    # and sees the bias drift only. 5 s means of 137 µg noise (8.5 µg) over 105 degC: 0.1 µg/degC
-    want = kb_true + np.array([dev.sensitivity_tempco_per_c[0], 0.0])
+    # pose 90 (X up): x reads 1 g, so its slope is bias drift + sensitivity drift * 1 g: refused (0);
+    # y reads 0 and sees the bias drift only. 5 s means of 137 µg noise (8.5 µg) over 105 degC:
+    # 0.1 µg/degC
+    want = np.array([0.0, kb_true[1]])
     np.testing.assert_allclose(two.accel.bias_tempco_g_per_c[:2], want, atol=1e-6)
+    assert two.notes["temperature"]["fitted"][:2] == ["none", "offset"]
     assert not (tmp_path / "state" / "temperature-session.json").exists()
     # N-point, two poses (Y up and Y down) at three temperatures: bias and sensitivity apart
     for temp in (-30.0, 25.0, 90.0):
@@ -110,4 +114,5 @@ def test_factory_temperature_run_two_point_and_n_point(
     # y sees +1 g and -1 g: the even part is the bias drift, the odd part the sensitivity drift
     # (2 poses x 3 temperatures of 8.5 µg means: ~0.1 µg/degC and ~0.1 ppm/degC; bounds 10x)
     assert n.accel.bias_tempco_g_per_c[1] == pytest.approx(kb_true[1], abs=1e-6)
+    assert n.accel.bias_tempco_g_per_c[0] == pytest.approx(kb_true[0], abs=1e-6)  # x ~0 g: offset only
     assert n.accel.sensitivity_tempco_per_c[1] == pytest.approx(dev.sensitivity_tempco_per_c[1], abs=2e-6)

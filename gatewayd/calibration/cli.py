@@ -13,8 +13,13 @@ step). The daemon reads the stored calibration at start (restart it, or SIGHUP-r
 ``--point`` records the still mean at the die temperature of now (``--pose NAME`` a tumble position,
 for the sensitivity drift, which needs two poses or more), kept in state_dir/temperature-session.json;
 ``--fit`` fits per axis (two points: AN5551 eq. 11 exactly; more: the least-squares line) and writes
-the coefficients into the stored calibration (eq. 12 then applies them). On the emulator,
-``--emulate-temperature C`` sets the die temperature (the chamber) and ``--pose`` moves the part.
+the coefficients into the stored calibration (eq. 12 then applies them). It fits only what the poses
+can see (`TemperatureCalibration.report`): one pose gives the offset drift of the axes reading about
+0 g and nothing for an axis reading +-1 g (its slope mixes offset and sensitivity drift: applying it
+would make the device worse); the full procedure is the same temperatures in two poses 90 deg apart
+(2-axis: ``--pose 0`` and ``--pose 90``; 3-axis: x_up, y_up, z_up), which the fit's output says.
+On the emulator, ``--emulate-temperature C`` sets the die temperature (the chamber) and ``--pose``
+moves the part.
 """
 
 from __future__ import annotations
@@ -315,20 +320,30 @@ def _temperature(cfg: Any, args: argparse.Namespace) -> int:
     for p in points:
         tc.add(p["temperature_c"], np.asarray([np.nan if v is None else v for v in p["accel_g"]]), p["pose"])
     try:
-        kb, ks = tc.fit()
+        report = tc.report()
     except ValueError as exc:
         print(f"cannot fit: {exc}", file=sys.stderr)
         return EXIT_FAILURE
+    kb, ks = report.bias_tempco_g_per_c, report.sensitivity_tempco_per_c
     how = "AN5551 2-point (eq. 11)" if len(points) == 2 else f"{len(points)}-point least-squares line"
     print(f"{how}, about {ref:g} degC:")
     print(f"  bias slope: {np.round(kb * 1e3, 5).tolist()} mg/degC")
     print(f"  sensitivity slope: {np.round(ks * 1e6, 3).tolist()} ppm/degC")
+    print("  fitted per axis: " + ", ".join(f"{n} {f}" for n, f in zip("xyz", report.fitted, strict=True)
+                                            if f != "no axis"))
+    for note in report.notes:
+        print(f"  {note}")
+    if not report.complete:
+        print("  for offset and sensitivity drift on every axis: `calibrate temperature --restart`, then at "
+              "each temperature one --point per pose (2-axis: --pose 0 and --pose 90; 3-axis: --pose "
+              "x_up, y_up and z_up), then --fit")
     if rec is None:
         sensor = _Sensor(cfg)
         sensor.driver.close()
         rec = CalibrationRecord(identity_of(sensor.info), "none", "UNKNOWN")
     accel = dataclasses.replace(rec.accel, bias_tempco_g_per_c=vec3(kb), sensitivity_tempco_per_c=vec3(ks))
-    notes = {**rec.notes, "temperature": {"points": len(points), "span_c": tc.span_c(), "method": how}}
+    notes = {**rec.notes, "temperature": {"points": len(points), "span_c": tc.span_c(), "method": how,
+                                          "fitted": list(report.fitted), "notes": list(report.notes)}}
     rec = dataclasses.replace(rec, accel=accel, notes=notes, created="")
     try:
         store.check(rec)
