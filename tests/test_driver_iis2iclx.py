@@ -56,7 +56,7 @@ def test_open_writes_the_reference_bytes_and_no_reserved_register() -> None:
     # SW_RESET (0x05) then BOOT (0x84 = BOOT | IF_INC) as the kernel's st_lsm6dsx_reset_device
     assert chip.writes == [(0x12, 0x05), (0x12, 0x84), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
                            (0x07, 0x02), (0x08, 0x00), (0x09, 0x03), (0x0A, 0x96), (0x17, 0x00),
-                           (0x42, 0xAA), (0x10, 0x3C)]
+                           (0x42, 0xAA), (0x10, 0x3C)]  # timestamp reset while nothing samples yet
     assert info.accel_axes == 2 and not info.has_gyro and info.accel_sensitivity_g_per_lsb == LSB
     run(clock, drv, 1.0)
     drv.verify_configuration()

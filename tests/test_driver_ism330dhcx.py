@@ -45,7 +45,8 @@ def test_open_writes_the_reference_bytes() -> None:
     # 104 Hz (4), 4 g (10), 500 dps (0x4), derived watermark 1 sample * 2.125 -> 3 words, BDR 104 Hz
     assert chip.writes == [(0x12, 0x05), (0x12, 0x84), (0x18, 0xE2), (0x12, 0x44), (0x13, 0x08), (0x19, 0x20),
                            (0x07, 0x03), (0x08, 0x00), (0x09, 0x44), (0x0A, 0x96), (0x17, 0x00),
-                           (0x11, 0x44), (0x42, 0xAA), (0x10, 0x48)]
+                           (0x42, 0xAA), (0x10, 0x48), (0x11, 0x44)]
+    # the timestamp reset comes before any sensor runs; accel and gyro start in one 2-byte burst
     run(clock, drv, 0.4)
     drv.close()
     assert chip.reserved_writes == [] and chip.readonly_writes == []

@@ -157,3 +157,61 @@ def test_chip_that_needs_boot_gets_its_trim_back() -> None:
     fixed.open()
     a = np.concatenate([b.accel_g for b in run(clock2, fixed, 1.0)])
     assert a[:, 0].mean() == pytest.approx(0.99, abs=2e-3) and math.isclose(fixed.freq_fine, 40)
+
+
+class PreemptedBus:
+    """The emulated bus as a loaded host sees it: now and then a transfer starts late (the clock jumps
+    0-30 ms first), as when the reader thread is preempted between the register writes of an open."""
+
+    def __init__(self, inner: EmulatedBus, clock: ManualClock, seed: int) -> None:
+        self.inner, self.clock = inner, clock
+        self._rng = np.random.default_rng(seed)
+
+    def __getattr__(self, name: str):
+        call = getattr(self.inner, name)
+
+        def late(*args, **kw):
+            if self._rng.random() < 0.3:
+                self.clock.advance(float(self._rng.uniform(0.0, 0.03)))
+            return call(*args, **kw)
+        return late
+
+
+@pytest.mark.parametrize("chip", [R.IIS2ICLX, R.ISM330DHCX])
+def test_open_on_a_preempted_host_loses_nothing(chip: str) -> None:
+    # Seen as a sporadic data fault [fifo_overrun] under load: the gyro ran before the timestamp reset,
+    # its timestamp words then ran backwards, read as a 32-bit wrap (22 million samples "lost"), and
+    # gyro-only ticks used up the marker window so X-only markers passed as saturated data. 40 opens
+    # with random 0-30 ms delays between transfers: no loss, no gap, no overrun, no marker as data.
+    bad = []
+    for seed in range(40):
+        clock = ManualClock()
+        model = Lsm6dsxChip(chip, PoseSource(accel_g=(0.2, -0.3, 0.93), gyro_dps=RATE, accel_noise_g=1e-4,
+                                             gyro_noise_dps=0.05), clock)
+        bus = PreemptedBus(EmulatedBus({0x6A: model}), clock, seed)
+        cls = Ism330dhcxDriver if chip == R.ISM330DHCX else Iis2iclxDriver
+        fs = {"accel_full_scale_g": 4.0} if chip == R.ISM330DHCX else {}
+        drv = cls(SensorSettings(chip=chip, odr_hz=208.0, fifo_watermark=16, **fs), bus, clock, "emulator")
+        drv.open()
+        rng = np.random.default_rng(seed)
+        for _ in range(10):
+            clock.advance(float(rng.uniform(0.0, 0.15)))
+            b = drv.read_batch()
+            lost = b.flags & (BatchFlag.FIFO_OVERRUN | BatchFlag.TIMESTAMP_GAP | BatchFlag.ACCEL_SATURATED)
+            if b.dropped or lost or (len(b) and np.abs(b.accel_g[:, 0] - 0.2).max() > 0.01):
+                bad.append((seed, b.dropped, b.discarded, repr(b.flags)))
+                break
+    assert bad == []
+
+
+def test_timestamp_counter_reset_mid_run_is_no_wrap() -> None:
+    # TIMESTAMP2 = 0xAA mid-run (another tool on the bus, or a reset of the counter): the counter runs
+    # backwards by less than half its range. Not a wrap and no loss: the timeline runs on.
+    clock, model, drv = setup(R.IIS2ICLX, ChipModes(), odr_hz=104.0)
+    drv.open()
+    first = run(clock, drv, 1.0)
+    model.write(0x42, [0xAA])
+    after = run(clock, drv, 1.0)
+    t = np.concatenate([b.t for b in first + after])
+    assert sum(b.dropped for b in after) == 0 and not any(b.flags & BatchFlag.TIMESTAMP_GAP for b in after)
+    assert np.allclose(np.diff(t), 1 / 104, atol=2 * 25e-6)

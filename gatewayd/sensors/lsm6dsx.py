@@ -53,6 +53,7 @@ TEMP_RANGE_C = (-40.0, 105.0)
 STUCK_RUN_SAMPLES = 32  # identical raw words in a row; 32 is ~impossible with >= 1 LSB RMS noise
 _NOT_FOUND_ERRNOS = {errno.EREMOTEIO, errno.ENXIO, errno.EIO, errno.ENODEV}
 _TWO32 = 1 << 32
+_TWO31 = 1 << 31
 _TAG_G, _TAG_XL, _TAG_T, _TAG_TS, _TAG_CFG = (int(R.FifoTag.GYRO), int(R.FifoTag.ACCEL),
                                               int(R.FifoTag.TEMPERATURE), int(R.FifoTag.TIMESTAMP),
                                               int(R.FifoTag.CONFIG_CHANGE))
@@ -76,7 +77,8 @@ class ChipConfig:
     batch_samples: int = 0  # samples per batch the watermark stands for
 
     def written(self) -> dict[int, int]:
-        """Configuration registers by address, in the order they are written (CTRL1_XL starts sampling)."""
+        """Configuration registers by address, in the order they are written (the ODRs start sampling:
+        CTRL1_XL, and CTRL2_G right after it in the same burst)."""
         regs = {
             R.REG["CTRL3_C"]: self.ctrl3_c,
             R.REG["CTRL4_C"]: self.ctrl4_c,
@@ -86,10 +88,10 @@ class ChipConfig:
             R.REG["FIFO_CTRL3"]: self.fifo_ctrl3,
             R.REG["FIFO_CTRL4"]: self.fifo_ctrl4,
             R.REG["CTRL8_XL"]: self.ctrl8_xl,
+            R.REG["CTRL1_XL"]: self.ctrl1_xl,
         }
         if self.ctrl2_g is not None:
             regs[R.REG["CTRL2_G"]] = self.ctrl2_g
-        regs[R.REG["CTRL1_XL"]] = self.ctrl1_xl
         return regs
 
 
@@ -200,6 +202,15 @@ class Lsm6dsxDriver(SensorDriver):
         except OSError as exc:
             raise self._io(exc, f"write 0x{value:02X}", register) from exc
 
+    def _write_block(self, register: int, values: list[int]) -> None:
+        if len(values) == 1:
+            self._write(register, values[0])
+            return
+        try:
+            self.bus.write_i2c_block_data(self.address, register, values)
+        except OSError as exc:
+            raise self._io(exc, f"write of {len(values)} bytes", register) from exc
+
     def _read_block(self, register: int, length: int) -> bytes:
         try:
             return bytes(self.bus.read_i2c_block_data(self.address, register, length))
@@ -260,10 +271,15 @@ class Lsm6dsxDriver(SensorDriver):
         self.freq_fine = R.signed8(self._read(R.REG["INTERNAL_FREQ_FINE"]))
         self.tick_s = R.timestamp_tick_s(self.freq_fine)
         written = self.config.written()
+        odr_regs = [R.REG["CTRL1_XL"]] + ([R.REG["CTRL2_G"]] if self.config.ctrl2_g is not None else [])
         for register, value in written.items():
-            if register == R.REG["CTRL1_XL"]:
-                self._write(R.REG["TIMESTAMP2"], R.TIMESTAMP_RESET_VALUE)
-            self._write(register, value)
+            if register not in odr_regs:
+                self._write(register, value)
+        # Reset the timestamp counter while nothing samples yet, then start accel and gyro in ONE burst
+        # (0x10, 0x11: IF_INC): no tick of one sensor without the other, no timestamp word from before
+        # the reset (a counter that runs backwards would read as a 32-bit wrap).
+        self._write(R.REG["TIMESTAMP2"], R.TIMESTAMP_RESET_VALUE)
+        self._write_block(odr_regs[0], [written[r] for r in odr_regs])
         self._expected = {ctrl9: self._ctrl9, **written}
         self.verify_configuration()
         self.info = dataclasses.replace(self.info, timestamp_tick_s=self.tick_s)
@@ -331,6 +347,8 @@ class Lsm6dsxDriver(SensorDriver):
         self._anchor_pos = 0  # its sample position relative to the next batch's first sample
         self._last_ts_raw: int | None = None
         self._wraps = 0
+        self._ts_offset = 0.0  # ticks added after a counter reset, so the timeline runs on
+        self._complete_seen = 0  # complete ticks since the stream started (the settling clock)
         nominal_period = 1.0 / (float(self.settings.odr_hz) * (1 + R.ODR_TRIM_PER_LSB * self.freq_fine))
         self._period = nominal_period / self.tick_s  # ticks per sample, refined from timestamp words
         self._period_sum_T = 0.0
@@ -437,10 +455,24 @@ class Lsm6dsxDriver(SensorDriver):
         dropped_gap = 0
         if a_raw.size:
             prev = a_raw[0] if self._last_ts_raw is None else self._last_ts_raw
-            wraps = self._wraps + np.cumsum(np.diff(np.concatenate(([prev], a_raw))) < 0)
-            a_T = (a_raw + wraps * _TWO32).astype(float)
+            step = np.diff(np.concatenate(([prev], a_raw)))
+            wrap = step < -_TWO31  # from near 2^32 to near 0: the counter wrapped
+            wraps = self._wraps + np.cumsum(wrap)
+            a_T = (a_raw + wraps * _TWO32).astype(float) + self._ts_offset
             self._wraps = int(wraps[-1])
             self._last_ts_raw = int(a_raw[-1])
+            for i in np.flatnonzero((step < 0) & ~wrap):
+                # backwards by less than half the range: the counter was reset (TIMESTAMP2 = 0xAA),
+                # no time went missing. Continue the timeline from the anchor before it.
+                if i > 0:
+                    expected = a_T[i - 1] + (a_pos[i] - a_pos[i - 1]) * self._period
+                elif self._anchor_T is not None:
+                    expected = self._anchor_T + (a_pos[0] - self._anchor_pos) * self._period
+                else:
+                    continue
+                shift = expected - a_T[i]
+                a_T[i:] += shift
+                self._ts_offset += shift
             # period from consecutive anchors that agree with the current estimate (no loss between)
             all_T = a_T if self._anchor_T is None else np.concatenate(([self._anchor_T], a_T))
             all_P = a_pos if self._anchor_T is None else np.concatenate(([self._anchor_pos], a_pos))
@@ -487,7 +519,8 @@ class Lsm6dsxDriver(SensorDriver):
         keep = complete.copy()
         n_settle = 0
         if not self._settled and n_ticks:
-            q = self._ticks_seen + pos
+            # count complete ticks only: a gyro tick before the accel's first one is no settled sample
+            q = self._complete_seen + np.cumsum(complete) - 1
             valid = (q >= self._settle_known) & complete & (~invalid | (q >= self._marker_window))
             first_valid = int(np.argmax(valid)) if valid.any() else n_ticks
             keep[:first_valid] = False
@@ -497,6 +530,7 @@ class Lsm6dsxDriver(SensorDriver):
             flags |= BatchFlag.SETTLING
         incomplete = int(np.count_nonzero(~complete[n_settle:]))
         self._ticks_seen += n_ticks
+        self._complete_seen += int(np.count_nonzero(complete))
 
         xl_k = xl[keep]
         axes = xl_k[:, : self.ACCEL_AXES]
