@@ -8,6 +8,15 @@ x_cal = M (x_raw - b). Gravity alone cannot see a rotation of the frame (A Q fit
 ``triangular`` frame takes M upper-triangular (y defines the frame and x sees a share of y, the
 MotionAC2 cross-axis form), ``symmetric`` the smallest correction; what remains is a mounting angle.
 
+What it cannot see (issue 15): that rotation is the antisymmetric part of the cross-axis matrix. With
+``triangular`` the y-seeing-x element stays as a constant angle error, with ``symmetric`` half the
+difference of the two elements: either way up to atan(c_max) for a cross-axis element of at most
+c_max (the device's data file, `unobservable_rotation_bound_deg`). Every fit states that bound, and
+where it exceeds `ACCURACY_DEG` the fit's reason proposes a zero-set at a known angle (which removes a
+constant angle error exactly) or a tumble. `reference_rotation_deg` is the better estimator once a
+known angle is seen: the corrected reading at a known pose (or the half-difference of a known 0/180
+reversal, which also cancels any offset left) gives the rotation itself.
+
 Quality: UNKNOWN until enough points over a quarter circle; POOR under a half circle, with a large
 residual or with implausible numbers; OK from a half circle; GOOD from 300 degrees with a residual
 near the noise. Only OK or better is applied.
@@ -15,12 +24,21 @@ near the noise. Only OK or better is applied.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from gatewayd.sensors.datasheet import chip_file
+
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
+# The tilt accuracy runtime calibration is held to (issue 15's acceptance figure; a config setting
+# would replace it): above it the unobservable rotation's bound makes the fit propose a zero-set.
+ACCURACY_DEG = 0.05
+# The rest of a runtime fit's error besides the rotation (nonlinearity, noise, offset fit): the
+# population benchmark's worst is ~0.01 deg; the stated bound adds this much.
+RESIDUAL_ALLOWANCE_DEG = 0.03
 MIN_POINTS = 8
 MAX_POINTS_PER_SECTOR = 16
 
@@ -39,6 +57,8 @@ class FitResult:
     temperature_c: float = math.nan
     bias_tempco_g_per_c: np.ndarray = field(default_factory=lambda: np.zeros(3))
     sensitivity_tempco_per_c: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # bound on the angle error the fit cannot see (the frame rotation), deg; NaN when not stated
+    unobservable_deg: float = math.nan
 
     @property
     def usable(self) -> bool:
@@ -71,6 +91,48 @@ def fit_ellipse(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centre, q / k
 
 
+def cross_axis_max(chip: str) -> float:
+    """The largest cross-axis element the chip's data file allows (its max, else 3 x typical; NaN
+    when the file gives no figure): what a 2-axis runtime fit states it cannot see."""
+    spec = chip_file(chip).specs.get("accel.cross_axis")
+    if spec is None:
+        return math.nan
+    return spec.maximum if spec.maximum is not None else 3.0 * spec.value
+
+
+def unobservable_rotation_bound_deg(cross_axis_max: float, frame: str = "triangular") -> float:
+    """Largest angle error a 2-axis runtime fit leaves (the frame rotation gravity cannot see) for
+    cross-axis elements of at most ``cross_axis_max``, plus the rest of its error (RESIDUAL_ALLOWANCE_DEG).
+
+    triangular: M^-1 upper-triangular, so y-seeing-x (c_yx) stays as a rotation by atan(c_yx);
+    symmetric: the antisymmetric part (c_xy - c_yx)/2 stays, at most c_max as well.
+    """
+    if frame not in ("triangular", "symmetric"):
+        raise ValueError(f"frame {frame!r}: triangular or symmetric")
+    return math.degrees(math.atan(abs(cross_axis_max))) + RESIDUAL_ALLOWANCE_DEG
+
+
+def unobservable_rotation_typical_deg(cross_axis_sigma: float, frame: str = "triangular") -> float:
+    """The same rotation at 1 sigma of each element: atan(sigma) (triangular), atan(sigma/sqrt 2)."""
+    scale = 1.0 if frame == "triangular" else 1.0 / math.sqrt(2.0)
+    return math.degrees(math.atan(abs(cross_axis_sigma) * scale))
+
+
+def reference_rotation_deg(bias_g: np.ndarray, matrix: np.ndarray, reading_g: np.ndarray,
+                           angle_deg: float, reversed_reading_g: np.ndarray | None = None) -> float:
+    """The frame rotation a fit left, from a still reading at a known angle (AN5551 eq. 3: the angle
+    atan2(X, Y)); with the reading at angle + 180 too, their half-difference cancels any offset left.
+    Subtract it from the angles (a zero-set with the known angle does exactly that)."""
+    r = np.asarray(reading_g, float)[:2]
+    if reversed_reading_g is not None:
+        d = 0.5 * (r - np.asarray(reversed_reading_g, float)[:2])
+        v = np.asarray(matrix, float)[:2, :2] @ d
+    else:
+        v = np.asarray(matrix, float)[:2, :2] @ (r - np.asarray(bias_g, float)[:2])
+    got = math.degrees(math.atan2(v[0], v[1]))
+    return (got - angle_deg + 180.0) % 360.0 - 180.0
+
+
 def coverage_deg(angles_rad: np.ndarray, sector_deg: float) -> float:
     """Degrees of the circle covered, counted in sectors."""
     n = max(1, round(360.0 / sector_deg))
@@ -91,6 +153,7 @@ class Runtime2D:
         temperature_bin_c: float = 10.0,
         temperature_span_c: float = 20.0,
         reference_temp_c: float = 25.0,
+        cross_axis_max: float = math.nan,
     ) -> None:
         self.sector_deg = sector_deg
         self.frame = frame
@@ -99,6 +162,7 @@ class Runtime2D:
         self.temperature_bin_c = temperature_bin_c
         self.temperature_span_c = temperature_span_c
         self.reference_temp_c = reference_temp_c
+        self.cross_axis_max = cross_axis_max  # the device's data file: states the unobservable bound
         self._bins: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
         self.last: FitResult | None = None
 
@@ -127,7 +191,20 @@ class Runtime2D:
         self.last = res = self._fit(data)
         if res.usable and self.learn_temperature:
             self.last = res = self._with_temperature(data, res)
+        if res.usable and math.isfinite(self.cross_axis_max):
+            self.last = res = self._state_unobservable(res)
         return res
+
+    def _state_unobservable(self, res: FitResult) -> FitResult:
+        """Say what the fit cannot see: the frame rotation, with its bound (and what removes it)."""
+        bound = unobservable_rotation_bound_deg(self.cross_axis_max, self.frame)
+        what = (f"frame rotation (antisymmetric cross-axis) not observable by a turn: up to {bound:.2f} deg "
+                f"(cross-axis <= {self.cross_axis_max * 100:g} %)")
+        if bound > ACCURACY_DEG:
+            what += (f" > {ACCURACY_DEG:g} deg: zero-set at a known angle (or a known 0/180 reversal) "
+                     "removes it, or use the tumble")
+        reason = f"{res.reason}; {what}" if res.reason else what
+        return dataclasses.replace(res, reason=reason, unobservable_deg=bound)
 
     def _fit(self, data: np.ndarray) -> FitResult:
         pts = data[:, :2]

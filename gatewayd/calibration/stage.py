@@ -44,7 +44,7 @@ from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers
     validate,
     vec3,
 )
-from gatewayd.calibration.runtime2d import FitResult, Runtime2D
+from gatewayd.calibration.runtime2d import FitResult, Runtime2D, cross_axis_max
 from gatewayd.calibration.seed import CalibratedBatch, GyroSeed, GyroSeeding
 from gatewayd.calibration.settings import CalibrationConfig
 from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, GyroCalibration, SensorIdentity
@@ -244,6 +244,7 @@ class CalibrationStage:
                     temperature_bin_c=rs.temperature_bin_c,
                     temperature_span_c=rs.temperature_span_c,
                     reference_temp_c=ref,
+                    cross_axis_max=cross_axis_max(self.info.chip),
                 )
             else:
                 self._runtime = Ellipsoid3D(sector_deg=rs.sector_deg, frame=rs.frame, noise_g=noise)
@@ -321,10 +322,14 @@ class CalibrationStage:
             ),
             gyro=self._gyro_record() or prev_gyro
             or (GyroCalibration() if has_gyro(self.info.chip) else None),
-            notes={"points": fit.points, "coverage": fit.coverage_deg},
+            notes={"points": fit.points, "coverage": fit.coverage_deg,
+                   **({"unobservable_deg": round(fit.unobservable_deg, 4), "unobservable": fit.reason}
+                      if math.isfinite(fit.unobservable_deg) else {})},
         )
         self.apply_record(rec, save=True)
         self.last_message = f"runtime calibration {why}: quality {fit.quality}, applied"
+        if math.isfinite(fit.unobservable_deg):
+            self.last_message += f" ({fit.reason})"
         return True
 
     # --- the stream ---------------------------------------------------------------------------------

@@ -19,8 +19,8 @@ the uncompensated device was 0.33). So per axis, from the readings of the record
 
 Removing an axis' offset drift does not increase the worst error over a full turn and the temperature
 range: an offset's tilt error changes sign under a 180 deg reversal and the sensitivity term's does
-not, so the largest error over the circle is at least the offset part plus the rest (tests/test_calibration_population.py draws
-devices and checks every one).
+not, so the largest error over the circle is at least the offset part plus the rest
+(tests/test_calibration_population.py draws devices and checks every one).
 """
 
 from __future__ import annotations
