@@ -22,6 +22,7 @@ import argparse
 import asyncio
 import dataclasses
 import json
+import math
 import os
 import platform
 import sys
@@ -34,6 +35,8 @@ RESULTS = HERE / "results" / "pipeline.json"
 THROUGHPUT_TARGET = 200_000.0  # samples/s
 CPU_TARGET_PCT = 5.0  # % of one core
 ODR_HZ = 833.0
+BATCH_SIZES = (1, 4, 16, 64)  # the daemon's FIFO batches: latency-target watermarks and fixed 4/16/64
+BATCH16_TARGET_US = 100.0  # issue 18: driver decode + pipeline + fan-out for one 16-sample batch
 
 
 def sensor_settings(speed: float = 1.0, watermark: int = 16) -> Any:
@@ -44,45 +47,59 @@ def sensor_settings(speed: float = 1.0, watermark: int = 16) -> Any:
                                                     errors="ideal", speed=speed))
 
 
-def bench_throughput(bursts: int, burst_samples: int = 300) -> dict[str, Any]:
-    from gatewayd.config.schema import Config
-    from gatewayd.emulator import make_emulated_bus
-    from gatewayd.pipeline import Pipeline
-    from gatewayd.sensors.clock import ManualClock
-    from gatewayd.sensors.open import make_driver
+class _Stream:
+    """A real IIS2ICLX driver on the emulator with a `ManualClock`, and the real `Pipeline`."""
 
-    settings = sensor_settings()
-    config = dataclasses.replace(Config(), sensor=settings)
-    clock = ManualClock()
-    bus = make_emulated_bus(settings, clock)
-    driver = make_driver(settings, bus, clock)
-    info = driver.open()
-    pipeline = Pipeline(config, info)
+    def __init__(self, batch_samples: int) -> None:
+        from gatewayd.config.schema import Config
+        from gatewayd.emulator import make_emulated_bus
+        from gatewayd.pipeline import Pipeline
+        from gatewayd.sensors.clock import ManualClock
+        from gatewayd.sensors.open import make_driver
+
+        settings = sensor_settings(watermark=min(batch_samples, 64))
+        self.config = dataclasses.replace(Config(), sensor=settings)
+        self.clock = ManualClock()
+        self.bus = make_emulated_bus(settings, self.clock)
+        self.driver = make_driver(settings, self.bus, self.clock)
+        self.info = self.driver.open()
+        self.pipeline = Pipeline(self.config, self.info)
+        self.batch_samples = batch_samples
+        self.period_s = batch_samples / ODR_HZ
+
+    def next_batch(self) -> Any:
+        self.clock.advance(self.period_s)
+        return self.driver.read_batch()
+
+
+def bench_throughput(bursts: int, burst_samples: int = 300) -> dict[str, Any]:
+    """Decode + pipeline throughput for FIFO batches of ``burst_samples`` (emulator time subtracted)."""
+    st = _Stream(burst_samples)
     # settle (LPF, estimator start-up) outside the measurement
-    for _ in range(3):
-        clock.advance(burst_samples / ODR_HZ)
-        pipeline.update(driver.read_batch())
+    for _ in range(max(3, math.ceil(0.5 / st.period_s))):
+        st.pipeline.update(st.next_batch())
 
     samples = 0
     valid = 0
-    busy0 = bus.busy_s
+    busy0 = st.bus.busy_s
     decode_s = tilt_s = 0.0
     for _ in range(bursts):
-        clock.advance(burst_samples / ODR_HZ)
+        st.clock.advance(st.period_s)
         t0 = time.perf_counter()
-        batch = driver.read_batch()
+        batch = st.driver.read_batch()
         t1 = time.perf_counter()
-        tb = pipeline.update(batch)
+        tb = st.pipeline.update(batch)
         t2 = time.perf_counter()
         decode_s += t1 - t0
         tilt_s += t2 - t1
         samples += len(batch)
         valid += int(tb.valid.sum())
-    emulator_s = bus.busy_s - busy0
+    emulator_s = st.bus.busy_s - busy0
     driver_s = decode_s - emulator_s
     total_s = driver_s + tilt_s
     return {
         "samples": samples,
+        "batches": bursts,
         "valid_fraction": valid / samples,
         "burst_samples": burst_samples,
         "emulator_s": emulator_s,
@@ -95,6 +112,73 @@ def bench_throughput(bursts: int, burst_samples: int = 300) -> dict[str, Any]:
         "target_samples_per_s": THROUGHPUT_TARGET,
         "meets_target": samples / total_s >= THROUGHPUT_TARGET,
     }
+
+
+def _status() -> Any:
+    from gatewayd.outputs.base import GatewayStatus
+
+    return GatewayStatus(gateway_id="bench", sensor_id="s", chip="iis2iclx", firmware_version="0",
+                         uptime_s=0.0, samples=0, faults=0, fault=None, ready=True, last_result=None)
+
+
+async def _batch_costs(batch_samples: int, batches: int) -> dict[str, float]:
+    """Per-batch wall time of each stage the daemon runs for one FIFO batch: driver decode (emulator
+    time subtracted), pipeline, fan-out (offer to a real JSON-lines output at 10 Hz and let its task
+    run until the mailbox is empty). Medians over ``batches`` rounds, us."""
+    import statistics
+
+    from gatewayd.config.schema import JsonLinesSettings
+    from gatewayd.outputs.jsonlines import JsonLinesOutput
+    from gatewayd.runtime.fanout import OutputRunner
+
+    st = _Stream(batch_samples)
+    output = JsonLinesOutput(JsonLinesSettings(path=os.devnull, rate_hz=10.0))
+    runner = OutputRunner("jsonlines", output, 10.0)
+    runner.configure(ODR_HZ, batch_samples)
+    runner.run()
+    await asyncio.sleep(0.05)  # output started
+    status = _status()
+    for _ in range(max(3, math.ceil(0.5 / st.period_s))):
+        runner.offer_batch(st.pipeline.update(st.next_batch()), status)
+        await asyncio.sleep(0)
+    decode, pipe, fan = [], [], []
+    for _ in range(batches):
+        st.clock.advance(st.period_s)
+        busy0 = st.bus.busy_s
+        t0 = time.perf_counter()
+        batch = st.driver.read_batch()
+        t1 = time.perf_counter()
+        emu = st.bus.busy_s - busy0
+        tb = st.pipeline.update(batch)
+        t2 = time.perf_counter()
+        runner.offer_batch(tb, status)
+        while len(runner.mailbox):
+            await asyncio.sleep(0)
+        t3 = time.perf_counter()
+        decode.append(t1 - t0 - emu)
+        pipe.append(t2 - t1)
+        fan.append(t3 - t2)
+    await runner.stop()
+    med = statistics.median
+    d, p, f = 1e6 * med(decode), 1e6 * med(pipe), 1e6 * med(fan)
+    return {"batch_samples": batch_samples, "batches": batches, "decode_us": d, "pipeline_us": p,
+            "fanout_us": f, "total_us": d + p + f, "samples_per_s": batch_samples / ((d + p + f) * 1e-6)}
+
+
+def bench_batch_sizes(batches: int, sizes: tuple[int, ...] = BATCH_SIZES) -> dict[str, Any]:
+    """The per-stage cost at the daemon's real batch sizes, and the fixed cost per batch: the intercept
+    of a least-squares line through (batch size, time) per stage (the slope is the cost per sample)."""
+    rows = [asyncio.run(_batch_costs(n, batches)) for n in sizes]
+    fit: dict[str, dict[str, float]] = {}
+    xs = [float(r["batch_samples"]) for r in rows]
+    for stage in ("decode_us", "pipeline_us", "fanout_us", "total_us"):
+        ys = [r[stage] for r in rows]
+        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+        slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
+        fit[stage.removesuffix("_us")] = {"fixed_us_per_batch": my - slope * mx, "us_per_sample": slope}
+    at16 = next((r for r in rows if r["batch_samples"] == 16), rows[-1])
+    return {"rows": rows, "fit": fit, "batch16_total_us": at16["total_us"],
+            "target_batch16_us": BATCH16_TARGET_US, "meets_target": at16["total_us"] <= BATCH16_TARGET_US}
 
 
 class _KeepBus:
@@ -196,14 +280,36 @@ def bench_cpu(seconds: float, rate_hz: float, watermark: int = 16, which: str = 
     return asyncio.run(_run_daemon(seconds, rate_hz, watermark, which))
 
 
+def _print_batch_sizes(thr: dict[str, Any], sizes: dict[str, Any]) -> None:
+    print(f"Per FIFO batch, IIS2ICLX {ODR_HZ:g} Hz, static, JSON lines 10 Hz (median us; emulator excluded)")
+    print(f"  {'batch':>5} {'decode':>8} {'pipeline':>9} {'fan-out':>8} {'total':>8} {'samples/s':>10}")
+    for r in sizes["rows"]:
+        print(f"  {r['batch_samples']:>5} {r['decode_us']:>8.1f} {r['pipeline_us']:>9.1f} "
+              f"{r['fanout_us']:>8.1f} {r['total_us']:>8.1f} {r['samples_per_s']:>10,.0f}")
+    print(f"  {thr['burst_samples']:>5} {'':>8} {'':>9} {'':>8} {'':>8} {thr['samples_per_s']:>10,.0f}  "
+          "(the burst figure above)")
+    fit = sizes["fit"]
+    print("  fixed cost per batch (least-squares intercept), us: " + ", ".join(
+        f"{k} {v['fixed_us_per_batch']:.1f}" for k, v in fit.items()) + "; per sample: " + ", ".join(
+        f"{k} {v['us_per_sample']:.2f}" for k, v in fit.items()))
+    print(f"  16-sample batch: {sizes['batch16_total_us']:.1f} us, target <= {BATCH16_TARGET_US:g} us: "
+          f"{'OK' if sizes['meets_target'] else 'MISSED'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="CPU-share run length (default 20 s)")
     ap.add_argument("--quick", action="store_true", help="short runs (smoke test, numbers less stable)")
+    ap.add_argument("--batches-only", action="store_true",
+                    help="only the per-batch costs (no daemon runs, nothing written)")
     args = ap.parse_args(argv)
     seconds = 3.0 if args.quick else args.seconds
 
     thr = bench_throughput(bursts=30 if args.quick else 300)
+    sizes = bench_batch_sizes(batches=200 if args.quick else 2000)
+    if args.batches_only:
+        _print_batch_sizes(thr, sizes)
+        return 0
     cpu_default = bench_cpu(seconds, rate_hz=10.0)
     cpu_every = bench_cpu(seconds / 2, rate_hz=0.0)
     cpu_all = bench_cpu(seconds / 2, rate_hz=10.0, which="all")
@@ -213,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "cpus": os.cpu_count(),
         "throughput": thr,
+        "batch_sizes": sizes,
         "cpu_share": {"jsonlines_10hz": cpu_default, "jsonlines_every_sample": cpu_every,
                       "all_default_outputs": cpu_all},
     }
@@ -227,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
           f"  ({thr['samples_per_s'] / THROUGHPUT_TARGET:.1f}x target)")
     print(f"  incl. emulator  {thr['with_emulator_samples_per_s']:>12,.0f} samples/s   "
           "(emulator not counted above)")
+    print()
+    _print_batch_sizes(thr, sizes)
     print()
     print(f"Daemon CPU share, IIS2ICLX {ODR_HZ:g} Hz in real time, watermark 16, % of one core")
     print(f"  {'outputs':<22} {'wall s':>6} {'process':>8} {'emulator':>9} {'daemon':>7} {'us/sample':>9} "
