@@ -15,7 +15,7 @@ from typing import Any
 import can
 import cantools
 import pytest
-from test_canopen_device import NODE, SIGMA6_DEG, KeepBus, config_text, start_daemon, stop_daemon
+from tests.test_canopen_device import NODE, SIGMA6_DEG, KeepBus, config_text, start_daemon, stop_daemon
 
 from gatewayd.outputs import can_bus
 from gatewayd.outputs.j1939.messages import PGN_ADDRESS_CLAIMED, dbc_text, frame_id, make_name

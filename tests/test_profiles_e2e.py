@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from canopen_master import Master
+from tests.canopen_master import Master
 from pymodbus.client import AsyncModbusTcpClient
-from zenoh_procs import free_port
+from tests.zenoh_procs import free_port
 
 from gatewayd.config.load import loads_config
 from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature, pose_matrix

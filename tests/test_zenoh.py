@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 import zenoh
-from zenoh_procs import daemon_toml, free_port, open_session, start_daemon
+from tests.zenoh_procs import daemon_toml, free_port, open_session, start_daemon
 
 from gatewayd.config.load import ConfigError, loads_config
 from gatewayd.estimators.result import ResultFlag, TiltResult

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from zenoh_procs import Proc, daemon_toml, free_port, open_session, start_router
+from tests.zenoh_procs import Proc, daemon_toml, free_port, open_session, start_router
 
 from gatewayd.outputs.zenoh import codec
 
