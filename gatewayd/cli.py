@@ -135,6 +135,10 @@ def describe(cfg: Any) -> list[str]:
             target = getattr(sub, "path", None)
             enabled.append(f"{f.name} ({'stdout' if target == '-' else target})" if target else f.name)
     lines.append(f"outputs:   {', '.join(enabled) or 'none enabled'}")
+    from gatewayd.outputs.endpoints import describe_endpoints
+
+    for i, endpoint in enumerate(describe_endpoints(cfg)):
+        lines.append(("endpoints: " if i == 0 else "           ") + endpoint.line())
     return lines
 
 
@@ -152,6 +156,10 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     print(f"{args.file}: OK")
     for line in describe(cfg):
         print("  " + line)
+    from gatewayd.outputs.endpoints import warnings
+
+    for warning in warnings(cfg):  # valid (a bench or the embedded default wants it), but said
+        _err(f"{args.file}: warning: {warning}")
     return EXIT_OK
 
 

@@ -136,3 +136,48 @@ def test_replay_bad_input_exits_2(tmp_path: Path) -> None:
                                         'iis2iclx: dynamic tilt fuses the gyro (sensor.chip = "ism330dhcx")')
     r = gatewayd("replay", rec, tmp_path=tmp_path)  # -o is required
     assert r.returncode == 2 and "-o/--output" in r.stderr
+
+
+ENDPOINTS_TOML = """\
+[outputs.modbus.tcp]
+host = "0.0.0.0"
+port = 502
+[outputs.modbus.rtu]
+enabled = true
+port = "/dev/ttyUSB0"
+[outputs.canopen]
+interface = "socketcan"
+channel = "can0"
+[outputs.j1939]
+interface = "virtual"
+[outputs.zenoh]
+listen = ["tcp/0.0.0.0:7447"]
+connect = ["tcp/192.168.1.10:7447"]
+[outputs.web]
+host = "127.0.0.1"
+"""
+
+
+def test_check_config_lists_every_endpoint_and_warns_for_local_only(tmp_path: Path) -> None:
+    # Issue 17: what a PLC or master must connect to, and a warning (exit still 0) for each output only
+    # this machine can reach: loopback hosts and the in-process `virtual` CAN bus.
+    path = tmp_path / "endpoints.toml"
+    path.write_text(ENDPOINTS_TOML, encoding="utf-8")
+    r = gatewayd("check-config", path, tmp_path=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    first = lines.index("  endpoints: modbus tcp 0.0.0.0:502 unit 1, rtu /dev/ttyUSB0 19200 8E1 unit 1")
+    assert lines[first + 1:first + 6] == [
+        "             canopen socketcan can0 node 10 250 kbit/s",
+        "             j1939 virtual gatewayd address 128 (in-process bus)",
+        "             web http://127.0.0.1:8080/",
+        "             zenoh peer listen tcp/0.0.0.0:7447, connect tcp/192.168.1.10:7447",
+        "             jsonlines stdout",
+    ]
+    warned = [x.split(": warning: ", 1)[1].split(":")[0] for x in r.stderr.splitlines()]
+    assert warned == ["outputs.web.host = 127.0.0.1", "outputs.j1939.interface = virtual"], r.stderr
+    assert all(x.startswith(f"{path}: warning: ") for x in r.stderr.splitlines())
+    # a production example has no warning at all
+    r = gatewayd("check-config", EXAMPLE, tmp_path=tmp_path)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert "  endpoints: modbus tcp 0.0.0.0:502 unit 1" in r.stdout.splitlines()

@@ -22,49 +22,13 @@ import pytest
 
 from gatewayd.config.load import load_config
 from gatewayd.config.schema import Config
+from gatewayd.outputs.endpoints import is_loopback_host, local_only_findings, zenoh_host
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "config" / "examples").glob("*.toml"))
 PRODUCTION = [p for p in EXAMPLES if not p.name.startswith("emulator-")]
 EMULATOR = [p for p in EXAMPLES if p.name.startswith("emulator-")]
 CAN_TABLES = ("canopen", "j1939")
-LOOPBACK_HOSTS = {"127.0.0.1", "::1", "[::1]", "localhost"}
-
-
-def is_loopback_host(host: str) -> bool:
-    """127.0.0.0/8, ::1 and localhost: reachable from this machine only."""
-    host = host.strip().lower()
-    return host in LOOPBACK_HOSTS or host.startswith("127.")
-
-
-def zenoh_host(locator: str) -> str:
-    """The host part of a zenoh locator such as ``tcp/127.0.0.1:7447`` or ``tls/[::1]:7447``."""
-    address = locator.split("/", 1)[-1].split("#", 1)[0]
-    if address.startswith("["):
-        return address[: address.index("]") + 1]
-    return address.rsplit(":", 1)[0]
-
-
-def local_only_findings(cfg: Config) -> list[str]:
-    """Every enabled output of ``cfg`` that nothing off this machine can reach, as 'key = value'."""
-    out = cfg.outputs
-    found: list[str] = []
-    if out.modbus.enabled and out.modbus.tcp.enabled and is_loopback_host(out.modbus.tcp.host):
-        found.append(f"outputs.modbus.tcp.host = {out.modbus.tcp.host}")
-    if out.web.enabled and is_loopback_host(out.web.host):
-        found.append(f"outputs.web.host = {out.web.host}")
-    if out.zenoh.enabled:
-        local = [loc for loc in out.zenoh.listen if is_loopback_host(zenoh_host(loc))]
-        found += [f"outputs.zenoh.listen = {loc}" for loc in local]
-        endpoints = (*out.zenoh.listen, *out.zenoh.connect)
-        reachable = [loc for loc in endpoints if not is_loopback_host(zenoh_host(loc))]
-        if not reachable and not out.zenoh.multicast_scouting:
-            found.append("outputs.zenoh: no endpoint off this machine")
-    for name in CAN_TABLES:
-        can = getattr(out, name)
-        if can.enabled and can.interface == "virtual":
-            found.append(f"outputs.{name}.interface = virtual")
-    return found
 
 
 def raw(path: Path) -> dict[str, Any]:
