@@ -22,17 +22,22 @@ PACKAGE_DIR = Path(gatewayd.__file__).resolve().parent
 # matching pattern (fnmatch on the dotted name without the leading "gatewayd.").
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("__init__", "config", "config.fields", "config.toml", "geometry", "persist",
-              "codes", "sensors", "sensors.registers", "sensors.datasheet", "sensors.base", "sensors.bus",
+              "sensors", "sensors.registers", "sensors.datasheet", "sensors.base", "sensors.bus",
               "sensors.clock", "sensors.latency", "sensors.settings", "estimators", "estimators.an5551",
               "estimators.result",
               "calibration.quality", "data*")),
     ("drivers", ("sensors.*", "emulator", "emulator.*")),
     ("open", ("sensors.open",)),
-    ("settings", ("*.settings", "*.dynamic_settings", "outputs.zenoh_settings", "sensors.rules",
-                  "outputs.canopen", "outputs.modbus", "profiles", "calibration")),
+    ("settings", ("*.settings", "outputs.can_settings", "*.dynamic_settings", "outputs.zenoh_settings",
+                  "sensors.rules", "outputs.canopen", "outputs.modbus", "profiles", "calibration")),
     # rules modules that ask a component's own code (profiles.rules) sit with the components: the
     # config collector that gathers them is above both
-    ("components", ("calibration.*", "estimators.*", "profiles.*", "budget", "budget.*")),
+    # the protocol code tables and the CANopen object dictionary are tables over the components'
+    # enums; the CANopen settings' rules check TPDO mappings against that one table
+    ("components", ("calibration.*", "estimators.*", "profiles.*", "budget", "budget.*", "codes",
+                    "profiles.settings", "outputs.snapshot",
+                    "outputs.canopen.settings", "outputs.canopen.od", "outputs.canopen.entries",
+                    "outputs.canopen.profile_objects", "outputs.canopen.values")),
     ("config", ("config.*",)),
     ("pipeline", ("pipeline", "replay")),
     ("commands", ("commands", "commands.*", "*.commands")),

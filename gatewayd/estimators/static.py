@@ -31,9 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gatewayd.config.schema import EstimatorSettings
 from gatewayd.estimators import an5551
 from gatewayd.estimators.result import ResultFlag, TiltBatch
+from gatewayd.estimators.settings import EstimatorSettings
 from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
 
 # Batch conditions that travel to the result rows. BatchFlag.SETTLING is not among them: the driver

@@ -9,7 +9,7 @@ symbolic in the EDS, as CiA 306 allows, so one file serves every node-ID.
 from __future__ import annotations
 
 from gatewayd import __version__
-from gatewayd.outputs.can_bus import BITRATES
+from gatewayd.outputs.can_settings import BITRATES
 from gatewayd.outputs.canopen.doc_text import INTRO, OUTRO
 from gatewayd.outputs.canopen.entries import TYPE_NAMES, Entry, Obj
 from gatewayd.outputs.canopen.od import OBJECTS, group_of

@@ -171,6 +171,6 @@ class LssSlave:
 
 
 def _bitrates() -> tuple[int, ...]:
-    from gatewayd.outputs.can_bus import BITRATES
+    from gatewayd.outputs.can_settings import BITRATES
 
     return BITRATES

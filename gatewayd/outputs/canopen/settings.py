@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from gatewayd.config.fields import Rule, section, setting
-from gatewayd.outputs.can_bus import BITRATES
+from gatewayd.outputs.can_settings import BITRATES
 
 TRANSMISSION_TYPES = (*range(0, 241), 254, 255)  # 252/253 (RTR) are not supported: RTR is not answered
 

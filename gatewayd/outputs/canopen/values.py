@@ -21,8 +21,8 @@ from typing import Any
 
 from gatewayd.calibration.quality import quality_code
 from gatewayd.estimators.result import ResultFlag, TiltResult
-from gatewayd.outputs.base import GatewayStatus
 from gatewayd.outputs.canopen.profile_objects import profile_raw
+from gatewayd.outputs.snapshot import GatewayStatus
 
 INT16_ERROR, INT32_ERROR = -0x8000, -0x8000_0000  # the invalid-result values of the signed angle objects
 INT16_LIMIT, INT32_LIMIT = 0x7FFF, 0x7FFF_FFFF  # valid values saturate here (short of the sentinel)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from gatewayd.config.fields import Rule, setting
-from gatewayd.outputs.can_bus import BITRATES
+from gatewayd.outputs.can_settings import BITRATES
 
 
 @dataclass(frozen=True, slots=True)
