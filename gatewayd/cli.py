@@ -168,7 +168,14 @@ def cmd_config_doc(args: argparse.Namespace) -> int:
 
     text = render_default_toml() if args.toml else render_markdown()
     if args.check:
+        if not args.output:  # what to compare with: the file of a checkout, named, not guessed from cwd
+            _err("gatewayd config-doc: --check needs --output PATH (the file to compare, e.g. "
+                 + ("config/gatewayd.toml" if args.toml else "docs/config.md") + ")")
+            return EXIT_USAGE
         target = Path(args.output)
+        if target.is_dir():
+            _err(f"gatewayd config-doc: --output {target}: is a directory")
+            return EXIT_USAGE
         current = target.read_text(encoding="utf-8") if target.is_file() else None
         if current != text:
             command = TOML_COMMAND if args.toml else MARKDOWN_COMMAND
@@ -255,7 +262,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("config-doc", help="print the configuration reference (Markdown)")
     p.add_argument("--output", "-o", metavar="PATH", help="write to PATH instead of standard output")
     p.add_argument("--toml", action="store_true", help="the annotated default TOML file instead")
-    p.add_argument("--check", action="store_true", help="exit 1 if --output PATH is not current")
+    p.add_argument("--check", action="store_true", help="exit 1 if --output PATH is not current "
+                   "(needs --output)")
     p.set_defaults(handler=cmd_config_doc)
 
     p = sub.add_parser("replay", help="replay a recorded CSV through calibration and the estimator")
@@ -302,3 +310,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # `gatewayd config-doc | head`: not an error; keep the exit flush quiet
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
+    except OSError as exc:  # a file a command could not read or write: one line naming it, no traceback
+        _err(f"gatewayd {args.command}: {os_problem(exc)}")
+        return EXIT_USAGE
+
+
+def os_problem(exc: OSError) -> str:
+    """``PATH: problem`` for an OSError (not Python's ``[Errno 2] ...: 'PATH'``)."""
+    what = exc.strerror or str(exc)
+    if exc.filename is None:
+        return what
+    return f"{exc.filename}: {what}" + (f" -> {exc.filename2}" if exc.filename2 is not None else "")

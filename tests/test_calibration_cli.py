@@ -58,7 +58,7 @@ def test_fixture_tumble_step_by_step_then_show_export_import_reset(
     bad = json.loads(exported.read_text())
     bad["accel"]["bias_g"][0] += 0.001
     (tmp_path / "bad.json").write_text(json.dumps(bad))
-    assert main(["calibrate", "--config", cfg, "import", str(tmp_path / "bad.json")]) == 1
+    assert main(["calibrate", "--config", cfg, "import", str(tmp_path / "bad.json")]) == 2  # bad input
     assert "checksum" in capsys.readouterr().err
     assert main(["calibrate", "--config", cfg, "import", str(exported)]) == 0
     assert main(["calibrate", "--config", cfg, "show"]) == 0

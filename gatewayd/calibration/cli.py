@@ -42,21 +42,28 @@ STILL_STD_G = 0.002  # a step is taken once every axis' standard deviation over 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="config file (default as for `run`)")
+    # `calibrate show --config F` as well as `calibrate --config F show`: every action takes it too;
+    # SUPPRESS keeps an action's absent --config from overwriting the one given before the action
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                        help="config file (default as for `run`)")
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    sub.add_parser("show", help="print the stored calibration")
-    sub.add_parser("reset", help="delete the stored calibration")
-    p = sub.add_parser("export", help="write the stored calibration to FILE (- = stdout)")
+    sub.add_parser("show", parents=[common], help="print the stored calibration")
+    sub.add_parser("reset", parents=[common], help="delete the stored calibration")
+    p = sub.add_parser("export", parents=[common], help="write the stored calibration to FILE (- = stdout)")
     p.add_argument("file")
-    p = sub.add_parser("import", help="check FILE and store it as this sensor's calibration")
+    p = sub.add_parser("import", parents=[common],
+                       help="check FILE and store it as this sensor's calibration")
     p.add_argument("file")
-    p = sub.add_parser("tumble", help="multi-position factory calibration")
+    p = sub.add_parser("tumble", parents=[common], help="multi-position factory calibration")
     p.add_argument("--position", metavar="NAME", help="record only this position (fixture mode)")
     p.add_argument("--script", metavar="FILE", help="positions to record in order, one per line (- = stdin)")
     p.add_argument("--dwell", type=float, default=4.0, help="seconds averaged per position (default 4)")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for stillness per step")
     p.add_argument("--emulate-pose", metavar="NAME", help="emulator only: put the part in this pose instead")
     p.add_argument("--restart", action="store_true", help="forget a half-done fixture session first")
-    p = sub.add_parser("temperature", help="factory temperature run: record points, then fit (chamber)")
+    p = sub.add_parser("temperature", parents=[common],
+                       help="factory temperature run: record points, then fit (chamber)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--point", action="store_true", help="record the still reading at the current temperature")
     g.add_argument("--fit", action="store_true", help="fit the recorded points and store the coefficients")
@@ -97,7 +104,22 @@ def main(args: argparse.Namespace) -> int:
                 Path(args.file).write_text(text, encoding="utf-8")
             return EXIT_OK
         if args.action == "import":
-            rec = store.loads(Path(args.file).read_text(encoding="utf-8"), args.file)
+            source = Path(args.file)
+            if source.is_dir():
+                print(f"calibrate import: {source}: is a directory (expected a calibration JSON file, "
+                      "as `calibrate export` writes)", file=sys.stderr)
+                return EXIT_USAGE
+            try:
+                text = source.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                why = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+                print(f"calibrate import: {source}: cannot read: {why}", file=sys.stderr)
+                return EXIT_USAGE
+            try:
+                rec = store.loads(text, args.file)
+            except store.StoreError as exc:  # the user's file is bad input: exit 2 as for a bad config
+                print(str(exc), file=sys.stderr)
+                return EXIT_USAGE
             path = store.save(state, rec)
             print(f"imported {args.file}: {rec.method}, quality {rec.quality}, for {rec.sensor} -> {path}")
             return EXIT_OK
@@ -109,9 +131,19 @@ def main(args: argparse.Namespace) -> int:
         print(str(exc), file=sys.stderr)
         return EXIT_FAILURE
     except OSError as exc:
-        print(f"calibrate {args.action}: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
+        print(f"calibrate {args.action}: {os_problem(exc, state)}", file=sys.stderr)
+        return EXIT_USAGE
     return EXIT_USAGE
+
+
+def os_problem(exc: OSError, state_dir: str) -> str:
+    """One line naming the path and the problem (not a bare ``[Errno 13]``), and what to do about it."""
+    where = exc.filename if exc.filename is not None else state_dir
+    line = f"{where}: {exc.strerror or exc}"
+    if isinstance(exc, PermissionError):
+        line += (f" (gateway.state_dir = {state_dir} belongs to the service user: run as that user, "
+                 "or give a config whose gateway.state_dir you may use)")
+    return line
 
 
 class _Sensor:
