@@ -4,14 +4,15 @@ One command (peers from benchmarks/requirements-fusion.txt; this script installs
 
     pip install -r benchmarks/requirements-fusion.txt
     nice -n 10 python benchmarks/fusion.py            # all BROAD trials + emulator scenarios
-    python benchmarks/fusion.py --trials 15 24 --no-emulator
+    python benchmarks/fusion.py --trials 15 24 --no-emulator --no-cv
 
 Inclination error per sample = angle between the estimated and the true up vector (benchmarks/broad.py).
 BROAD: 21 trials in ../shared/data/imu/broad, evaluated in the movement phase (BROAD's rule). Emulator:
 ISM330DHCX physics with a seeded "typical" error model (gatewayd.emulator.physics) on vehicle, 50 Hz
 vibration, shocks and a solar tracker with wind bumps, evaluated after a 10 s start-up.
-Prints per trial and per group RMSE / p95 / max and µs per sample; writes docs/fusion.json and
-docs/fusion.png.
+Prints per trial and per group RMSE / p95 / max and µs per sample, then the cross-validated BROAD table
+(leave-one-group-out, benchmarks/fusion_cv.py: constants chosen on the other motion groups) beside the
+in-sample one; writes docs/fusion.json, docs/fusion_cv.json and docs/fusion.png.
 """
 
 from __future__ import annotations
@@ -176,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", nargs="*", default=[], help="BROAD trial numbers (default: all)")
     ap.add_argument("--no-emulator", action="store_true")
+    ap.add_argument("--no-cv", action="store_true", help="skip the cross-validated table")
     ap.add_argument("--filters", nargs="*", default=list(FILTERS), choices=list(FILTERS))
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
     args = ap.parse_args(argv)
@@ -237,7 +239,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{g:40s} " + " ".join(cells))
 
     args.out.mkdir(parents=True, exist_ok=True)
-    doc = {"filters": names, "settings": {k: getattr(DynamicTiltSettings(), k)
+    cv_res = None
+    n_broad = sum(c.group.startswith("BROAD") for c in cases)
+    if not args.no_cv and "vqf" in names and n_broad == len(trial_paths()) > 0:
+        cv_res = _cross_validated(summary, names, args.out)
+    doc = {"cross_validated": cv_res, "filters": names, "settings": {k: getattr(DynamicTiltSettings(), k)
                                          for k in DynamicTiltSettings.__dataclass_fields__},
            "cases": results, "groups": summary,
            "groups_broad": {g: list(v) for g, v in GROUPS.items()}}
@@ -245,6 +251,28 @@ def main(argv: list[str] | None = None) -> int:
     _plot(summary, names, args.out / "fusion.png")
     print(f"\nwrote {args.out / 'fusion.json'} and {args.out / 'fusion.png'}")
     return 0
+
+
+def _cross_validated(summary: dict[str, dict[str, dict[str, float]]], names: list[str], out: Path) -> dict:
+    """Leave-one-group-out table (benchmarks/fusion_cv.py, cached per trial) beside the in-sample one."""
+    from benchmarks import fusion_cv
+
+    trials = fusion_cv.load_trials()
+    cache = fusion_cv.RmseCache()
+    cands = fusion_cv.candidates()
+    print(f"\ncross-validation: {len(cands)} candidates x {len(trials)} trials (cached in {cache.path})")
+    table = fusion_cv.rmse_table(trials, cands, cache, verbose=False)
+    res = fusion_cv.cross_validate([t.name for t in trials], cands, table, fusion_cv.vqf_rmse(trials, cache))
+    fusion_cv.print_report(res)
+    ins = summary["BROAD all"]
+    print(f"\n{'BROAD, 21 trials':34s} {'in-sample mean/worst':>22s} {'cross-validated mean/worst':>28s}")
+    for n in names:
+        cv = res["cv"] if n == "gatewayd" else None
+        cvs = f"{cv['mean']:.3f} / {cv['worst']:.2f}" if cv else (
+            f"{ins[n]['mean_rmse']:.3f} / {ins[n]['worst_rmse']:.2f} (not tuned)" if n == "vqf" else "-")
+        print(f"{n:34s} {ins[n]['mean_rmse']:12.3f} / {ins[n]['worst_rmse']:5.2f} {cvs:>28s}")
+    (out / "fusion_cv.json").write_text(json.dumps(res, indent=1))
+    return res
 
 
 def _plot(summary: dict[str, dict[str, dict[str, float]]], names: list[str], path: Path) -> None:

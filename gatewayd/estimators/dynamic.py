@@ -114,6 +114,7 @@ class DynamicTilt:
         self._w_fast = 0.0
         self._vel = [0.0, 0.0]  # horizontal velocity from the earth-frame linear acceleration, m/s (leaky)
         self._v2 = 0.0  # smoothed horizontal velocity power, (m/s)^2
+        self._g_prev: tuple[float, float, float] | None = None  # previous raw rate, rad/s (gyro_delay_s)
         pb = (s.gyro_bias_init_dps * D2R) ** 2
         pt = (s.init_tilt_deg * D2R) ** 2
         self._P = [[0.0] * 5 for _ in range(5)]
@@ -241,6 +242,8 @@ class DynamicTilt:
         fl = self._flags_now
         err = self._err_deg
         was_sat = self._was_sat
+        kd = s.gyro_delay_s / self._ts  # rate extrapolation over the gyro's delay, in sample periods
+        px, py, pz = self._g_prev if self._g_prev is not None else (gx_l[0], gy_l[0], gz_l[0])
 
         for i in range(n):
             ax = ax_l[i]
@@ -278,9 +281,17 @@ class DynamicTilt:
                 # The true rate is beyond full scale by an unknown amount: up to half of full scale.
                 self._pending_sat_rad += 0.5 * self._gyro_sat * D2R * d
             # --- gyro strapdown: q <- q (x) exp((w - b) dt / 2)
-            hx = (gx_l[i] - bx) * d * 0.5
-            hy = (gy_l[i] - by) * d * 0.5
-            hz = (gz_l[i] - bz) * d * 0.5
+            # the gyro reports the rate of ~gyro_delay_s ago: extrapolate it to the sample instant (the
+            # integral telescopes, so only the latest difference enters the attitude, not a noise sum)
+            rx = gx_l[i]
+            ry = gy_l[i]
+            rz = gz_l[i]
+            if d == 0.0:
+                px, py, pz = rx, ry, rz
+            hx = (rx + kd * (rx - px) - bx) * d * 0.5
+            hy = (ry + kd * (ry - py) - by) * d * 0.5
+            hz = (rz + kd * (rz - pz) - bz) * d * 0.5
+            px, py, pz = rx, ry, rz
             h2 = hx * hx + hy * hy + hz * hz
             c = 1.0 - 0.5 * h2
             sn = 1.0 - h2 / 6.0
@@ -372,6 +383,7 @@ class DynamicTilt:
                      s_sh, s_dm]
         self._blk_n = bn
         self._was_sat = was_sat
+        self._g_prev = (px, py, pz)
         self._t_prev = float(t[-1])
         self._count += n
         out = np.asarray(rec, dtype=float).reshape(n, 9)

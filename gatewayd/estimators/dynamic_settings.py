@@ -23,7 +23,7 @@ class DynamicTiltSettings:
             "inertial) earth frame before it corrects the tilt. Longer rejects sustained linear "
             "acceleration (vehicles, shaking) better but lets gyro errors live longer.")
     accel_lowpass_fast_s: float = setting(
-        1.5, unit="s", min=0.05, max=60.0,
+        1.2, unit="s", min=0.05, max=60.0,
         doc="Time constant of the second, faster earth-frame low-pass, preferred while rotation "
             "dominates over external acceleration (gyro scale errors then matter more than leakage).")
     blend_ratio: float = setting(
@@ -34,7 +34,7 @@ class DynamicTiltSettings:
         6.0, unit="1", min=0.5, max=20.0,
         doc="Exponent of the blend around the crossover (larger = closer to a hard switch).")
     blend_gyro_error: float = setting(
-        0.0, unit="1", min=0.0, max=0.5,
+        0.002, unit="1", min=0.0, max=0.5,
         doc="Relative gyro error (scale + cross-axis) behind the physical fast/slow blend: each low-pass "
             "gets the variance (e w tau)^2 + (v / (g tau))^2 (frame lag from gyro errors at rate w, leaked "
             "velocity change at horizontal speed v) and they are blended by inverse variance. "
@@ -60,7 +60,7 @@ class DynamicTiltSettings:
         doc="The direct path is used only while its innovation is below this (or 3 predicted sigmas, "
             "whichever is larger): horizontal external acceleration beyond it is rejected.")
     accel_fast_rate_dps: float = setting(
-        4.0, unit="dps", min=0.01, max=5000.0,
+        3.0, unit="dps", min=0.01, max=5000.0,
         doc="Rotation rate at which the direct path's noise variance doubles (it grows with rate^2): "
             "fast motion brings linear acceleration that correlates with the motion.")
     accel_fast_shock_g: float = setting(
@@ -98,6 +98,11 @@ class DynamicTiltSettings:
         0.01, unit="1", min=0.0, max=0.5,
         doc="Relative gyro scale and cross-axis error; makes the tilt uncertainty grow with the rotation "
             "rate, so that the accelerometer corrects faster after fast rotations.")
+    gyro_delay_s: float = setting(
+        0.002, unit="s", min=0.0, max=0.05,
+        doc="How much the gyro's rate lags the sample timestamps (digital filter group delay relative to "
+            "the accelerometer and the timestamps); compensated by extrapolating the rate over it. An "
+            "uncompensated lag d leaves an attitude error of rate x d (1.75 deg at 1000 dps and 1.75 ms).")
     gyro_bias_walk_dps: float = setting(
         0.003, unit="dps/sqrt(s)", min=0.0, max=10.0,
         doc="Gyro bias random walk (temperature drift); how fast the bias estimate may move in motion.")

@@ -1,0 +1,288 @@
+"""Leave-one-group-out cross-validation of DynamicTilt's fitted constants on the BROAD trials.
+
+Why: defaults chosen on the trials they are reported on are optimistic (issue 19: 0.713 in-sample,
+worse than VQF on unseen trials). Here every fitted constant is chosen on the *training* motion groups
+only and the filter is scored on the left-out group, for every group in turn:
+
+    nice -n 10 python benchmarks/fusion_cv.py          # grid x 21 trials (cached), folds, docs/fusion_cv.json
+
+Protocol:
+- Folds = BROAD motion groups present in ../shared/data/imu/broad: rotation (01-09), translation (10-18),
+  tapping (24), vibration (26), magnet (28-36, 6D: only motion). BROAD's "combined" group (19-22) is not
+  among the 21 trials here, so it has no fold.
+- Candidates = the product of `GRID` (coarse, a few values per fitted constant, everything else at its
+  default or derived from the sensor data file / physics). Each (candidate, trial) RMSE is computed
+  once and cached (keyed by the filter's source and the settings), so the folds cost nothing extra.
+- Per fold: the candidate with the lowest mean per-trial RMSE over the training trials is chosen and
+  the left-out trials are scored with it. Every trial is left out exactly once, so the CV table has
+  one honest RMSE per trial: its mean and worst trial are the headline.
+- Defaults = the candidate chosen by the folds holding the most trials (ties: lower mean rank across
+  folds). VQF is not tuned (package defaults), so its CV number is its plain number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import sys
+import time
+from dataclasses import fields, replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.broad import (  # noqa: E402
+    Trial,
+    error_stats,
+    inclination_error_deg,
+    load_trial,
+    trial_paths,
+    up_from_quat,
+)
+from gatewayd.estimators.dynamic import DynamicTilt  # noqa: E402
+from gatewayd.estimators.dynamic_settings import DynamicTiltSettings  # noqa: E402
+from gatewayd.sensors.base import SampleBatch, SensorInfo  # noqa: E402
+
+#: The issue's motion groups as folds (trial numbers); "combined" (19-22) is absent from the 21 trials.
+FOLDS: dict[str, tuple[int, ...]] = {
+    "rotation": (1, 2, 4, 5, 6, 8, 9),
+    "translation": (10, 11, 14, 15, 18),
+    "tapping": (24,),
+    "vibration": (26,),
+    "magnet": (28, 29, 31, 32, 33, 35, 36),
+}
+
+#: The fitted constants and their candidate values (the rest come from defaults, data file, physics).
+GRID: dict[str, tuple[float, ...]] = {
+    "blend_gyro_error": (0.0015, 0.002, 0.003),
+    "gyro_delay_s": (0.001, 0.002, 0.003),
+}
+#: Held fixed in every candidate unless it says otherwise: the values the folds chose unanimously (rate)
+#: or 4 of 5 (fast low-pass) in a first cross-validation over (blend_gyro_error, accel_lowpass_fast_s
+#: {1.2, 1.5}, accel_fast_rate_dps {3, 4}) without delay compensation (docs/fusion.md).
+BASE: dict[str, float] = {"accel_lowpass_fast_s": 1.2, "accel_fast_rate_dps": 3.0}
+#: Extra candidates beyond the product of GRID (other fitted constants varied around the grid's centre).
+EXTRA: tuple[dict[str, float], ...] = (
+    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.002, "accel_lowpass_fast_s": 1.5},
+    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.002, "accel_fast_rate_dps": 4.0},
+    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.0},
+)
+
+
+CACHE = Path.home() / ".cache" / "gatewayd" / "fusion_cv.json"
+
+
+def broad_info(fs: float) -> SensorInfo:
+    """BROAD replayed as the product's 6-axis chip (ISM330DHCX, +-16 g / +-4000 dps), as in issue 19."""
+    return SensorInfo(chip="ism330dhcx", bus="benchmark", address=0x6B, accel_axes=3, has_gyro=True,
+                      odr_hz=fs, accel_full_scale_g=16.0, accel_sensitivity_g_per_lsb=0.488e-3,
+                      gyro_full_scale_dps=4000.0, gyro_sensitivity_dps_per_lsb=0.14)
+
+
+def trial_number(name: str) -> int:
+    return int(name.split("_", 1)[0])
+
+
+def fold_of(name: str) -> str:
+    n = trial_number(name)
+    for fold, nums in FOLDS.items():
+        if n in nums:
+            return fold
+    raise KeyError(f"trial {name} is in no fold of FOLDS")
+
+
+def run_ours_up(tr: Trial, settings: DynamicTiltSettings, step: int = 4096) -> np.ndarray:
+    """Up vectors of DynamicTilt on a trial (batch size does not change the result)."""
+    f = DynamicTilt(settings, broad_info(tr.fs))
+    return np.concatenate([
+        f.update(SampleBatch(t=tr.t[i:i + step], accel_g=tr.accel_g[i:i + step],
+                             gyro_dps=tr.gyro_dps[i:i + step])).up for i in range(0, len(tr.t), step)])
+
+
+def run_vqf_up(tr: Trial) -> np.ndarray:
+    from vqf import VQF
+    out = VQF(1.0 / tr.fs).updateBatch(np.ascontiguousarray(np.radians(tr.gyro_dps)),
+                                       np.ascontiguousarray(tr.accel_g * 9.81))
+    return up_from_quat(out["quat6D"])
+
+
+def code_key() -> str:
+    """Hash of the filter's source: a cached RMSE is reused only for the same code."""
+    h = hashlib.sha1()
+    for p in ("gatewayd/estimators/dynamic.py", "gatewayd/estimators/dynamic_settings.py"):
+        h.update((ROOT / p).read_bytes())
+    return h.hexdigest()[:12]
+
+
+def settings_key(s: DynamicTiltSettings) -> str:
+    return json.dumps({f.name: getattr(s, f.name) for f in fields(s)}, sort_keys=True)
+
+
+def candidates(grid: dict[str, tuple[float, ...]] = GRID,
+               extra: tuple[dict[str, float], ...] = EXTRA) -> list[dict[str, float]]:
+    keys = list(grid)
+    out = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*(grid[k] for k in keys))]
+    return [{**BASE, **c} for c in out + [dict(e) for e in extra]]
+
+
+class RmseCache:
+    """Per-(code, settings, trial) RMSE, on disk so that re-runs and benchmarks/fusion.py reuse it."""
+
+    def __init__(self, path: Path = CACHE) -> None:
+        self.path = path
+        self.data: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+        self.code = code_key()
+
+    def get(self, who: str, key: str, trial: str) -> float | None:
+        return self.data.get(f"{self.code if who == 'ours' else who}|{key}|{trial}")
+
+    def put(self, who: str, key: str, trial: str, rmse: float) -> None:
+        self.data[f"{self.code if who == 'ours' else who}|{key}|{trial}"] = rmse
+
+    def save(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data))
+        tmp.replace(self.path)
+
+
+def rmse_table(trials: list[Trial], cands: list[dict[str, float]], cache: RmseCache,
+               base: DynamicTiltSettings | None = None, verbose: bool = True) -> np.ndarray:
+    """RMSE [candidate, trial] of DynamicTilt (computed once, cached)."""
+    base = base or DynamicTiltSettings()
+    table = np.empty((len(cands), len(trials)))
+    for ci, cand in enumerate(cands):
+        s = replace(base, **cand)
+        key = settings_key(s)
+        t0 = time.perf_counter()
+        fresh = 0
+        for ti, tr in enumerate(trials):
+            v = cache.get("ours", key, tr.name)
+            if v is None:
+                v = error_stats(inclination_error_deg(run_ours_up(tr, s), tr.up_ref), tr.mask)["rmse"]
+                cache.put("ours", key, tr.name, v)
+                fresh += 1
+            table[ci, ti] = v
+        if fresh:
+            cache.save()
+        if verbose:
+            print(f"  candidate {ci + 1:2d}/{len(cands)} {cand}: mean {table[ci].mean():.4f} "
+                  f"({fresh} trials run, {time.perf_counter() - t0:.0f} s)", flush=True)
+    return table
+
+
+def vqf_rmse(trials: list[Trial], cache: RmseCache) -> np.ndarray:
+    out = np.empty(len(trials))
+    for ti, tr in enumerate(trials):
+        v = cache.get("vqf-2.1.2-defaults", "", tr.name)
+        if v is None:
+            v = error_stats(inclination_error_deg(run_vqf_up(tr), tr.up_ref), tr.mask)["rmse"]
+            cache.put("vqf-2.1.2-defaults", "", tr.name, v)
+        out[ti] = v
+    cache.save()
+    return out
+
+
+def cross_validate(names: list[str], cands: list[dict[str, float]], table: np.ndarray,
+                   vqf: np.ndarray) -> dict:
+    """Leave-one-group-out: choose on the training groups, score the left-out group."""
+    folds = [f for f in FOLDS if any(fold_of(n) == f for n in names)]
+    member = np.array([fold_of(n) for n in names])
+    cv = np.full(len(names), np.nan)
+    per_fold = {}
+    ranks = np.zeros(len(cands))
+    votes = np.zeros(len(cands))
+    for fold in folds:
+        test = member == fold
+        train_mean = table[:, ~test].mean(axis=1)
+        best = int(np.argmin(train_mean))
+        cv[test] = table[best, test]
+        ranks += np.argsort(np.argsort(train_mean))
+        votes[best] += test.sum()
+        per_fold[fold] = {
+            "trials": [n for n, t in zip(names, test, strict=True) if t],
+            "chosen": cands[best], "train_mean": float(train_mean[best]),
+            "test_rmse": [float(v) for v in table[best, test]],
+            "test_mean": float(table[best, test].mean()), "test_worst": float(table[best, test].max()),
+            "vqf_test_mean": float(vqf[test].mean()), "vqf_test_worst": float(vqf[test].max()),
+        }
+    order = sorted(range(len(cands)), key=lambda i: (-votes[i], ranks[i]))
+    default = order[0]
+    keys = sorted({k for c in cands for k in c})
+    spread = {k: sorted({f["chosen"].get(k, getattr(DynamicTiltSettings(), k)) for f in per_fold.values()})
+              for k in keys}
+    return {
+        "folds": per_fold,
+        "cv": {"mean": float(np.nanmean(cv)), "worst": float(np.nanmax(cv)),
+               "per_trial": dict(zip(names, map(float, cv), strict=True))},
+        "default": cands[default],
+        "in_sample_of_default": {"mean": float(table[default].mean()), "worst": float(table[default].max()),
+                                 "per_trial": dict(zip(names, map(float, table[default]), strict=True))},
+        "best_in_sample": {"candidate": cands[int(np.argmin(table.mean(axis=1)))],
+                           "mean": float(table.mean(axis=1).min())},
+        "chosen_values_across_folds": spread,
+        "vqf": {"mean": float(vqf.mean()), "worst": float(vqf.max()),
+                "per_trial": dict(zip(names, map(float, vqf), strict=True))},
+    }
+
+
+def print_report(res: dict) -> None:
+    print("\nleave-one-group-out (chosen on the other groups, scored on this one): mean (worst) RMSE deg")
+    print(f"{'fold':12s} {'n':>2s} {'gatewayd CV':>14s} {'VQF':>14s}  chosen")
+    for fold, r in res["folds"].items():
+        print(f"{fold:12s} {len(r['trials']):2d} {r['test_mean']:6.3f} ({r['test_worst']:5.2f}) "
+              f"{r['vqf_test_mean']:6.3f} ({r['vqf_test_worst']:5.2f})  {r['chosen']}")
+    cv, v, ins = res["cv"], res["vqf"], res["in_sample_of_default"]
+    print(f"\n{'BROAD 21 trials':34s} {'mean per-trial RMSE':>20s} {'worst trial':>12s}")
+    print(f"{'gatewayd, cross-validated':34s} {cv['mean']:20.3f} {cv['worst']:12.2f}")
+    print(f"{'gatewayd, in-sample (defaults)':34s} {ins['mean']:20.3f} {ins['worst']:12.2f}")
+    print(f"{'VQF 6D defaults (not tuned)':34s} {v['mean']:20.3f} {v['worst']:12.2f}")
+    ok_mean = cv["mean"] <= 0.95 * v["mean"]
+    ok_worst = cv["worst"] < v["worst"]
+    print(f"targets: CV mean <= 0.95 x VQF ({0.95 * v['mean']:.3f}): {'met' if ok_mean else 'NOT met'}; "
+          f"CV worst < VQF worst ({v['worst']:.2f}): {'met' if ok_worst else 'NOT met'}")
+    print(f"defaults (won across folds): {res['default']}")
+
+
+def load_trials() -> list[Trial]:
+    return [load_trial(p) for p in trial_paths()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "fusion_cv.json")
+    ap.add_argument("--cache", type=Path, default=CACHE)
+    args = ap.parse_args(argv)
+    trials = load_trials()
+    if not trials:
+        print("no BROAD trials found (expected <repo>/../shared/data/imu/broad or $GATEWAYD_BROAD_DIR)",
+              file=sys.stderr)
+        return 2
+    try:
+        import vqf  # noqa: F401
+    except ImportError:
+        print(f"missing vqf: pip install -r {ROOT / 'benchmarks/requirements-fusion.txt'}", file=sys.stderr)
+        return 2
+    cache = RmseCache(args.cache)
+    cands = candidates()
+    print(f"{len(cands)} candidates x {len(trials)} trials (cache {args.cache})")
+    table = rmse_table(trials, cands, cache)
+    names = [t.name for t in trials]
+    res = cross_validate(names, cands, table, vqf_rmse(trials, cache))
+    res["grid"] = {k: list(v) for k, v in GRID.items()}
+    res["extra"] = [dict(e) for e in EXTRA]
+    res["candidates"] = cands
+    res["table"] = {n: [float(x) for x in table[:, i]] for i, n in enumerate(names)}
+    print_report(res)
+    args.out.write_text(json.dumps(res, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
