@@ -1,154 +1,139 @@
-"""Calibration benchmark: tilt error before and after each method, on the emulator (one command).
+"""Calibration benchmark over a drawn population of devices (issue 15): median, 95th percentile, worst.
 
-    python benchmarks/calibration.py
+    python benchmarks/calibration.py [--devices N]
 
-IIS2ICLX with the issue's pinned AN5551 Table 2 errors (+8/-8 mg, +2/-2 %, 1 % cross-axis, 0.02 mg/degC)
-stepped round the circle (5 deg steps, 1 s means): uncalibrated, 4-point tumble, runtime from a
-1 deg/s turn, tumble + temperature compensation over a -40..105 degC sweep, and tempcos learnt at
-run time. ISM330DHCX typical device: 6-position and runtime ellipsoid over 24 random orientations
-(the ellipsoid also with its unobservable frame rotation removed). Prints a table, writes
-benchmarks/results/calibration.json and docs/calibration-error.png (error against angle).
+IIS2ICLX devices ``ErrorModel.typical("iis2iclx", seed)`` for N seeds (default 100): every AN5551
+Table 2 / §4 term drawn per device from gatewayd/data/sensors/iis2iclx.toml. Each procedure runs through
+the register-level emulator and the real driver (tests/calibration_population.py): the 4-point
+tumble at 25 degC, AN5551's 2-point temperature run at -40 and 105 degC in one pose and in two poses,
+the 2-axis runtime fit over a stepped turn (and with a zero-set at 0 deg). The error of each device is
+measured independently of the estimate: its model's reading at every 5 deg of a full turn at -40, 25
+and 105 degC through the stage's correction, worst |eq. 3 error|. Terms: the tumble and temperature
+rows again with one term removed from every device, to show its share. Prints the table, writes
+benchmarks/results/calibration.json and docs/calibration-error.png (the distributions).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))
 
 import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
-import calibration_cases as cases  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
-from calibration_rig import rig, tumble  # noqa: E402
 
-from gatewayd.calibration.stage import CalibrationSettings, CalibrationStage  # noqa: E402
-from gatewayd.calibration.store import AccelCalibration  # noqa: E402
-from gatewayd.calibration.temperature import TemperatureCalibration  # noqa: E402
-from gatewayd.emulator.scenarios import FixedPose, PlaneRotation  # noqa: E402
-from gatewayd.emulator.temperature import PiecewiseTemperature, TemperatureSweep  # noqa: E402
+from gatewayd.calibration.runtime2d import (  # noqa: E402
+    cross_axis_max,
+    unobservable_rotation_bound_deg,
+    unobservable_rotation_typical_deg,
+)
+from gatewayd.emulator.errors import SPECS  # noqa: E402
+from tests import calibration_population as pop  # noqa: E402
+
+BOUNDS = {  # issue 15: at the 95th percentile, or on every device (runtime: the stated bound)
+    "tumble, 25 degC": ("p95", 0.02),
+    "tumble + 2-pose temp. fit, -40..105 degC": ("p95", 0.05),
+}
 
 
 def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--devices", type=int, default=100)
+    ap.add_argument("--first-seed", type=int, default=1000)
+    args = ap.parse_args()
     t_start = time.perf_counter()
-    rows: list[dict[str, object]] = []
-    curves: dict[str, np.ndarray] = {}
-    angles = np.arange(0.0, 360.0, cases.STEP_DEG)
+    seeds = range(args.first_seed, args.first_seed + args.devices)
+    runtime_bound = unobservable_rotation_bound_deg(cross_axis_max(pop.CHIP))
+    runtime_typical = unobservable_rotation_typical_deg(SPECS[pop.CHIP]["accel.cross_axis"].value)
+    cols: dict[str, list[float]] = {}
+    worse: list[int] = []
 
-    def add(name: str, errs: np.ndarray, bound: float | None, curve: bool = True) -> None:
-        rows.append(
-            {
-                "case": name,
-                "max_error_deg": float(np.max(np.abs(errs))),
-                "rms_error_deg": float(np.sqrt(np.mean(errs**2))),
-                "bound_deg": bound,
-            }
-        )
-        if curve:
-            curves[name] = errs
+    def put(name: str, v: float) -> None:
+        cols.setdefault(name, []).append(v)
 
-    pred = cases.predicted_max_error_deg()
-    add("IIS2ICLX uncalibrated", cases.circle_errors(None), pred * 1.1)
-    tb, r = tumble(cases.MODEL_2AXIS)
-    r.close()
-    fit, _ = tb.fit()
-    base = {"bias_g": tuple(fit.bias_g), "matrix": tuple(map(tuple, fit.matrix))}
-    add("IIS2ICLX 4-point tumble", cases.circle_errors(cases.stage_for(AccelCalibration(**base))), 0.02)
-    st = cases.runtime_stage()
-    st.start_runtime()
-    rr = rig(PlaneRotation(rate_dps=1.0), cases.MODEL_2AXIS, seed=5)
-    for b in rr.read(360.0):
-        st.update(b)
-    st.stop_runtime()
-    add("IIS2ICLX runtime (1 deg/s turn)", cases.circle_errors(st), 0.05)
-    sweep = TemperatureSweep(period_s=144.0)
-    add(
-        "IIS2ICLX tumble, -40..105 degC, no temp. comp.",
-        cases.circle_errors(cases.stage_for(AccelCalibration(**base)), sweep),
-        None,
-    )
-    tc = TemperatureCalibration()
-    for temp in (-40.0, 105.0):
-        from calibration_rig import concat
-
-        rr = rig(FixedPose(0.0, 90.0).with_temperature(temp), cases.MODEL_2AXIS, seed=9,
-                 temperature_batch_hz=12.5)
-        _, a, _ = concat(rr.read(10.0))
-        tc.add(temp, a.mean(axis=0))
-    kb, _ = tc.fit()
-    add(
-        "IIS2ICLX tumble + 2-point temp. comp., -40..105 degC",
-        cases.circle_errors(cases.stage_for(AccelCalibration(**base, bias_tempco_g_per_c=tuple(kb))), sweep),
-        0.05,
-    )
-    st = cases.runtime_stage(collection_s=1200.0)
-    st.start_runtime()
-    plateaus = PiecewiseTemperature((0.0, 360.0, 370.0, 720.0, 730.0), (-20.0, -20.0, 25.0, 25.0, 70.0))
-    rr = rig(PlaneRotation(rate_dps=1.0).with_temperature(plateaus), cases.MODEL_2AXIS, seed=5,
-             temperature_batch_hz=12.5)
-    for b in rr.read(3 * 360.0):
-        st.update(b)
-    st.stop_runtime()
-    add("IIS2ICLX runtime, tempcos learnt (3 turns), -40..105 degC", cases.circle_errors(st, sweep), 0.05)
-    tb3, r3 = tumble(cases.MODEL_3AXIS)
-    r3.close()
-    f3, _ = tb3.fit()
-    s3 = CalibrationStage(
-        CalibrationSettings(accel_bias_g=tuple(f3.bias_g), accel_matrix=tuple(map(tuple, f3.matrix)))
-    )
-    add("ISM330DHCX uncalibrated, 24 random poses", cases.random_pose_errors(None), None, curve=False)
-    add("ISM330DHCX 6-position, 24 random poses", cases.random_pose_errors(s3), 0.05, curve=False)
-    s3r, _ = cases.runtime_run(24)
-    add("ISM330DHCX runtime ellipsoid, 24 random poses", cases.random_pose_errors(s3r), None, curve=False)
-    meas, true = cases.random_pose_ups(s3r)
-    q = cases.best_rotation(meas, true)
-    cos = np.sum((meas @ q.T) * true, 1) / np.linalg.norm(meas, axis=1)
-    add("ISM330DHCX runtime ellipsoid, frame rotation removed", np.degrees(np.arccos(np.minimum(1.0, cos))),
-        0.05, curve=False)
-
-    print(f"{'case':<56} {'max deg':>9} {'rms deg':>9} {'bound':>8}")
-    for row in rows:
-        b = row["bound_deg"]
-        print(
-            f"{row['case']:<56} {row['max_error_deg']:>9.4f} {row['rms_error_deg']:>9.4f} "
-            f"{'' if b is None else f'{b:.3f}':>8}"
-        )
+    for seed in seeds:
+        m = pop.device(seed)
+        base = pop.tumble_calibration(m, "driver", seed)
+        try:  # one pose: refused (its slopes mix offset and sensitivity drift)
+            one = pop.temperature_fit(m, ["0"], "driver", seed)
+        except ValueError:
+            one = None
+        two = pop.temperature_fit(m, ["0", "90"], "driver", seed)
+        tumbled = pop.stage_for(base)
+        put("uncalibrated", pop.worst_error_deg(m, None))
+        put("tumble, 25 degC", pop.worst_error_deg(m, tumbled, [25.0]))
+        unc = pop.worst_error_deg(m, tumbled)
+        c1 = unc if one is None else pop.worst_error_deg(m, pop.stage_for(pop.with_tempcos(base, one)))
+        put("tumble, -40..105 degC, no temp. comp.", unc)
+        put("tumble + 1-pose temp. fit (refused), -40..105 degC", c1)
+        c2 = pop.worst_error_deg(m, pop.stage_for(pop.with_tempcos(base, two)))
+        put("tumble + 2-pose temp. fit, -40..105 degC", c2)
+        if max(c1, c2) > unc + 2e-4:  # no compensation may make a device worse (2e-4: the means' noise)
+            worse.append(seed)
+        put("tumble at 25 degC, end of life (age 1)", pop.worst_error_deg(pop.device(seed, accel_age=1.0),
+                                                                         tumbled, [25.0]))
+        # terms: the same procedure on the device without one term
+        m_nl = pop.device(seed, accel_nonlinearity=0.0)
+        put("  term: tumble without nonlinearity", pop.worst_error_deg(
+            m_nl, pop.stage_for(pop.tumble_calibration(m_nl, "driver", seed)), [25.0]))
+        m_st = pop.device(seed, accel_sensitivity_tempco_per_c=0.0)
+        b_st = pop.tumble_calibration(m_st, "driver", seed)
+        put("  term: 2-pose temp. without sensitivity tempco", pop.worst_error_deg(m_st, pop.stage_for(
+            pop.with_tempcos(b_st, pop.temperature_fit(m_st, ["0", "90"], "driver", seed)))))
+        st = pop.runtime_calibration(m, seed)
+        put("runtime 2-axis (stepped turn), 25 degC", pop.worst_error_deg(m, st, [25.0]))
+        put("runtime 2-axis + zero-set at 0 deg, 25 degC",
+            pop.worst_error_deg(m, st, [25.0], zero_at_deg=0.0))
+    rows = []
+    for name, vals in cols.items():
+        s = pop.Stats.of(vals)
+        kind, bound = BOUNDS.get(name, (None, None))
+        if name.startswith("runtime 2-axis (stepped"):
+            kind, bound = "worst", runtime_bound
+        met = None if bound is None else bool(getattr(s, kind) <= bound)
+        rows.append({"case": name, "median_deg": s.median, "p95_deg": s.p95, "worst_deg": s.worst,
+                     "devices": s.n, "bound_deg": bound, "bound_on": kind, "met": met})
+    print(f"IIS2ICLX, {args.devices} devices drawn from the data file (seeds {seeds.start}.."
+          f"{seeds.stop - 1}), driver on the register-level emulator; worst |error| over a full turn "
+          "(x -40/25/105 degC)")
+    print(f"{'procedure / term':<50} {'median':>8} {'95th':>8} {'worst':>8} {'bound':>14}")
+    for r in rows:
+        b = "" if r["bound_deg"] is None else f"{r['bound_on']} <= {r['bound_deg']:.3f}" + (
+            "" if r["met"] else " FAIL")
+        print(f"{r['case']:<50} {r['median_deg']:>8.4f} {r['p95_deg']:>8.4f} {r['worst_deg']:>8.4f} {b:>14}")
+    print(f"runtime 2-axis: frame rotation not observable, {runtime_typical:.3f} deg at 1 sigma of the "
+          f"cross-axis, stated bound {runtime_bound:.3f} deg (atan(max) + allowance); temperature "
+          f"compensation worse than uncompensated on {len(worse)} of {args.devices} devices")
     out = ROOT / "benchmarks" / "results" / "calibration.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {"rows": rows, "predicted_uncalibrated_max_deg": pred, "wall_s": time.perf_counter() - t_start},
-            indent=2,
-        )
-        + "\n"
-    )
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
-    ax1.plot(angles, curves["IIS2ICLX uncalibrated"], label="uncalibrated")
-    ax1.set_ylabel("tilt error, deg")
-    ax1.set_title("IIS2ICLX, AN5551 Table 2 typical errors: tilt error over the circle")
-    ax1.legend()
-    ax1.grid(alpha=0.3)
-    for name, errs in curves.items():
-        if name != "IIS2ICLX uncalibrated":
-            ax2.plot(angles, errs, label=name.replace("IIS2ICLX ", ""))
-    ax2.axhline(0.02, color="k", ls=":", lw=0.8)
-    ax2.axhline(-0.02, color="k", ls=":", lw=0.8)
-    ax2.set_xlabel("angle in the sensing plane, deg")
-    ax2.set_ylabel("tilt error, deg")
-    ax2.legend(fontsize=8)
-    ax2.grid(alpha=0.3)
+    out.write_text(json.dumps({
+        "chip": pop.CHIP, "devices": args.devices, "seeds": [seeds.start, seeds.stop - 1],
+        "rows": rows, "runtime_unobservable_typical_deg": runtime_typical,
+        "runtime_unobservable_bound_deg": runtime_bound, "one_pose_worse_devices": worse,
+        "wall_s": time.perf_counter() - t_start}, indent=2) + "\n")
+    fig, ax = plt.subplots(figsize=(9, 5))
+    names = [r["case"] for r in rows if not r["case"].startswith("uncal")]
+    ax.boxplot([cols[n] for n in names], vert=False, whis=(0, 95))
+    ax.set_yticks(range(1, len(names) + 1), [n.strip() for n in names], fontsize=7)
+    ax.set_xscale("log")
+    ax.axvline(0.02, color="k", ls=":", lw=0.8)
+    ax.axvline(0.05, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("worst tilt error over the turn, deg (box: quartiles, whiskers: min..95th)")
+    ax.set_title(f"IIS2ICLX, {args.devices} drawn devices: error after each procedure")
     fig.tight_layout()
     png = ROOT / "docs" / "calibration-error.png"
     fig.savefig(png, dpi=110)
-    print(f"wrote {out.relative_to(ROOT)} and {png.relative_to(ROOT)}")
-    return 0
+    wall = time.perf_counter() - t_start
+    print(f"wrote {out.relative_to(ROOT)} and {png.relative_to(ROOT)} ({wall:.0f} s)")
+    ok = all(r["met"] in (None, True) for r in rows) and not worse
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -7,8 +7,6 @@ fixture steps the sensor round the circle and each pose is a 1 s mean (AN5551 eq
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -83,8 +81,8 @@ def test_runtime_with_too_little_diversity_is_not_applied() -> None:
 
 def test_temperature_compensation_over_the_full_range() -> None:
     """Tumble at 25 degC, then AN5551's 2-point slope (eq. 11) at -40 and 105 degC; error over a turn in
-    a -40..105 degC sweep. One pose (Y up) fits x's offset drift only (y reads 1 g: its slope mixes
-    offset and sensitivity drift); the same temperatures in a second pose (X up) fit y's too."""
+    a -40..105 degC sweep. One pose (Y up) is refused (y reads 1 g: its slope mixes offset and
+    sensitivity drift; x's "0 g" carries its cross-axis share); a second pose (X up) fits both axes."""
     tb, r = tumble(MODEL)
     r.close()
     fit, _ = tb.fit()
@@ -97,16 +95,14 @@ def test_temperature_compensation_over_the_full_range() -> None:
             _, a, _ = concat(rr.read(10.0))
             tc.add(temp, a.mean(axis=0), pose)
         if pose == "0":
-            one = tc.report()
-    assert one.fitted[:2] == ("offset", "none") and "axis y: not compensated" in one.notes[1]
+            with pytest.raises(ValueError, match="need 2 poses 90 deg apart"):
+                tc.report()
     two = tc.report()
     assert two.fitted[:2] == ("offset+sensitivity", "offset+sensitivity") and two.complete
-    for rep in (one, two):  # 0.02 mg/degC; 10 s means: 7 µg / 145 degC
-        np.testing.assert_allclose(rep.bias_tempco_g_per_c[0], 2e-5, atol=1e-6)
-    np.testing.assert_allclose(two.bias_tempco_g_per_c[:2], (2e-5, -2e-5), atol=1e-6)
+    np.testing.assert_allclose(two.bias_tempco_g_per_c[:2], (2e-5, -2e-5), atol=1e-6)  # 10 s means
     base = dict(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix)))
     stages = {"none": stage_for(AccelCalibration(**base))}
-    for name, rep in (("one", one), ("two", two)):
+    for name, rep in (("two", two),):
         stages[name] = stage_for(AccelCalibration(
             **base, bias_tempco_g_per_c=tuple(rep.bias_tempco_g_per_c),
             sensitivity_tempco_per_c=tuple(rep.sensitivity_tempco_per_c)))
@@ -116,7 +112,7 @@ def test_temperature_compensation_over_the_full_range() -> None:
     err = {name: max(float(np.max(np.abs(circle_errors(st, temp)))) for temp in (-40.0, 105.0))
            for name, st in stages.items()}
     assert err["none"] > 0.1  # 1.6 mg at 105 degC on each axis with opposite signs: 0.13 deg uncompensated
-    assert err["one"] <= err["none"]  # no compensation makes the device worse (here 0.09 deg: y's left)
+    assert err["two"] <= err["none"]  # no compensation makes the device worse
     assert err["two"] <= 0.05  # acceptance bound
     sweep = TemperatureSweep(period_s=144.0)  # one -40..105 degC cycle over the 144 s turn
     assert float(np.max(np.abs(circle_errors(stages["two"], sweep)))) <= 0.05

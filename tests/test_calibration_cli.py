@@ -82,11 +82,17 @@ def test_factory_temperature_run_two_point_and_n_point(
     for temp in (-20.0, 85.0):
         argv = [*base, "temperature", "--point", "--pose", "90", "--dwell", "5"]
         assert main([*argv, "--emulate-temperature", str(temp)]) == 0
+    # one pose: x reads 1 g (offset and sensitivity drift mixed), y's "0 g" carries its cross-axis
+    # share: refused, and the CLI names the 2-pose procedure
+    assert main([*base, "temperature", "--fit"]) == 1
+    err = capsys.readouterr().err
+    assert "need 2 poses 90 deg apart" in err and "--pose 0 and --pose 90" in err
+    for temp in (-20.0, 85.0):
+        argv = [*base, "temperature", "--point", "--pose", "0", "--dwell", "5"]
+        assert main([*argv, "--emulate-temperature", str(temp)]) == 0
     assert main([*base, "temperature", "--fit"]) == 0
     out = capsys.readouterr().out
-    assert "AN5551 2-point (eq. 11)" in out
-    # one pose: x reads 1 g (offset and sensitivity drift mixed): not fitted, and the CLI says how
-    assert "axis x: not compensated" in out and "--pose 0 and --pose 90" in out
+    assert "4-point least-squares line" in out and "x offset+sensitivity, y offset+sensitivity" in out
     two = store.load(tmp_path / "state")
     assert two is not None and two.method == "tumble4"  # the tumble's bias and matrix are kept
     assert two.accel.bias_g == before.accel.bias_g and two.accel.matrix == before.accel.matrix
@@ -95,12 +101,12 @@ def test_factory_temperature_run_two_point_and_n_point(
 
     dev = ErrorModel.typical("iis2iclx", 1).accel
     kb_true = np.asarray(dev.bias_tempco_mg_per_c[:2]) * 1e-3
-    # pose 90 (X up): x reads 1 g, so its slope is bias drift + sensitivity drift * 1 g: refused (0);
-    # y reads 0 and sees the bias drift only. 5 s means of 137 µg noise (8.5 µg) over 105 degC:
-    # 0.1 µg/degC
-    want = np.array([0.0, kb_true[1]])
-    np.testing.assert_allclose(two.accel.bias_tempco_g_per_c[:2], want, atol=1e-6)
-    assert two.notes["temperature"]["fitted"][:2] == ["none", "offset"]
+    # poses 90 (X up) and 0 (Y up): each axis reads ~1 g in one and ~0 g in the other, so offset and
+    # sensitivity drift separate. 5 s means of 137 µg noise (8.5 µg) over 105 degC: 0.1 µg/degC
+    np.testing.assert_allclose(two.accel.bias_tempco_g_per_c[:2], kb_true, atol=1e-6)
+    np.testing.assert_allclose(two.accel.sensitivity_tempco_per_c[:2], dev.sensitivity_tempco_per_c[:2],
+                               atol=2e-6)
+    assert two.notes["temperature"]["fitted"][:2] == ["offset+sensitivity", "offset+sensitivity"]
     assert not (tmp_path / "state" / "temperature-session.json").exists()
     # N-point, two poses (Y up and Y down) at three temperatures: bias and sensitivity apart
     for temp in (-30.0, 25.0, 90.0):

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from gatewayd.calibration.runtime2d import unobservable_rotation_bound_deg, unobservable_rotation_typical_deg
 from gatewayd.emulator.errors import AccelErrors
 from gatewayd.estimators import an5551
 from gatewayd.sensors import registers as regs
@@ -591,6 +592,18 @@ def compute_budget(sensor: SensorFile | str, settings: BudgetSettings | None = N
                    "square at each angle, the largest (analytic) / the RMS of devices carrying every row's "
                    "source at once, independently drawn, the largest over angles (Monte Carlo)")
         combined[cal] = entry
+    cross = sf.specs.get("accel.cross_axis")
+    if cross is not None and "runtime" in combined and sf.axes == 2:
+        # what the 2-axis runtime fit cannot see (the frame rotation): the same numbers its fit states
+        cmax = cross.maximum if cross.maximum is not None else 3.0 * cross.value
+        combined["runtime"].update(
+            unobservable_deg=_r(unobservable_rotation_typical_deg(cross.value)),
+            unobservable_bound_deg=_r(unobservable_rotation_bound_deg(cmax)),
+            unobservable=("the cross-axis row is kept after runtime calibration: a turn cannot see the "
+                          "frame rotation (y seeing x, triangular frame), atan(cross-axis) = "
+                          f"{unobservable_rotation_typical_deg(cross.value):.3g} deg at 1 sigma, at most "
+                          f"{unobservable_rotation_bound_deg(cmax):.3g} deg (max {cmax * 100:g} % + "
+                          "allowance); a zero-set at a known angle or the tumble removes it"))
     return Budget(sf, s, cond, rows, combined, warnings)
 
 

@@ -43,6 +43,8 @@ def render_text(b: Budget) -> str:
         name = "not calibrated" if cal == "none" else f"after {cal} calibration"
         lines.append(f"  {name:<32} {_deg(e['worst_case_deg']):>10} / {_deg(e['worst_case_mc_deg']):<10}"
                      f"    {_deg(e['rss_deg']):>8} / {_deg(e['rss_mc_deg']):<8}{sel}")
+        if "unobservable" in e:
+            lines.append(f"    ({e['unobservable']})")
     lines += ["", "methods (analytic | Monte Carlo):"]
     for i, r in enumerate(b.rows, 1):
         lines.append(f"{i:>2} {r.method}" + (f" | {r.mc_method}" if r.mc_method else ""))

@@ -12,10 +12,14 @@ all as offset drift puts a wrong offset on that axis everywhere else (0.62 deg o
 the uncompensated device was 0.33). So per axis, from the readings of the recorded poses:
 
 - two poses reading at least ``SEPARATE_POSES_G`` apart: offset and sensitivity drift are fitted;
-- else every pose near 0 g (``ZERO_G_LIMIT_G``, room for the raw offset and cross-axis): the offset
-  drift alone (the sensitivity term is at most ks x 0.05 g there) -- AN5551 4.2 where it is near exact;
+- else two or more poses all near 0 g (``ZERO_G_LIMIT_G``): the offset drift alone;
 - else nothing is fitted for that axis, and the report says which poses to add (2-axis: two poses
   90 deg apart, e.g. 0 and 90; 3-axis: x_up, y_up and z_up).
+
+One pose is refused: even an axis that reads "0 g" there reads its cross-axis share of the other
+axis (~1 %), so its slope carries ks x 0.01 g/degC of sensitivity drift that, on a device with a small
+offset drift, is larger than what it removes (5 of 200 drawn devices got worse that way). In two
+poses that share mirrors (0 and 180: +-c) and the fit averages it out.
 
 Removing an axis' offset drift does not increase the worst error over a full turn and the temperature
 range: an offset's tilt error changes sign under a 180 deg reversal and the sensitivity term's does
@@ -121,7 +125,7 @@ class TemperatureCalibration:
                 sol, *_ = np.linalg.lstsq(design, np.array([y for _, _, y in rows]), rcond=None)
                 kb[i], ks[i] = sol[len(order)], sol[len(order) + 1]
                 fitted.append("offset+sensitivity")
-            elif all(abs(v) <= ZERO_G_LIMIT_G for v in level.values()):
+            elif len(level) >= 2 and all(abs(v) <= ZERO_G_LIMIT_G for v in level.values()):
                 # one level near 0 g (the pose intercepts absorb any pose-to-pose difference)
                 order = sorted(level)
                 design = np.array([[*(1.0 if pp == q else 0.0 for q in order), dt] for pp, dt, _ in rows])
@@ -129,19 +133,21 @@ class TemperatureCalibration:
                 kb[i] = sol[len(order)]
                 fitted.append("offset")
                 notes.append(f"axis {name}: offset drift only (it reads about 0 g in every pose, where "
-                             "sensitivity drift does not show); a second pose with this axis at +-1 g "
-                             "fits its sensitivity drift too")
+                             "sensitivity drift does not show); a pose with this axis at +-1 g fits its "
+                             "sensitivity drift too")
             else:
                 fitted.append("none")
                 worst = max(level.values(), key=abs)
                 notes.append(
                     f"axis {name}: not compensated: it reads {worst:+.3f} g in "
                     f"{'the only pose' if len(level) == 1 else 'every pose'}, where its offset drift "
-                    f"cannot be told from its sensitivity drift (fitting both as offset would make the "
-                    f"device worse); record the same temperatures in two poses that differ by at least "
-                    f"{SEPARATE_POSES_G:g} g on this axis ({self._pose_advice()})")
+                    f"cannot be told from its sensitivity drift (taking the slope as offset drift can "
+                    f"make the device worse); record the same temperatures in two poses that differ by "
+                    f"at least {SEPARATE_POSES_G:g} g on this axis ({self._pose_advice()})")
         if axes_seen and all(f in ("none", "no axis") for f in fitted):
-            raise ValueError("nothing can be compensated from these poses: " + "; ".join(notes))
+            raise ValueError(f"nothing can be compensated from {len(poses)} pose(s): need 2 poses 90 deg "
+                             "apart at the same temperatures (" + self._pose_advice() + "): "
+                             + "; ".join(notes))
         return TemperatureFit(kb, ks, (fitted[0], fitted[1], fitted[2]), tuple(notes))
 
     def _pose_advice(self) -> str:
