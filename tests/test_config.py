@@ -133,7 +133,7 @@ def test_int_accepted_for_float_and_hex_ints_are_ints(tmp_path: Path) -> None:
 def test_out_of_range(tmp_path: Path) -> None:
     path, p = one_problem(tmp_path, "[sensor]\nfifo_watermark = 201\n")
     assert p.kind is ProblemKind.RANGE
-    assert str(p) == f"{path}: sensor.fifo_watermark = 201: expected an integer from 1 to 200"
+    assert str(p) == f"{path}: sensor.fifo_watermark = 201: expected an integer from 0 to 200"
     path, p = one_problem(tmp_path, "[sensor.emulator]\npitch_deg = -90.5\n")
     assert str(p) == f"{path}: sensor.emulator.pitch_deg = -90.5: expected a number from -90 deg to 90 deg"
     # min and max are inclusive
@@ -254,11 +254,13 @@ def test_backoff_not_above_its_maximum(tmp_path: Path) -> None:
 
 def test_read_timeout_longer_than_one_fifo_batch(tmp_path: Path) -> None:
     # 16 samples at 12.5 Hz arrive every 1.28 s: a 0.5 s timeout would flag every batch as stale.
-    path, p = one_problem(tmp_path, "[sensor]\nodr_hz = 12.5\n")
+    path, p = one_problem(tmp_path, "[sensor]\nodr_hz = 12.5\nfifo_watermark = 16\n")
     assert str(p) == (f"{path}: sensor.read_timeout_s = 0.5: expected more than 1.28 s = "
-                      "sensor.fifo_watermark / sensor.odr_hz (16 / 12.5 Hz, the time one FIFO batch takes "
+                      "FIFO batch / sensor.odr_hz (16 / 12.5 Hz, the time one FIFO batch takes "
                       "to fill); 2 to 3 times that leaves room for jitter")
-    loads_config("[sensor]\nodr_hz = 12.5\nread_timeout_s = 3\n", "x.toml")
+    loads_config("[sensor]\nodr_hz = 12.5\nfifo_watermark = 16\nread_timeout_s = 3\n", "x.toml")
+    # the derived batch (one sample within max_latency_ms at 12.5 Hz) fills in 80 ms: 0.5 s is fine
+    loads_config("[sensor]\nodr_hz = 12.5\n", "x.toml")
 
 
 def test_fifo_watermark_fits_half_the_fifo_per_chip(tmp_path: Path) -> None:
@@ -310,7 +312,7 @@ log_level = "verbose"
 [sensor]
 chip = "iis2iclx"
 odr_hz = 1666
-fifo_watermark = 0
+fifo_watermark = -1
 odr = 52
 [sensor.bus]
 kind = "factory"

@@ -61,11 +61,15 @@ def _replay_rule(c: Any) -> str | None:
 
 
 def _timeout_rule(c: Any) -> str | None:
-    period = c.sensor.fifo_watermark / c.sensor.odr_hz
+    try:
+        samples = c.sensor.batch_samples
+    except ValueError:
+        return None  # the latency target itself is refused by its own rule
+    period = samples / c.sensor.odr_hz
     if c.sensor.read_timeout_s > period:
         return None
-    return (f"more than {format_number(round(period, 3))} s = sensor.fifo_watermark / sensor.odr_hz "
-            f"({c.sensor.fifo_watermark} / {format_number(c.sensor.odr_hz)} Hz, the time one FIFO batch "
+    return (f"more than {format_number(round(period, 3))} s = FIFO batch / sensor.odr_hz "
+            f"({samples} / {format_number(c.sensor.odr_hz)} Hz, the time one FIFO batch "
             "takes to fill); 2 to 3 times that leaves room for jitter")
 
 
@@ -99,11 +103,12 @@ def rules() -> list[Rule]:
              'sensor.bus.kind = "factory".', _factory_rule),
         Rule("sensor.emulator.replay_file", ("sensor.emulator.scenario",), 'Required when '
              'sensor.emulator.scenario = "replay".', _replay_rule),
-        Rule("sensor.read_timeout_s", ("sensor.fifo_watermark", "sensor.odr_hz"), "More than "
-             "sensor.fifo_watermark / sensor.odr_hz (one FIFO batch), or every batch would look late.",
+        Rule("sensor.read_timeout_s", ("sensor.fifo_watermark", "sensor.max_latency_ms", "sensor.odr_hz"),
+             "More than one FIFO batch (sensor.fifo_watermark, or the batch derived from "
+             "sensor.max_latency_ms) / sensor.odr_hz, or every batch would look late.",
              _timeout_rule),
-        Rule("sensor.fifo_watermark", ("sensor.chip", "sensor.odr_hz"), "The FIFO words it takes must fit "
-             "in half the FIFO (IIS2ICLX at most 184 samples, ISM330DHCX 97).", _watermark_rule),
+        Rule("sensor.fifo_watermark", ("sensor.chip", "sensor.odr_hz", "sensor.max_latency_ms"),
+             "The FIFO words it takes must fit in half the FIFO (IIS2ICLX at most 184 samples, ISM330DHCX 97).", _watermark_rule),
         Rule("sensor.id", (), "Letters, digits, '-' and '_' only.",
              lambda c: identifier_problem(c.sensor.id)),
     ]
