@@ -108,7 +108,8 @@ def rules() -> list[Rule]:
              "sensor.max_latency_ms) / sensor.odr_hz, or every batch would look late.",
              _timeout_rule),
         Rule("sensor.fifo_watermark", ("sensor.chip", "sensor.odr_hz", "sensor.max_latency_ms"),
-             "The FIFO words it takes must fit in half the FIFO (IIS2ICLX at most 184 samples, ISM330DHCX 97).", _watermark_rule),
+             "The FIFO words it takes must fit in half the FIFO (IIS2ICLX at most 184 samples, "
+             "ISM330DHCX 97).", _watermark_rule),
         Rule("sensor.id", (), "Letters, digits, '-' and '_' only.",
              lambda c: identifier_problem(c.sensor.id)),
     ]
