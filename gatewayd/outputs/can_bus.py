@@ -1,14 +1,29 @@
-"""One python-can bus per CAN interface in the process, shared by the CANopen node and the J1939 node.
+"""One python-can bus per CAN interface in the process, shared by the CANopen node and the J1939 node,
+reopened with backoff when its transport goes away.
 
-Why shared: a serial adapter (slcan) can be opened only once, and python-can refuses a second
-`Notifier` on one bus, so CANopen and J1939 on the same wire must share one bus object and one
-Notifier thread; each output only adds and removes its listeners.
+Why shared: a serial adapter (slcan) can be opened only once, so CANopen and J1939 on the same wire
+share one bus object and one receive thread; each output only adds and removes its listeners.
 
 Why it lingers: when an output's own table changes (an SDO write of a manufacturer object, a
 1010 "save" of communication parameters) the daemon rebuilds that output: stop, then start a new
 one at once. Closing and re-opening the port in between would lose frames (and, on slcan, toggle
 the adapter), so the last `release` closes the bus only after `LINGER_S` unless someone acquired
 it again meanwhile.
+
+Why it reopens (issue 16): an slcan adapter pulled out raises `SerialException` in every receive, a
+socketcan link set down raises ENETDOWN, a controller in bus-off fails every send. python-can's
+`Notifier` then dies (or spins) and nothing ever reopens the port. So the receive thread is ours:
+a receive error, or sends failing for `SEND_FAIL_REOPEN_S` with nothing received meanwhile, closes
+the python-can bus and reopens it with the same arguments, backing off from `BACKOFF_MIN_S` to
+`BACKOFF_MAX_S`. The loss is logged once (ERROR) and the recovery once (INFO, at the first frame
+sent or received on the new bus); attempts in between are counted, not logged. While down,
+`problem()` says so (the outputs report it as their fault) and sends fail at once (counted in the
+caller's `SendStats`, so the CANopen node's recovery path sends EMCY 8140h when sending works again).
+
+The `SharedBus` object and its `bus` handle stay the same across reopens: a canopen `Network` built on
+``shared.bus`` (the CANopen node's SDO server) keeps working, the handle forwards to the current
+python-can bus. Listeners live on the `SharedBus` and see frames from every bus it opens; a user that
+must act on a reopen (J1939 announces its address again) watches `generation`.
 
 Sending goes through `SharedBus.send`, which never raises: errors (bus-off, ENOBUFS, a closed
 adapter) are counted and reported by the caller's health, so CAN trouble never stops anything else.
@@ -26,8 +41,11 @@ from typing import Any
 
 log = logging.getLogger("gatewayd.can")
 
-BITRATES = (10_000, 20_000, 50_000, 83_333, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 LINGER_S = 0.5  # s a released bus stays open for the output's replacement (rebuild = stop then start)
+RECV_TIMEOUT_S = 0.1  # receive poll: the reader notices a stop or a send-failure streak this fast
+SEND_FAIL_REOPEN_S = 2.0  # sends failing this long with nothing received: reopen (bus-off, link down)
+BACKOFF_MIN_S = 0.5  # first reopen attempt after a loss; doubles per failed attempt ...
+BACKOFF_MAX_S = 5.0  # ... up to this (a replugged adapter is back within 5 s of appearing)
 
 
 @dataclass(slots=True)
@@ -39,53 +57,215 @@ class SendStats:
     last_error: str = ""
     failing: bool = False  # the last send failed
     recoveries: int = 0  # failing -> ok transitions (reported as EMCY 8140h by CANopen)
+    logged: bool = False  # this failure streak was logged (not when the bus said it is down)
+
+
+class BusHandle:
+    """What ``shared.bus`` is: a stable stand-in for the current python-can bus (a canopen `Network`
+    keeps a reference to it). ``send`` raises while the transport is down, like a closed bus."""
+
+    def __init__(self, shared: SharedBus) -> None:
+        self._shared = shared
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        raw = self._shared.raw
+        if raw is None:
+            import can
+
+            raise can.CanOperationError(self._shared.problem() or "CAN bus closed")
+        raw.send(msg, timeout=timeout)
+
+    @property
+    def channel_info(self) -> str:
+        return self._shared.describe()
+
+    def __bool__(self) -> bool:  # canopen checks `if not self.bus`
+        return True
 
 
 @dataclass(eq=False)
 class SharedBus:
-    """A python-can `ThreadSafeBus` and its one Notifier, reference counted by (interface, channel)."""
+    """The python-can bus of (interface, channel), its receive thread and its reopen, reference counted."""
 
     key: tuple[str, str]
     bitrate: int
-    bus: Any
-    notifier: Any
+    raw: Any  # the current python-can bus; None while the transport is down
+    reopen: Callable[[], Any] | None = None  # opens a new python-can bus (None: never reopened)
     refs: int = 0
     closed: bool = False
+    generation: int = 0  # +1 per successful reopen
+    outages: int = 0  # loss episodes since open
+    reopen_attempts: int = 0  # in the current episode
+    down_since: float | None = None  # monotonic start of the current outage, None when working
+    down_reason: str = ""
+    last_rx: float = 0.0
+    bus: BusHandle = field(init=False)
+    _listeners: tuple[Any, ...] = ()
+    _send_fail_since: float | None = None
     _close_timer: threading.Timer | None = None
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
+    def __post_init__(self) -> None:
+        self.bus = BusHandle(self)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name=f"can-rx-{self.key[1]}"[:15], daemon=True)
+        self._thread.start()
+
+    # --- listeners ---------------------------------------------------------------------------------
+
     def add_listener(self, listener: Any) -> None:
-        self.notifier.add_listener(listener)
+        with self._lock:
+            self._listeners = (*self._listeners, listener)
 
     def remove_listener(self, listener: Any) -> None:
-        with contextlib.suppress(ValueError):
-            self.notifier.remove_listener(listener)
+        with self._lock:
+            rest = list(self._listeners)
+            with contextlib.suppress(ValueError):
+                rest.remove(listener)
+            self._listeners = tuple(rest)
+
+    # --- sending -----------------------------------------------------------------------------------
 
     def send(self, msg: Any, stats: SendStats, timeout: float = 0.05) -> bool:
         """Send one frame; False (counted in ``stats``) on any CAN error. Never raises."""
+        raw = self.raw
         try:
-            self.bus.send(msg, timeout=timeout)
+            if raw is None:
+                raise OSError(self.problem() or "CAN bus closed")
+            raw.send(msg, timeout=timeout)
         except Exception as exc:  # CanError, OSError, a closed bus: all reported, none fatal
             stats.errors += 1
             stats.last_error = f"send 0x{msg.arbitration_id:X} on {self.describe()}: {exc}"
-            if not stats.failing:
+            if raw is not None and self._send_fail_since is None:
+                self._send_fail_since = time.monotonic()
+            if not stats.failing and raw is not None and self.down_since is None:
                 log.error("CAN: %s (further errors counted, not logged)", stats.last_error)
+                stats.logged = True
             stats.failing = True
             return False
         stats.sent += 1
+        self._send_fail_since = None
+        if self.down_since is not None:
+            self._working_again()
         if stats.failing:
             stats.failing = False
             stats.recoveries += 1
-            log.info("CAN: sending on %s works again", self.describe())
+            if stats.logged:
+                log.info("CAN: sending on %s works again", self.describe())
+            stats.logged = False
         return True
 
+    # --- health ------------------------------------------------------------------------------------
+
+    def problem(self) -> str | None:
+        """Why this bus is not working (the outputs' fault text), None when it is."""
+        since = self.down_since
+        if since is None:
+            return None
+        return (f"CAN {self.describe()} down for {time.monotonic() - since:.1f} s ({self.down_reason}); "
+                f"reopening, attempt {self.reopen_attempts}")
+
     def notifier_error(self) -> str | None:
-        """Why the receive thread died, if it did (python-can keeps the exception)."""
-        exc = getattr(self.notifier, "exception", None)
-        return None if exc is None else f"CAN receive on {self.describe()} stopped: {exc!r}"
+        """`problem` under the name the CANopen node reads (its receive thread stopping is one)."""
+        return self.problem()
 
     def describe(self) -> str:
         return f"{self.key[0]} {self.key[1]!r}"
+
+    # --- the receive thread ------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        backoff = BACKOFF_MIN_S
+        while not self._stop.is_set():
+            raw = self.raw
+            if raw is None:
+                if self._stop.wait(backoff):
+                    return
+                backoff = BACKOFF_MIN_S if self._try_reopen() else min(BACKOFF_MAX_S, backoff * 2)
+                continue
+            try:
+                msg = raw.recv(RECV_TIMEOUT_S)
+            except Exception as exc:  # SerialException, ENETDOWN, a closed socket: the transport is gone
+                if not self._stop.is_set():
+                    self._lost(f"receive failed: {exc}")
+                continue
+            if msg is None:
+                since = self._send_fail_since
+                if self.reopen is not None and since is not None and self.last_rx < since \
+                        and time.monotonic() - since >= SEND_FAIL_REOPEN_S:
+                    self._lost(f"sends failing for {time.monotonic() - since:.1f} s, nothing received")
+                continue
+            self.last_rx = time.monotonic()
+            if self.down_since is not None:
+                self._working_again()
+            for listener in self._listeners:
+                try:
+                    listener.on_message_received(msg)
+                except Exception as exc:  # one listener's bug must not stop the others' receive
+                    log.debug("CAN listener %r: %r", listener, exc)
+
+    def _lost(self, reason: str) -> None:
+        with self._lock:
+            raw, self.raw = self.raw, None
+            self._send_fail_since = None
+            first = self.down_since is None
+            if first:
+                self.down_since = time.monotonic()
+                self.outages += 1
+                self.reopen_attempts = 0
+            self.down_reason = reason
+        if raw is not None:
+            with contextlib.suppress(Exception):
+                raw.shutdown()
+        if first:
+            if self.reopen is None:
+                log.error("CAN: %s lost (%s); not reopened", self.describe(), reason)
+            else:
+                log.error("CAN: %s lost (%s); reopening with backoff %.1f-%.0f s (attempts not logged)",
+                          self.describe(), reason, BACKOFF_MIN_S, BACKOFF_MAX_S)
+
+    def _try_reopen(self) -> bool:
+        if self.reopen is None:
+            return False
+        self.reopen_attempts += 1
+        try:
+            raw = self.reopen()
+        except Exception as exc:
+            self.down_reason = f"reopen: {exc}"
+            return False
+        with self._lock:
+            if self._stop.is_set():
+                with contextlib.suppress(Exception):
+                    raw.shutdown()
+                return False
+            self.raw = raw
+            self.generation += 1
+        return True
+
+    def _working_again(self) -> None:
+        """The first frame sent or received on a reopened bus: the outage is over (logged once)."""
+        with self._lock:
+            since, self.down_since = self.down_since, None
+            if since is None:
+                return
+            attempts = self.reopen_attempts
+        log.info("CAN: %s works again after %.1f s down (%d reopen attempts)", self.describe(),
+                 time.monotonic() - since, attempts)
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(2.0)
+        with self._lock:
+            raw, self.raw = self.raw, None
+        if raw is not None:
+            try:
+                raw.shutdown()
+            except Exception as exc:
+                log.warning("CAN: closing %s: %r", self.describe(), exc)
 
 
 _BUSES: dict[tuple[str, str], SharedBus] = {}
@@ -110,8 +290,6 @@ def _open(interface: str, channel: str, bitrate: int, open_delay_s: float) -> An
 def acquire(interface: str, channel: str, bitrate: int, open_delay_s: float = 0.0,
             opener: Callable[..., Any] | None = None) -> SharedBus:
     """The process's bus for (interface, channel), opened on first use. OSError names the interface."""
-    import can
-
     key = (interface, channel)
     with _REGISTRY_LOCK:
         shared = _BUSES.get(key)
@@ -125,9 +303,15 @@ def acquire(interface: str, channel: str, bitrate: int, open_delay_s: float = 0.
                     shared._close_timer = None
                 shared.refs += 1
             return shared
-        bus = (opener or _open)(interface, channel, bitrate, open_delay_s)
-        notifier = can.Notifier(bus, [], timeout=0.2)
-        shared = SharedBus(key=key, bitrate=bitrate, bus=bus, notifier=notifier, refs=1)
+
+        def reopen() -> Any:
+            return (opener or _open)(interface, channel, bitrate, open_delay_s)
+
+        raw = reopen()
+        # a virtual channel lives in this process: nothing to unplug, nothing to reopen
+        shared = SharedBus(key=key, bitrate=bitrate, raw=raw, refs=1,
+                           reopen=None if interface == "virtual" else reopen)
+        shared.start()
         _BUSES[key] = shared
         log.info("CAN: opened %s at %d bit/s", shared.describe(), bitrate)
         return shared
@@ -139,14 +323,14 @@ def release(shared: SharedBus, linger_s: float = LINGER_S) -> None:
         shared.refs -= 1
         if shared.refs > 0:
             return
-        if linger_s <= 0:
-            _close(shared)
+        if linger_s > 0:
+            t = threading.Timer(linger_s, _close_if_unused, args=(shared,))
+            t.daemon = True
+            t.name = "can-linger"
+            shared._close_timer = t
+            t.start()
             return
-        t = threading.Timer(linger_s, _close_if_unused, args=(shared,))
-        t.daemon = True
-        t.name = "can-linger"
-        shared._close_timer = t
-        t.start()
+    _close(shared)
 
 
 def _close_if_unused(shared: SharedBus) -> None:
@@ -163,14 +347,7 @@ def _close(shared: SharedBus) -> None:
         shared.closed = True
         if _BUSES.get(shared.key) is shared:
             del _BUSES[shared.key]
-    try:
-        shared.notifier.stop(1.0)
-    except Exception as exc:
-        log.warning("CAN: stopping the receive thread of %s: %r", shared.describe(), exc)
-    try:
-        shared.bus.shutdown()
-    except Exception as exc:
-        log.warning("CAN: closing %s: %r", shared.describe(), exc)
+    shared.shutdown()
     log.info("CAN: closed %s", shared.describe())
 
 
