@@ -47,9 +47,10 @@ PLUGIN_COMMANDS: tuple[PluginCommand, ...] = (
     PluginCommand("status", "query a running gateway", "gatewayd.runtime.status"),
     PluginCommand("zenoh", "subscribe to, query and command gateways over zenoh",
                   "gatewayd.outputs.zenoh.cli"),
-    PluginCommand("canopen-docs", "write the CANopen EDS and object table (docs/gatewayd.eds, "
-                  "docs/canopen.md)", "gatewayd.outputs.canopen.cli"),
-    PluginCommand("j1939-dbc", "print the DBC of the J1939 messages", "gatewayd.outputs.j1939.messages"),
+    PluginCommand("canopen-docs", "print the CANopen EDS, or write it and the object table (--output DIR)",
+                  "gatewayd.outputs.canopen.cli"),
+    PluginCommand("j1939-dbc", "print the DBC of the J1939 messages, or write it (--output FILE)",
+                  "gatewayd.outputs.j1939.messages"),
 )
 
 

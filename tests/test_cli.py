@@ -181,3 +181,46 @@ def test_check_config_lists_every_endpoint_and_warns_for_local_only(tmp_path: Pa
     r = gatewayd("check-config", EXAMPLE, tmp_path=tmp_path)
     assert r.returncode == 0 and r.stderr == "", r.stderr
     assert "  endpoints: modbus tcp 0.0.0.0:502 unit 1" in r.stdout.splitlines()
+
+
+def test_eds_and_dbc_are_package_data_and_current() -> None:
+    # Issue 17: installed from a wheel there is no docs/; the EDS and DBC ship inside the package and
+    # are generated from the one object dictionary / message table like the docs/ copies.
+    from fnmatch import fnmatch
+
+    from gatewayd.outputs.canopen.eds import generate_eds
+    from gatewayd.outputs.j1939.messages import dbc_text
+    from gatewayd.outputs.packaged import DBC_PATH, EDS_PATH, REGENERATE
+
+    assert EDS_PATH.read_text(encoding="utf-8") == generate_eds(), f"stale: run `{REGENERATE}`"
+    assert DBC_PATH.read_text(encoding="utf-8") == dbc_text(), f"stale: run `{REGENERATE}`"
+    globs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    package = ROOT / "gatewayd"
+    for path in (EDS_PATH, DBC_PATH):
+        rel = path.relative_to(package).as_posix()
+        assert any(fnmatch(rel, g) for g in globs["gatewayd"]), (rel, globs)
+
+
+def test_canopen_docs_and_j1939_dbc_work_outside_the_repo(tmp_path: Path) -> None:
+    from gatewayd.outputs.canopen.eds import generate_eds, generate_markdown
+    from gatewayd.outputs.j1939.messages import dbc_text
+
+    # cwd is tmp_path: no docs/ here (the old default wrote docs/gatewayd.eds: FileNotFoundError)
+    r = gatewayd("canopen-docs", tmp_path=tmp_path)
+    assert r.returncode == 0 and r.stdout == generate_eds(), r.stderr
+    out = tmp_path / "out"
+    out.mkdir()
+    r = gatewayd("canopen-docs", "--output", out, tmp_path=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (out / "gatewayd.eds").read_text(encoding="utf-8") == generate_eds()
+    assert (out / "canopen.md").read_text(encoding="utf-8") == generate_markdown()
+    assert gatewayd("canopen-docs", "--check", "--output", out, tmp_path=tmp_path).returncode == 0
+    (out / "canopen.md").write_text("old\n", encoding="utf-8")
+    r = gatewayd("canopen-docs", "--check", "--output", out, tmp_path=tmp_path)
+    assert r.returncode == 1 and f"{out / 'canopen.md'} is not current" in r.stderr
+    r = gatewayd("canopen-docs", "--output", tmp_path / "missing", tmp_path=tmp_path)
+    assert (r.returncode, r.stderr.strip()) == (2, f"gatewayd canopen-docs: --output {tmp_path / 'missing'}: "
+                                                   "no such directory")
+    dbc = tmp_path / "anywhere.dbc"
+    r = gatewayd("j1939-dbc", "--output", dbc, tmp_path=tmp_path)
+    assert r.returncode == 0 and dbc.read_text(encoding="utf-8") == dbc_text(), r.stderr
