@@ -60,12 +60,14 @@ def test_eq10_averaging_sqrt_n() -> None:
 
 def test_fig8_offset_50mg() -> None:
     d = f.fig8_offset()
-    # one axis over 0..90 deg: atan(0.05) = 2.862 deg at 0 deg (asin(0.05) = 2.866 at -2.9 deg); the note's
-    # "around 2.75" is 4 % below (tol 5 %)
-    assert d["max_single"] == pytest.approx(2.75, rel=0.05)
+    # like with like, all over the figure's 0..90 deg: one axis atan(0.05) = 2.862 deg at 0 deg; both
+    # axes (+50, +50 mg) 2.726 deg, the note's "around 2.75" (1 %)
     assert d["max_single"] == pytest.approx(math.degrees(math.atan(0.05)), rel=1e-6)
-    # both axes at +50 mg is a 70.7 mg total offset: 4.05 deg at 135/315 deg, more than the note's figure
-    assert d["max_both"] == pytest.approx(math.degrees(math.asin(0.05 * math.sqrt(2))), rel=1e-3)
+    assert d["max_both"] == pytest.approx(2.726, abs=0.001)
+    assert d["max_both"] == pytest.approx(2.75, rel=0.01)
+    # the same both-axes offset over a full turn: the 70.7 mg total perpendicular to gravity at 135/315
+    # deg gives 4.05 deg; it is not the figure's range
+    assert d["max_both_full_circle"] == pytest.approx(math.degrees(math.asin(0.05 * math.sqrt(2))), rel=1e-3)
 
 
 def test_fig9_linear_in_total_bias() -> None:

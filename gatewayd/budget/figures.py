@@ -67,7 +67,11 @@ def eq10_averaging(sigma: float = 1.0, n_values: tuple[int, ...] = (1, 4, 16, 64
 
 
 def fig8_offset(offset_g: float = 0.05) -> dict[str, Any]:
-    """Figure 8: tilt error (atan) with a 50 mg offset on X, on Y, on both."""
+    """Figure 8: tilt error (atan) with a 50 mg offset on X, on Y, on both, over the figure's 0..90 deg.
+
+    Like with like: ``max_single`` and ``max_both`` are over 0..90 deg (the note's "around 2.75" is
+    the both-axes curve there: 2.726 deg); ``max_both_full_circle`` is the same offset over a full
+    turn (4.05 deg at 135/315 deg, where the 70.7 mg total offset is perpendicular to gravity)."""
     u, w = np.sin(np.radians(DEG)), np.cos(np.radians(DEG))
     x, y, both = _err(u + offset_g, w, DEG), _err(u, w + offset_g, DEG), _err(u + offset_g, w + offset_g, DEG)
     full = np.linspace(0.0, 360.0, 3601)
@@ -75,7 +79,8 @@ def fig8_offset(offset_g: float = 0.05) -> dict[str, Any]:
     both_full = (_err(uf + offset_g, wf + offset_g, full) + 180.0) % 360.0 - 180.0
     return {"deg": DEG, "x": x, "y": y, "both": both,
             "max_single": float(max(np.abs(x).max(), np.abs(y).max())),
-            "max_both": float(np.abs(both_full).max())}
+            "max_both": float(np.abs(both).max()),
+            "max_both_full_circle": float(np.abs(both_full).max())}
 
 
 def fig9_total_bias(angle_deg: float = 30.0) -> dict[str, np.ndarray]:
