@@ -10,6 +10,7 @@ loop or the other outputs.
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -17,6 +18,10 @@ from gatewayd.outputs.snapshot import GatewayStatus, Snapshot
 
 if TYPE_CHECKING:
     from gatewayd.commands import Gateway
+
+
+EVERY_RESULT = math.inf  # `Output.needed_rate_hz`: the output sends every result (e.g. change of state)
+LATEST_ONLY = 0.0  # `Output.needed_rate_hz`: served on request; the newest snapshot is kept, never pushed
 
 
 @dataclass(slots=True)
@@ -59,6 +64,27 @@ class Output(abc.ABC):
     async def stop(self) -> None:
         """Flush and close; must not raise."""
 
+    def needed_rate_hz(self) -> float:
+        """Results per second of sensor time this output sends *now*, so the fan-out hands it no more:
+
+        - `EVERY_RESULT` (inf): it really sends every result (change of state, every-sample logging);
+        - a rate > 0: the newest result at that rate (its publish rate, message period, event timer);
+        - `LATEST_ONLY` (0): it answers requests from the newest snapshot and sends nothing by itself;
+          the fan-out calls `hold_latest` once per FIFO batch in the sensor task, no task is woken.
+
+        Asked once per FIFO batch (a method call), so the answer may follow the output's state (CANopen:
+        its TPDOs count only while OPERATIONAL). The default is the table's ``rate_hz`` (0 = every
+        result), which is what an output that does not say otherwise was given before. Fault and stale
+        snapshots are delivered through `publish` whatever the rate.
+        """
+        rate = float(getattr(getattr(self, "settings", None), "rate_hz", 0.0) or 0.0)
+        return rate if rate > 0 else EVERY_RESULT
+
+    def hold_latest(self, snapshot: Snapshot) -> None:
+        """A `LATEST_ONLY` output's newest snapshot, in the sensor task: keep it, do not send, be quick
+        (no I/O, no await; encode lazily on the first request)."""
+        self.last_snapshot = snapshot
+
     def health(self) -> OutputHealth:
         return self._health
 
@@ -68,4 +94,4 @@ class Output(abc.ABC):
         return None if self.last_snapshot is None else self.last_snapshot.status
 
 
-__all__ = ["GatewayStatus", "Output", "OutputHealth", "Snapshot"]
+__all__ = ["EVERY_RESULT", "LATEST_ONLY", "GatewayStatus", "Output", "OutputHealth", "Snapshot"]

@@ -13,10 +13,8 @@ import math
 from collections import deque
 from collections.abc import Iterable
 
-import numpy as np
-
-from gatewayd.estimators.result import TiltBatch
-from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
+from gatewayd.estimators.result import TiltBatch, TiltResult
+from gatewayd.outputs.base import EVERY_RESULT, LATEST_ONLY, GatewayStatus, Output, Snapshot
 
 log = logging.getLogger("gatewayd.daemon")
 
@@ -68,45 +66,100 @@ class Mailbox:
         return len(self._items)
 
 
+class _RowCache:
+    """The `TiltResult` rows of the batch being fanned out, built once for every output that takes
+    them (outputs at the same rate take the same rows; building one costs ~25 float conversions)."""
+
+    __slots__ = ("batch", "rows")
+
+    def __init__(self) -> None:
+        self.batch: TiltBatch | None = None
+        self.rows: dict[int, TiltResult] = {}
+
+    def at(self, tb: TiltBatch, i: int) -> TiltResult:
+        if tb is not self.batch:
+            self.batch, self.rows = tb, {}
+        row = self.rows.get(i)
+        if row is None:
+            row = self.rows[i] = tb.at(i)
+        return row
+
+
+ROWS = _RowCache()
+
+
 class OutputRunner:
     """One output's task: start (retried), then publish what its mailbox holds, at the output's rate.
 
-    The rate is applied in sensor time by the sensor task (`offer_batch`): the first sample of each
+    The rate is the smaller of the table's ``rate_hz`` (0 = no cap) and what the output says it needs
+    now (`Output.needed_rate_hz`, asked once per batch): every result, a rate, or the latest only. A
+    rate is applied in sensor time by the sensor task (`offer_batch`): the first sample of each
     1/rate interval is due, so a 10 Hz output of an 833 Hz sensor gets exactly 10 results per sensor
-    second whatever the batch size or emulator speed. Fault and stale results bypass the rate.
+    second whatever the batch size or emulator speed. A latest-only output gets the newest snapshot
+    per batch through `Output.hold_latest` in the sensor task: its task is not woken. Fault and stale
+    results bypass the rate.
     """
 
     def __init__(self, name: str, output: Output, rate_hz: float) -> None:
         self.name = name
         self.output = output
-        self.rate_hz = max(0.0, float(rate_hz))
+        self.rate_hz = max(0.0, float(rate_hz))  # the table's cap, 0 = none
         self.mailbox = Mailbox()
         self.task: asyncio.Task[None] | None = None
         self.started = False
         self._last_bucket: int | None = None
         self._failing = False
+        self.offered = 0  # results handed over (pushed or held), for the benchmarks and tests
+
+    def effective_rate_hz(self) -> float:
+        """Results per sensor second this output gets now: EVERY_RESULT, a rate, or LATEST_ONLY."""
+        need = self.output.needed_rate_hz()
+        return need if self.rate_hz <= 0 else min(need, self.rate_hz)
 
     def configure(self, odr_hz: float, batch_samples: int) -> None:
-        """Size the mailbox for one FIFO batch worth of due results."""
-        per_s = odr_hz if self.rate_hz <= 0 else min(self.rate_hz, odr_hz)
-        self.mailbox.capacity = max(1, math.ceil(per_s * batch_samples / odr_hz))
+        """Size the mailbox for one FIFO batch worth of due results (a bigger batch still fits whole)."""
+        rate = self.effective_rate_hz()
+        per_s = odr_hz if rate == EVERY_RESULT else max(rate, 1e-9)
+        batch = max(1, batch_samples)
+        self.mailbox.capacity = max(1, math.ceil(min(per_s, odr_hz) * batch / odr_hz))
 
     def offer_batch(self, tb: TiltBatch, status: GatewayStatus) -> None:
         """The due results of one batch, each with the status the daemon computed for this push."""
         n = len(tb)
         if n == 0:
             return
-        if self.rate_hz <= 0:
-            idx: Iterable[int] = range(n)
-        else:
-            buckets = np.floor(np.asarray(tb.t, dtype=float) * self.rate_hz).astype(np.int64)
-            prev = np.empty_like(buckets)
-            prev[0] = buckets[0] - 1 if self._last_bucket is None else self._last_bucket
-            prev[1:] = buckets[:-1]
-            idx = np.flatnonzero(buckets != prev).tolist()  # != also restarts after a timestamp reset
-            self._last_bucket = int(buckets[-1])
-        self.mailbox.put_many(Snapshot(tb.at(i), status) for i in idx)
-        self.output.health().dropped = self.mailbox.dropped
+        rate = self.effective_rate_hz()
+        if rate <= LATEST_ONLY:
+            snapshot = Snapshot(ROWS.at(tb, n - 1), status)
+            if len(self.mailbox):  # an urgent snapshot is waiting: keep the order, publish after it
+                self.mailbox.put(snapshot)
+            else:
+                self.output.hold_latest(snapshot)
+                self.output.health().published += 1
+            self.offered += 1
+            return
+        idx = range(n) if rate == EVERY_RESULT else self._due(tb.t.tolist(), rate)
+        if idx:
+            self.mailbox.put_many(Snapshot(ROWS.at(tb, i), status) for i in idx)
+            self.offered += len(idx)
+            self.output.health().dropped = self.mailbox.dropped
+
+    def _due(self, t: list[float], rate: float) -> list[int]:
+        """Rows starting a new 1/rate interval of sensor time (a plain loop: batches are small, and a
+        handful of numpy calls cost more than the loop at the daemon's batch sizes)."""
+        due = []
+        last = self._last_bucket
+        floor = math.floor
+        for i, ti in enumerate(t):
+            if ti != ti or ti in (math.inf, -math.inf):  # no time: due, the interval does not move
+                due.append(i)
+                continue
+            bucket = floor(ti * rate)
+            if bucket != last:  # != also restarts after a timestamp reset
+                due.append(i)
+                last = bucket
+        self._last_bucket = last
+        return due
 
     def offer(self, snapshot: Snapshot) -> None:
         """An urgent snapshot (fault, stale): delivered next, whatever the rate."""

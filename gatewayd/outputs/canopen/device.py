@@ -47,6 +47,9 @@ from gatewayd.outputs.canopen.settings import CanOpenSettings
 from gatewayd.outputs.canopen.supervision import Supervision
 from gatewayd.outputs.canopen.values import measured_raw
 
+IDLE_RATE_HZ = 10.0  # results/s taken when no TPDO sends (SDO reads and EMCY stay within 0.1 s)
+MAX_SLEEP_S = 5.0  # the timer thread's longest sleep with nothing due (a safety net; wakes come by event)
+
 log = logging.getLogger("gatewayd.canopen")
 
 _SDO_SPECIFIERS = frozenset({0, 1, 2, 3, 4, 5, 6})  # ccs (bits 5-7): download/upload (segment), abort, block
@@ -220,14 +223,34 @@ class CanOpenDevice:
         episode = st is not None and (st.fault is not None or st.counters.get("fault_kind") is not None)
         hold = frozenset({emcy.EMCY_SENSOR}) if episode else frozenset()
         with self.lock:
-            self.emcy.update(emcy.conditions(r, alarm), int(r.flags) & 0xFFFF, hold)
+            queued = self.emcy.update(emcy.conditions(r, alarm), int(r.flags) & 0xFFFF, hold)
             raw[(0x1001, 0)] = self.emcy.error_register()
             self._raw.update(raw)
             store = self.node.data_store if self.node is not None else {}
             for (index, sub), value in raw.items():
                 store.setdefault(index, {})[sub] = pack(self._entry(index, sub).type, value)
             self._fresh = True
-        self._wake.set()
+            # the timer thread has work only for a change of state (OPERATIONAL) or a queued EMCY
+            work = queued or self.state == NmtState.OPERATIONAL
+        if work:
+            self._wake.set()
+
+    def needed_rate_hz(self) -> float:
+        """Results per second this node sends now (`Output.needed_rate_hz`): every result while an
+        OPERATIONAL TPDO sends on SYNC or on change of state without inhibit time; 1/inhibit with
+        one; else (PRE-OPERATIONAL, STOPPED: heartbeat only) `IDLE_RATE_HZ`, which keeps SDO reads of
+        the value objects and the EMCY/limit logic that fresh."""
+        if self.state != NmtState.OPERATIONAL:
+            return IDLE_RATE_HZ
+        rate = IDLE_RATE_HZ
+        for t in self.comm.tpdos:
+            if not t.valid or t.count == 0:
+                continue
+            if not t.event_driven or t.inhibit_100us == 0:
+                return math.inf
+            timer_hz = 1000 / t.event_timer_ms if t.event_timer_ms else 0.0
+            rate = max(rate, 10_000 / t.inhibit_100us, timer_hz)
+        return rate
 
     def resolution(self) -> int:
         return self.settings.resolution
@@ -250,7 +273,9 @@ class CanOpenDevice:
         data, values = pdo_data(t, self._raw)
         if self._send(t.can_id, data):
             t.sent += 1
-        t.last_sent, t.last_values, t.pending = now, values, False
+        # the inhibit time counts from when the frame left (a send delayed on a loaded box must not
+        # bring the next frame closer than the inhibit time)
+        t.last_sent, t.last_values, t.pending = time.monotonic(), values, False
         if t.event_timer_ms and t.event_driven:
             t.next_event = now + t.event_timer_ms / 1000
 
@@ -262,7 +287,8 @@ class CanOpenDevice:
                     return
                 now = time.monotonic()
                 deadline = self._tick(now)
-            timeout = max(0.0, min(deadline - time.monotonic(), 0.5))
+            # sleep until the next due event (heartbeat, timer, inhibit, EMCY); update() wakes it for work
+            timeout = max(0.0, min(deadline - time.monotonic(), MAX_SLEEP_S))
             if self._wake.wait(timeout):
                 self._wake.clear()
 

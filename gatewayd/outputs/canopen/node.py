@@ -19,7 +19,7 @@ import threading
 from gatewayd.outputs import can_bus
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.outputs.canopen.comm import LIVE_PARK_S
-from gatewayd.outputs.canopen.device import CanOpenDevice
+from gatewayd.outputs.canopen.device import IDLE_RATE_HZ, CanOpenDevice
 from gatewayd.outputs.canopen.settings import CanOpenSettings
 
 log = logging.getLogger("gatewayd.canopen")
@@ -96,6 +96,11 @@ class CanOpenOutput(Output):
             raise
         self._health.ok = True
         log.info("CANopen node %d on %s (EDS: docs/gatewayd.eds)", s.node_id, self.shared.describe())
+
+    def needed_rate_hz(self) -> float:
+        """What the node sends now (its TPDOs while OPERATIONAL, else heartbeat only): see
+        `CanOpenDevice.needed_rate_hz`."""
+        return IDLE_RATE_HZ if self.device is None else self.device.needed_rate_hz()
 
     async def publish(self, snapshot: Snapshot) -> None:
         self.last_snapshot = snapshot
