@@ -59,14 +59,32 @@ def source_angles(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, n
 
 
 def slope_axes(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, np.ndarray]:
-    """CiA 410 slope arithmetic per axis: sign * source angle + offset + differential offset."""
+    """CiA 410 slope arithmetic per axis: sign * source angle + offset + differential offset.
+
+    An axis with no inversion and no offset is its source array itself (result arrays are never
+    written after they are made), so the usual configuration costs no numpy call per batch."""
     dual = settings.source == "dual_plane"
     sources = (tb.theta_deg, tb.psi_deg) if dual else (tb.pitch_deg, tb.roll_deg)
     out = []
     for src, axis in zip(sources, (settings.longitudinal, settings.lateral), strict=True):
-        sign = -1.0 if axis.invert else 1.0
-        out.append(sign * src + (axis.offset_deg + axis.differential_offset_deg))
+        offset = axis.offset_deg + axis.differential_offset_deg
+        if not axis.invert and offset == 0.0:
+            out.append(src)
+        else:
+            out.append((-src if axis.invert else src) + offset)
     return out[0], out[1]
+
+
+# TiltBatch fields copied by `_with_slope` (the frozen record is rebuilt with the slope arrays and
+# flags; `dataclasses.replace` re-reads the field list on every call)
+_TILT_FIELDS = tuple(f.name for f in dataclasses.fields(TiltBatch))
+_INVALIDATING = int(INVALIDATING)
+
+
+def _with_slope(result: TiltBatch, flags: np.ndarray, long_deg: np.ndarray, lat_deg: np.ndarray) -> TiltBatch:
+    values = {name: getattr(result, name) for name in _TILT_FIELDS}
+    values["flags"], values["slope_long_deg"], values["slope_lat_deg"] = flags, long_deg, lat_deg
+    return TiltBatch(**values)
 
 
 class Pipeline:
@@ -89,7 +107,7 @@ class Pipeline:
         self.estimator = make_estimator(settings, info)
         self.profiles = ProfileStage(config.profiles, None, config.slope) if profiles is None else profiles
         # recent source angles of valid results, for zero-set / preset (mean over a short window)
-        self._recent: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=RECENT_BATCHES)
+        self._recent: deque[tuple[np.ndarray, ...]] = deque(maxlen=RECENT_BATCHES)  # t, long, lat, flags
 
     def _estimator_settings(self, config: Config) -> EstimatorSettings:
         settings = config.estimator
@@ -125,15 +143,13 @@ class Pipeline:
             # the stage subtracts its bias: the EKF starts, after this batch, from the residual it leaves
             self.estimator.set_gyro_bias(*calibrated.gyro_seed)
         extra = int(self.calibration.flags)
-        long_deg, lat_deg = slope_axes(result, self.config.slope)
-        src_long, src_lat = source_angles(result, self.config.slope)
-        ok = (np.asarray(result.flags) | extra) & int(INVALIDATING) == 0  # what outputs will call valid
-        if ok.any():
-            self._recent.append((np.asarray(result.t, dtype=float)[ok], np.asarray(src_long)[ok],
-                                 np.asarray(src_lat)[ok]))
-        sloped = dataclasses.replace(result, flags=result.flags | extra if extra else result.flags,
-                                     slope_long_deg=long_deg, slope_lat_deg=lat_deg)
-        return self.profiles.update(sloped)
+        slope = self.config.slope
+        long_deg, lat_deg = slope_axes(result, slope)
+        flags = result.flags | extra if extra else result.flags
+        # the batch's arrays as they are (no copy, no selection): `recent_source` picks the valid rows
+        # when a zero-set or preset asks, not on every batch
+        self._recent.append((result.t, *source_angles(result, slope), flags))
+        return self.profiles.update(_with_slope(result, flags, long_deg, lat_deg))
 
     def recent_source(self, axis: str, window_s: float) -> float | None:
         """Circular mean of the source angle of ``axis`` ("longitudinal"/"lateral") over the last
@@ -141,9 +157,12 @@ class Pipeline:
         items = list(self._recent)
         if not items:
             return None
-        t = np.concatenate([i[0] for i in items])
-        v = np.concatenate([i[1 if axis == "longitudinal" else 2] for i in items])
-        sel = t >= t[-1] - window_s
+        t = np.concatenate([np.asarray(i[0], dtype=float) for i in items])
+        v = np.concatenate([np.asarray(i[1 if axis == "longitudinal" else 2], dtype=float) for i in items])
+        ok = np.concatenate([(np.asarray(i[3]) & _INVALIDATING) == 0 for i in items])  # valid to outputs
+        if not ok.any():
+            return None
+        sel = ok & (t >= t[ok][-1] - window_s)
         v = np.radians(v[sel & np.isfinite(v)])
         if v.size == 0:
             return None
