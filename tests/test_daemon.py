@@ -405,7 +405,9 @@ async def test_brownout_is_caught_and_recovered(tmp_path: Path, caplog: pytest.L
     assert await stop(d, task) == 0
 
 
-async def test_watchdog_pings_only_while_samples_are_fresh(tmp_path: Path) -> None:
+async def test_watchdog_pings_through_a_sensor_outage(tmp_path: Path) -> None:
+    """WATCHDOG=1 proves the process and its loops, not the sensor: a sensor outage is a fault on the
+    outputs, never a restart of the whole gateway (issue 21)."""
     path = str(tmp_path / "notify.sock")
     sd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sd.bind(path)
@@ -431,12 +433,10 @@ async def test_watchdog_pings_only_while_samples_are_fresh(tmp_path: Path) -> No
         await wait_until(lambda: d.fault is not None, 0.3, "fault")
         pings()
         await asyncio.sleep(0.4)
-        assert pings() == 0  # no fresh samples: systemd would restart us after WatchdogSec
+        assert pings() >= 4  # the outage goes on: the loops still run, so the pings do
+        assert d.status_snapshot().fault is not None  # ...and the fault is on the outputs' status
         keep.bus.faults(cfg.sensor.address).reconnect()
         await wait_until(lambda: d.fault is None, 2.0, "recovery")
-        pings()
-        await asyncio.sleep(0.4)
-        assert pings() >= 4
         assert await stop(d, task) == 0
     finally:
         sd.close()

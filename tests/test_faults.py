@@ -350,7 +350,8 @@ async def test_gatewayd_status_over_the_socket(tmp_path: Path, channel: str) -> 
     c = doc["counters"]
     assert doc["ready"] and doc["gateway_id"] == "faults"
     assert c["faults_by_kind"]["i2c_timeout"] == 1 and c["faults"] == 1 and c["samples"] > 100
-    assert set(c["output_errors"]) == {"jsonlines", "modbus", "zenoh", "canopen", "j1939"}
+    # every output the config runs (web is on by default, read-only on loopback)
+    assert set(c["output_errors"]) >= {"jsonlines", "modbus", "zenoh", "canopen", "j1939"}
     assert c["loop_latency_ms"]["max"] >= c["loop_latency_ms"]["mean"] > 0
     assert proc.returncode == 0, proc.stderr
     assert "i2c_timeout=1" in proc.stdout and "samples" in proc.stdout, proc.stdout

@@ -184,8 +184,10 @@ def test_daemon_notifies_ready_status_watchdog_stopping(tmp_path: Path, fake: Fa
         gaps = [b - a for a, b in itertools.pairwise(ping_t)]
         assert gaps and all(0.1 < g < 0.4 for g in gaps), gaps
         assert abs(sorted(gaps)[len(gaps) // 2] - 0.2) < 0.05, gaps  # median 0.2 s
-        # status_interval_s 0.5 -> 2 STATUS lines in 1.3 s; they carry the sample rate
-        assert len(statuses) >= 2 and all("samples/s" in s for s in statuses), statuses
+        # status_interval_s 0.5 -> 2 STATUS lines in 1.3 s that carry the sample rate (plus event lines:
+        # the first batch, a fault)
+        statuses = [s for s in statuses if "samples/s" in s]
+        assert len(statuses) >= 2, after
         rate = float(statuses[-1].split("; ")[0].removeprefix("STATUS=").split()[0])
         # 104 Hz emulated at speed 4 = 416 samples per wall second (25 % slack for scheduling on a busy box)
         assert 0.75 * 416 < rate < 1.25 * 416, statuses[-1]

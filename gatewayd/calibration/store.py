@@ -17,10 +17,11 @@ import hashlib
 import json
 import math
 import os
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from gatewayd.calibration.params import CalibrationSettings, validate
 from gatewayd.persist import atomic_write_text
@@ -37,6 +38,57 @@ _Z3: Vec3 = (0.0, 0.0, 0.0)
 
 class StoreError(Exception):
     """A calibration file that cannot be used; the message names the file and the problem."""
+
+
+class StoreConflict(StoreError):
+    """The file changed on disk since this process read it: not overwritten."""
+
+
+class StoreWriteError(OSError):
+    """Writing the record failed (ENOSPC, EROFS, EACCES...): a storage fault, not a sensor fault."""
+
+
+class SaveHook(Protocol):
+    """What the daemon installs (`set_save_hook`): called from whatever thread saves."""
+
+    def save_failed(self, state_dir: str, record: CalibrationRecord, exc: OSError) -> None: ...
+
+    def save_conflict(self, state_dir: str) -> None: ...
+
+    def saved(self, state_dir: str) -> None: ...
+
+
+_HOOK: SaveHook | None = None
+_SEEN: dict[str, str | None] = {}  # store path -> sha256 of the content last read/written (None: absent)
+_SEEN_LOCK = threading.Lock()
+
+
+def set_save_hook(hook: SaveHook | None) -> None:
+    """Install (or remove, with None) the daemon's handler for failed and conflicting saves."""
+    global _HOOK
+    _HOOK = hook
+
+
+def _digest(data: bytes | None) -> str | None:
+    return None if data is None else hashlib.sha256(data).hexdigest()
+
+
+def _disk_digest(path: Path) -> str | None:
+    try:
+        return _digest(path.read_bytes())
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"unreadable: {exc.errno}"
+
+
+def changed_on_disk(state_dir: str | os.PathLike[str]) -> bool:
+    """The file differs from what this process last read or wrote (True if it never looked)."""
+    path = store_path(state_dir)
+    with _SEEN_LOCK:
+        if str(path) not in _SEEN:
+            return True
+        return _SEEN[str(path)] != _disk_digest(path)
 
 
 @dataclass(frozen=True, slots=True)
@@ -226,19 +278,63 @@ def store_path(state_dir: str | os.PathLike[str]) -> Path:
 
 
 def save(state_dir: str | os.PathLike[str], record: CalibrationRecord) -> Path:
+    """Write ``record`` atomically, unless the file changed since this process read it (see the module
+    docstring: `StoreConflict`, `StoreWriteError`, or the hook's save_conflict / save_failed)."""
     path = store_path(state_dir)
-    atomic_write_text(path, dumps(record))
+    key = str(path)
+    text = dumps(record)
+    with _SEEN_LOCK:
+        if key in _SEEN and _disk_digest(path) != _SEEN[key]:
+            conflict = True
+        else:
+            conflict = False
+            try:
+                atomic_write_text(path, text)
+            except OSError as exc:
+                failure: OSError | None = exc
+            else:
+                failure = None
+                _SEEN[key] = _digest(text.encode("utf-8"))
+    hook = _HOOK
+    if conflict:
+        if hook is not None:
+            hook.save_conflict(os.fspath(state_dir))
+            return path
+        raise StoreConflict(f"{path}: changed on disk since this process read it (another writer, e.g. "
+                            "`gatewayd calibrate import`): not overwritten")
+    if failure is not None:
+        if hook is not None:
+            hook.save_failed(os.fspath(state_dir), record, failure)
+            return path
+        why = failure.strerror or failure
+        raise StoreWriteError(failure.errno, f"cannot write {path}: {why}") from failure
+    if hook is not None:
+        hook.saved(os.fspath(state_dir))
     return path
+
+
+def forget(state_dir: str | os.PathLike[str]) -> None:
+    """Drop what this process knew of the file (the next save writes unconditionally)."""
+    with _SEEN_LOCK:
+        _SEEN.pop(str(store_path(state_dir)), None)
 
 
 def load(state_dir: str | os.PathLike[str], expect: SensorIdentity | None = None) -> CalibrationRecord | None:
     """The stored record, None when there is none; StoreError when there is one that cannot be used."""
     path = store_path(state_dir)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except FileNotFoundError:
+        with _SEEN_LOCK:
+            _SEEN[str(path)] = None
         return None
-    except (OSError, UnicodeDecodeError) as exc:
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot read: {exc}") from None
+    with _SEEN_LOCK:
+        _SEEN[str(path)] = _digest(raw)  # seen, even if refused below: a refused file is not overwritten
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
         raise StoreError(f"{path}: cannot read: {exc}") from None
     return loads(text, str(path), expect)
 
@@ -249,4 +345,8 @@ def remove(state_dir: str | os.PathLike[str]) -> bool:
         path.unlink()
     except FileNotFoundError:
         return False
+    finally:
+        with _SEEN_LOCK:
+            if str(path) in _SEEN:
+                _SEEN[str(path)] = None
     return True

@@ -28,7 +28,7 @@ import logging
 import os
 import signal
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,11 +49,13 @@ from gatewayd.runtime.sensor import (
     VERIFY_INTERVAL_S,
     BusOpener,
     DriverMaker,
+    empty_timeout,
     open_blocking,
     step,
     timing,
 )
 from gatewayd.runtime.status import DaemonStats, StatusReports
+from gatewayd.runtime.storage import StateDirError, StorageFaults, resolve_state_dir
 from gatewayd.runtime.systemd import Notifier
 from gatewayd.runtime.worker import Worker, settle
 from gatewayd.sensors import open as sensor_open
@@ -61,7 +63,7 @@ from gatewayd.sensors.base import BatchFlag, SensorDriver, SensorError, SensorIn
 
 log = logging.getLogger("gatewayd.daemon")
 
-class Daemon(FaultEpisodes, StatusReports, DaemonHost):
+class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
     """Wires sensor -> pipeline -> outputs and supervises them (see the module docstring).
 
     ``open_bus``/``make_driver`` default to `gatewayd.sensors.open`; tests pass their own to keep
@@ -109,6 +111,9 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         self.data_faults: dict[str, float] = {}  # open data-fault episodes: kind -> wall start
         self.status_server: Any = None
         self._failed_opens = 0
+        self._previous_sensor: Any = None  # a reload's new [sensor] not opened yet: the one to keep
+        self.notified_ready = False  # READY=1 sent (outputs up; the sensor may still be missing)
+        self.storage_fault: str | None = None  # a state-dir write failed (see StorageFaults)
         self.commands = CommandLayer(self, base=config)  # the Gateway handle outputs get
         self.profiles = ProfileStage(config.profiles, config.gateway.state_dir, config.slope)
 
@@ -124,6 +129,7 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
                 loop.add_signal_handler(sig, handler)
                 signals.append(sig)
         check_state_dir(self.config.gateway.state_dir)
+        self._start_storage(loop)
         self.commands._loop = loop
         self.config, self.commands.overrides, problem = load_saved_parameters(self.config)
         if problem:
@@ -141,6 +147,12 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         await self._start_status_server()
         if self.notifier.watchdog_interval_s is not None:
             self._tasks.append(asyncio.create_task(self._watchdog_main(), name="watchdog"))
+        # READY once the outputs are up, with the sensor state in STATUS=: a sensor that is absent
+        # at start is a fault the outputs report, not a start timeout (and a restart loop)
+        self.notified_ready = True
+        self.notifier.ready(self._status_text())
+        log.info("ready: outputs up (%s), sensor %s", ", ".join(r.name for r in self.runners) or "none",
+                 "open" if self.driver is not None else "not open yet")
         try:
             await self._stop.wait()
         finally:
@@ -183,6 +195,7 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         await self._close_driver()
         for r in self.runners:
             await r.stop()
+        self._stop_storage()
         if self.status_server is not None:
             await self.status_server.stop()
         self._worker.close()
@@ -266,12 +279,16 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
             try:
                 await self._open_sensor()
             except (SensorError, OSError) as exc:
+                if self._previous_sensor is not None:
+                    self._keep_previous_sensor(exc)
+                    continue
                 failed_opens += 1
                 self._enter_fault(f"open failed: {exc}", ResultFlag.SENSOR_FAULT, fault_kind(exc))
                 log.debug("sensor open attempt %d failed: %s; next in %.2f s", failed_opens, exc,
                           self._backoff)
                 await self._back_off()
                 continue
+            self._previous_sensor = None  # a reload's new sensor opened: it stays
             if self.fault is not None:
                 # data flows again; the episode ends once CONFIRM_SAMPLES good samples went through
                 # (the backoff stays where it is until then, so a flapping chip is retried ever slower)
@@ -292,6 +309,15 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
             if self.fault is not None and not self._stop.is_set():
                 # not instantly: a chip that just reset or browned out needs a moment
                 await self._back_off()
+
+    def _keep_previous_sensor(self, exc: BaseException) -> None:
+        """A reload's new [sensor] does not open: back to the one that ran (opened at the next turn)."""
+        prev, self._previous_sensor = self._previous_sensor, None
+        self.stats.reloads_refused += 1
+        log.error("reload refused for [sensor]: the new sensor does not open (%s); the previous sensor "
+                  "(%s on %s) stays", exc, prev.chip, prev.bus.kind)
+        self.config = replace(self.config, sensor=prev)
+        self.commands.base = replace(self.commands.base, sensor=prev)
 
     async def _back_off(self) -> None:
         self._retry_in = self._backoff
@@ -341,18 +367,23 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         assert driver is not None
         self._last_sample_wall = time.monotonic()
         next_verify = time.monotonic() + VERIFY_INTERVAL_S
+        got_data = False
         while not self._stop.is_set() and not self._restart_sensor:
-            poll, timeout = self._timing()
+            poll, stall_timeout = self._timing()
+            # until the first samples after an open (turn-on time, settling) the configured timeout
+            # applies; then an empty FIFO for a few sample periods is a silent chip
+            timeout = empty_timeout(self.config.sensor) if got_data else stall_timeout
             t0 = time.monotonic()
             verify = t0 >= next_verify
             if verify:
                 next_verify = t0 + VERIFY_INTERVAL_S
             try:
                 batch, tb = await self._worker.call(step, driver, self.pipeline, verify,
-                                                    timeout=timeout + 1.0)
+                                                    timeout=stall_timeout + 1.0)
             except TimeoutError:
                 self._replace_worker()
-                raise Stale(f"sensor read did not return within {timeout + 1.0:.2f} s (bus hung?)") from None
+                limit = stall_timeout + 1.0
+                raise Stale(f"sensor read did not return within {limit:.2f} s (bus hung?)") from None
             now = time.monotonic()
             if batch.flags & (BatchFlag.FIFO_OVERRUN | BatchFlag.TIMESTAMP_GAP):
                 self.stats.dropped_samples += int(batch.dropped)  # lost, not settling discards
@@ -361,6 +392,7 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
                 if stuck:
                     raise Stuck("output stuck: the same raw reading repeated beyond what noise allows")
                 self._last_sample_wall = now
+                got_data = True
                 if self._stale_flagged:
                     self._stale_flagged = False
                     log.info("samples again after a %.2f s gap", now - self._stale_since)
@@ -376,11 +408,12 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
                     self._confirm_recovery()
                 if not self.ready.is_set():
                     self.ready.set()
-                    self.notifier.ready(self._status_text())
+                    self.notifier.status(self._status_text())
                     log.info("ready: first batch of %d samples through", len(batch))
             elif now - self._last_sample_wall > timeout:
-                raise Stale(f"no sample for {now - self._last_sample_wall:.2f} s "
-                             f"(sensor.read_timeout_s = {self.config.sensor.read_timeout_s:g})")
+                raise Stale(f"no sample for {now - self._last_sample_wall:.3f} s (empty FIFO for "
+                            f"{timeout:.3f} s, derived from the ODR; at most sensor.read_timeout_s = "
+                            f"{self.config.sensor.read_timeout_s:g})")
             await self._sleep(poll - (time.monotonic() - t0))
 
     # --- commands (DaemonHost) ---------------------------------------------------------------------
@@ -404,26 +437,35 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
                 return False
             self.notifier.reloading()
             try:
-                new = self.commands.rebase(load_config(self.config_path))
-            except ConfigError as exc:
+                return await self._reload_file(self.config_path)
+            except Exception as exc:  # never a crash, never RELOADING=1 without READY=1
                 self.stats.reloads_refused += 1
-                problems = "; ".join(str(p) for p in exc.problems) or str(exc)
-                log.error("reload refused, the running configuration stays: %s", problems)
-                self._reload_done()
+                log.error("reload refused, the running configuration stays: %s: %s", type(exc).__name__, exc)
                 return False
-            changed = self.apply(new)
-            self.stats.reloads += 1
-            log.info("reloaded %s: %s", self.config_path, ", ".join(changed) + " changed" if changed
-                     else "no change")
-            self._reload_done()
-            return True
+            finally:
+                self._reload_done()
+
+    async def _reload_file(self, path: Path) -> bool:
+        try:
+            # parsed on a thread: a big or deeply nested file must not stall the loop (Modbus, CAN)
+            loaded = await asyncio.to_thread(load_config, path)
+            loaded = resolve_state_dir(loaded, announce=False)
+        except (ConfigError, StateDirError) as exc:
+            self.stats.reloads_refused += 1
+            problems = "; ".join(str(p) for p in getattr(exc, "problems", ())) or str(exc)
+            log.error("reload refused, the running configuration stays: %s", problems)
+            return False
+        new = self.commands.rebase(loaded)
+        changed = self.apply(new)
+        self.stats.reloads += 1
+        reloaded_store = await self._reload_calibration_store()
+        log.info("reloaded %s: %s%s", path, ", ".join(changed) + " changed" if changed else "no change",
+                 "; calibration store re-read" if reloaded_store else "")
+        return True
 
     def _reload_done(self) -> None:
-        """READY=1 ends the reload for systemd, but only once the first batch made us ready at all."""
-        if self.ready.is_set():
-            self.notifier.ready(self._status_text())
-        else:
-            self.notifier.status(self._status_text())
+        """READY=1 ends every reload for systemd (RELOADING=1 without it leaves the unit 'reloading')."""
+        self.notifier.ready(self._status_text())
 
     def apply(self, new: Config) -> list[str]:
         """Switch to ``new``, rebuilding only what its changed sections need; returns their names."""
@@ -437,6 +479,8 @@ class Daemon(FaultEpisodes, StatusReports, DaemonHost):
         if "profiles" in changed or "slope" in changed:
             self.profiles.reconfigure(new.profiles, new.slope)
         if "sensor" in changed:
+            if self._previous_sensor is None and self.driver is not None:
+                self._previous_sensor = old.sensor  # kept if the new one does not open
             self._restart_sensor = True  # the sensor task closes and re-opens, with a new pipeline
             self._wake_up()
         elif _pipeline_changes(old, new) and self.pipeline is not None:
@@ -486,6 +530,11 @@ def check_state_dir(path: str) -> bool:
 def run_daemon(config: Config, config_path: Path | None) -> int:
     """`gatewayd run`: run the daemon until SIGTERM/SIGINT; returns the exit code."""
     setup_logging(config.gateway.log_level)
+    try:
+        config = resolve_state_dir(config)
+    except StateDirError as exc:
+        log.error("%s", exc)
+        return 2
 
     async def main() -> int:
         return await Daemon(config, config_path).run()

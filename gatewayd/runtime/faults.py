@@ -24,7 +24,7 @@ import numpy as np
 
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.pipeline import faulted
-from gatewayd.runtime.sensor import MIN_POLL_S
+from gatewayd.runtime.sensor import MIN_POLL_S, BusSetupError
 from gatewayd.sensors.base import SensorConfigError, SensorIdentityError, SensorIOError, SensorNotFound
 
 if TYPE_CHECKING:
@@ -40,8 +40,12 @@ log = logging.getLogger("gatewayd.daemon")
 CONFIRM_SAMPLES = 64
 
 # Fault kinds, the keys of DaemonStats.faults_by_kind (and of the status counters).
-FAULT_KINDS = ("i2c_nack", "i2c_timeout", "bus_hung", "not_found", "wrong_who_am_i", "chip_reset",
-               "stale", "stuck", "saturated", "temperature_range", "fifo_overrun", "other")
+# bus_error: the bus returned short/malformed data or raised a non-OSError (USB-I2C bridges);
+# bus_setup: the bus cannot be built from the config (factory, replay file); storage: a state-dir
+# write failed (the calibration stays applied, the save is retried: no sensor fault, no re-open).
+FAULT_KINDS = ("i2c_nack", "i2c_timeout", "bus_hung", "bus_error", "bus_setup", "not_found", "wrong_who_am_i",
+               "chip_reset", "stale", "stuck", "saturated", "temperature_range", "fifo_overrun", "storage",
+               "other")
 # Data faults: the chip works, the rows carrying these flags are invalid (FIFO_OVERRUN rows are
 # marked STALE: they arrive late, the reader fell behind by more than the FIFO holds).
 DATA_FAULTS = (("saturated", ResultFlag.SATURATED), ("temperature_range", ResultFlag.TEMPERATURE_RANGE),
@@ -68,11 +72,15 @@ def fault_kind(exc: BaseException) -> str:
         return "not_found"
     if isinstance(exc, SensorConfigError):
         return "chip_reset"
+    if isinstance(exc, BusSetupError):
+        return "bus_setup"
     cause = exc if isinstance(exc, OSError) else exc.__cause__
     if isinstance(exc, SensorIOError) and "did not finish" in str(exc):
         return "bus_hung"
     if isinstance(cause, OSError):
         return "i2c_timeout" if cause.errno == errno.ETIMEDOUT else "i2c_nack"
+    if isinstance(exc, SensorIOError) and cause is not None:
+        return "bus_error"
     return "other"
 
 

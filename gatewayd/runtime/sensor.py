@@ -15,12 +15,30 @@ from typing import Any
 from gatewayd.estimators.result import TiltBatch
 from gatewayd.pipeline import Pipeline
 from gatewayd.sensors import open as sensor_open
-from gatewayd.sensors.base import SampleBatch, SensorDriver, SensorInfo
+from gatewayd.sensors import registers as R
+from gatewayd.sensors.base import (
+    SampleBatch,
+    SensorConfigError,
+    SensorDriver,
+    SensorError,
+    SensorInfo,
+    SensorIOError,
+)
 from gatewayd.sensors.settings import SensorSettings
 
-VERIFY_INTERVAL_S = 1.0  # wall s between verify_configuration() calls: a chip reset is caught within ~1 s
+VERIFY_INTERVAL_S = 1.0  # wall s between full verify_configuration() calls (CTRL1_XL/CTRL2_G: every batch)
 MIN_POLL_S = 0.002  # wall s: a sped-up emulator at 833 Hz would otherwise wake the loop every 1-2 ms
-MIN_TIMEOUT_S = 0.1  # wall s floor of the read timeout: scheduling jitter is not a dead sensor
+MIN_TIMEOUT_S = 0.1  # wall s floor of the stale watchdog's timeout: scheduling jitter is not a dead sensor
+# The fault-detection claim (docs): a NACK, reset, configuration change or silent chip is seen within
+# 50 ms of sensor time at every ODR. The read round runs at least every FAULT_POLL_S (a slow ODR with
+# a big watermark reads part batches), and an empty FIFO for EMPTY_BATCHES batch periods (at least
+# EMPTY_MIN_SAMPLES sample periods) is a silent chip. Reads after a scheduling delay find the samples
+# that accrued meanwhile, so jitter does not make the FIFO look empty: no wall-clock floor is needed.
+FAULT_DETECT_S = 0.05
+FAULT_POLL_S = 0.02
+EMPTY_BATCHES = 1.5
+EMPTY_MIN_SAMPLES = 2.0
+EMPTY_MIN_WALL_S = 0.03  # a worker round under load; also the emulator's speed-up stops here
 OPEN_TIMEOUT_S = 10.0  # wall s for open() (reset, boot waits, settling): longer means a hung bus
 BusOpener = Callable[[SensorSettings, Any], Any]
 DriverMaker = Callable[[SensorSettings, Any, Any], SensorDriver]
@@ -36,38 +54,118 @@ def make_clock(sensor: SensorSettings) -> Any:
     return sensor_open.default_clock(sensor)
 
 
+def batch_size(s: SensorSettings) -> int:
+    """Samples per FIFO batch (the watermark, derived from max_latency_ms when 0); 1 if not derivable."""
+    try:
+        return max(int(s.batch_samples), 1)
+    except (ValueError, AttributeError):
+        return max(int(s.fifo_watermark), 1)
+
+
 def timing(s: SensorSettings) -> tuple[float, float]:
-    """(poll period, read timeout) in wall seconds for the current sensor settings."""
+    """(poll period, stale-watchdog timeout) in wall seconds for the current sensor settings."""
     scale = time_scale(s)
-    poll = max(s.fifo_watermark / s.odr_hz / scale, MIN_POLL_S)
+    poll = max(min(batch_size(s) / s.odr_hz, FAULT_POLL_S) / scale, MIN_POLL_S)
     timeout = max(s.read_timeout_s / scale, MIN_TIMEOUT_S, 3 * poll)
     return poll, timeout
 
 
+def empty_timeout(s: SensorSettings) -> float:
+    """Wall seconds of empty reads that make a silent chip a fault: derived from the ODR (see
+    FAULT_DETECT_S), never longer than ``sensor.read_timeout_s``."""
+    derived = max(EMPTY_BATCHES * min(batch_size(s) / s.odr_hz, FAULT_POLL_S), EMPTY_MIN_SAMPLES / s.odr_hz)
+    return max(min(derived, s.read_timeout_s) / time_scale(s), EMPTY_MIN_WALL_S)
+
+
+def bus_fault(driver: SensorDriver, exc: Exception, what: str) -> SensorIOError:
+    """A bus that returned short or malformed data, or raised something that is not an OSError (a
+    USB-I2C bridge library's own exception): a sensor fault like a NACK, re-opened with backoff."""
+    return SensorIOError(f"{what}: the bus returned bad data or failed: {type(exc).__name__}: {exc}",
+                         bus=getattr(driver, "bus_name", ""), address=getattr(driver, "address", None))
+
+
+class BusSetupError(SensorError):
+    """The bus cannot be built from ``[sensor.bus]``/``[sensor.emulator]`` (a factory that does not
+    import, is not callable without arguments or returns no bus; a replay file that cannot be read).
+    A sensor fault like a missing chip (retried with backoff: the file may appear), not a crash; a
+    reload that leads here keeps the previous sensor."""
+
+
 def open_blocking(settings: SensorSettings, open_bus: BusOpener, make_driver: DriverMaker
                   ) -> tuple[SensorDriver, SensorInfo]:
-    """Open the bus and the driver (blocking: on the worker thread); the bus is closed on failure."""
+    """Open the bus and the driver (blocking: on the worker thread); the bus is closed on failure.
+    Whatever the bus or its factory raises becomes a SensorError (see `BusSetupError`, `bus_fault`)."""
     clock = make_clock(settings)
-    bus = open_bus(settings, clock)
+    try:
+        bus = open_bus(settings, clock)
+    except (SensorError, OSError):
+        raise
+    except Exception as exc:
+        raise BusSetupError(f"cannot open the sensor bus: {type(exc).__name__}: {exc}",
+                            bus=settings.bus.kind) from exc
     try:
         driver = make_driver(settings, bus, clock)
         info = driver.open()
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(Exception):
             bus.close()
+        if isinstance(exc, Exception) and not isinstance(exc, (SensorError, OSError)):
+            raise bus_fault(locals().get("driver") or _NoDriver(settings), exc, "sensor open") from exc
         raise
     return driver, info
 
 
+class _NoDriver:
+    """Names bus and address in a message when the driver could not even be made."""
+
+    def __init__(self, settings: SensorSettings) -> None:
+        self.bus_name = settings.bus.kind
+        self.address = settings.address
+
+
+def check_rate_config(driver: SensorDriver) -> None:
+    """Read CTRL1_XL (and CTRL2_G) back in one burst after every batch: a chip reset or a full-scale
+    or ODR change behind the driver is caught before the batch read with it is computed.
+
+    Uses the driver's expected register values; a driver without them (a test double) is skipped.
+    TODO(D): a public ``Lsm6dsxDriver.verify_rate_config()`` would replace the two private reads.
+    """
+    expected: dict[int, int] | None = getattr(driver, "_expected", None)
+    read_block = getattr(driver, "_read_block", None)
+    if not expected or read_block is None:
+        return
+    regs = [r for r in (R.REG["CTRL1_XL"], R.REG["CTRL2_G"]) if r in expected]
+    if not regs:
+        return
+    data = read_block(regs[0], regs[-1] - regs[0] + 1)
+    for r in regs:
+        got = data[r - regs[0]]
+        if got != expected[r]:
+            name = "CTRL1_XL" if r == R.REG["CTRL1_XL"] else "CTRL2_G"
+            raise SensorConfigError(
+                f"{name} reads back 0x{got:02X}, wrote 0x{expected[r]:02X} (chip reset or configuration "
+                "changed behind the driver): batch discarded, re-applying",
+                bus=getattr(driver, "bus_name", ""), address=getattr(driver, "address", None), register=r)
+
+
 def step(driver: SensorDriver, pipeline: Pipeline, verify: bool) -> tuple[SampleBatch, TiltBatch | None]:
     """One blocking round on the worker thread: verify (now and then, and on an empty FIFO), read
-    the FIFO, compute."""
-    if verify:
-        driver.verify_configuration()
-    batch = driver.read_batch()
-    if len(batch) == 0:
-        # a watermark period passed and nothing came: a chip that lost its configuration (reset,
-        # brown-out) stops sampling, so look now instead of at the next once-a-second check
-        driver.verify_configuration()
-        return batch, None
+    the FIFO, check the rate/full-scale registers, compute. Every failure of the bus is a SensorError
+    (a fault with recovery); only the pipeline's own exceptions propagate as they are (bugs)."""
+    try:
+        if verify:
+            driver.verify_configuration()
+        batch = driver.read_batch()
+        if len(batch) == 0:
+            # a watermark period passed and nothing came: a chip that lost its configuration (reset,
+            # brown-out) stops sampling, so look now instead of at the next once-a-second check
+            driver.verify_configuration()
+            return batch, None
+        check_rate_config(driver)
+    except SensorError:
+        raise
+    except OSError:
+        raise
+    except Exception as exc:
+        raise bus_fault(driver, exc, "sensor read") from exc
     return batch, pipeline.update(batch)

@@ -48,6 +48,7 @@ daemon_log = logging.getLogger("gatewayd.daemon")
 
 SOCKET_NAME = "status.sock"
 CLIENT_TIMEOUT_S = 3.0
+STATUS_RETRY_S = 2.0  # wall s between attempts to take a busy status socket
 
 
 def socket_path(state_dir: str | os.PathLike[str]) -> Path:
@@ -92,6 +93,9 @@ class StatusReports:
     fault_kind: str | None
     data_faults: dict[str, float]
     status_server: StatusServer | None
+    storage_fault: str | None
+    _sensor_task: asyncio.Task[None] | None
+    _spawn: Callable[..., None]
     _started_wall: float
     _last_sample_wall: float
     _stale_flagged: bool
@@ -137,33 +141,57 @@ class StatusReports:
             "loop_latency_ms": {"last": st.loop_latency_ms, "max": st.loop_latency_max_ms,
                                 "mean": st.loop_latency_sum_ms / st.batches if st.batches else 0.0},
             "open_attempts": st.open_attempts, "reloads": st.reloads, "reloads_refused": st.reloads_refused,
+            "storage_fault": self.storage_fault,
         }
 
     async def _start_status_server(self) -> None:
-        """The `gatewayd status` socket under the state dir; without one the daemon runs on (logged)."""
+        """The `gatewayd status` socket under the state dir; without one the daemon runs on (logged)
+        and retries every STATUS_RETRY_S (a busy socket: another daemon that is stopping)."""
         path = socket_path(self.config.gateway.state_dir)
+        if await self._try_status_server(path, first=True):
+            return
+        self._spawn(self._retry_status_server(path), "status-socket-retry")
+
+    async def _try_status_server(self, path: Path, first: bool) -> bool:
         server = StatusServer(path, self.status_snapshot)
         try:
             await server.start()
         except OSError as exc:
-            daemon_log.warning("status socket %s not available (%s): `gatewayd status` will not answer", path,
-                        exc.strerror or exc)
-            return
+            if first:
+                daemon_log.warning("status socket %s not available (%s): `gatewayd status` will not answer; "
+                                   "retrying every %g s", path, exc.strerror or exc, STATUS_RETRY_S)
+            return False
         self.status_server = server
-        daemon_log.info("status socket: %s", path)
+        daemon_log.info("status socket: %s%s", path, "" if first else " (free again)")
+        return True
+
+    async def _retry_status_server(self, path: Path) -> None:
+        while self.status_server is None:
+            await asyncio.sleep(STATUS_RETRY_S)
+            if await self._try_status_server(path, first=False):
+                return
 
     def healthy(self) -> bool:
-        """Fresh samples and no fault: what the watchdog vouches for."""
+        """Fresh samples and no fault (for tools and tests; the watchdog vouches for `alive`)."""
         _, timeout = self._timing()
         return self.fault is None and self.ready.is_set() and \
             time.monotonic() - self._last_sample_wall <= timeout
+
+    def alive(self) -> bool:
+        """The process and its loops work: the watchdog task runs (so the event loop turns) and the
+        sensor task is there (its bus calls are bounded by timeouts, so it cannot hang for ever).
+        A sensor fault is no reason for a restart: it is reported on the outputs."""
+        task = self._sensor_task
+        return task is not None and not task.done()
 
     def _status_text(self, rate: float | None = None) -> str:
         parts = []
         if self.fault is not None:
             parts.append(f"SENSOR FAULT ({self.fault}), retry in {self._retry_in:g} s")
         elif not self.ready.is_set():
-            parts.append("starting")
+            parts.append("sensor: waiting for the first sample")
+        if self.storage_fault is not None:
+            parts.append(f"STORAGE FAULT ({self.storage_fault})")
         if rate is not None:
             parts.append(f"{rate:.1f} samples/s")
         r = self.last_result
@@ -191,9 +219,10 @@ class StatusReports:
     async def _watchdog_main(self) -> None:
         interval = self.notifier.watchdog_interval_s
         assert interval is not None
-        daemon_log.info("systemd watchdog: pinging every %.3g s while samples are fresh", interval)
+        daemon_log.info("systemd watchdog: pinging every %.3g s while the daemon's loops run (sensor faults "
+                        "are reported on the outputs, not by a restart)", interval)
         while True:
-            if self.healthy():
+            if self.alive():
                 self.notifier.watchdog()
             await asyncio.sleep(interval)
 
@@ -327,6 +356,12 @@ def main(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             print(f"gatewayd status: {exc}", file=sys.stderr)
             return 2
+        from gatewayd.runtime.storage import StateDirError, resolve_state_dir
+
+        # the daemon's per-user fallback, if it took one; if it could not start there either, query()
+        # names the socket that is not there
+        with contextlib.suppress(StateDirError):
+            cfg = resolve_state_dir(cfg, announce=False)
         path = socket_path(cfg.gateway.state_dir)
     try:
         doc = query(path)
