@@ -15,15 +15,11 @@ import pytest
 
 from gatewayd.daemon import Daemon
 from tests.canopen_master import RemoteMaster
-from tests.helpers import wait_for
-from tests.test_canopen_device import NODE, PSI, THETA, KeepBus, config_text, i16, start_daemon, stop_daemon
-from tests.test_canopen_slcan import call, ids, ptys, remote  # noqa: F401  (fixtures)
+from tests.helpers import KeepBus, stop_daemon, wait_for
+from tests.support.canopen import NODE, PSI, THETA, config_text, i16, start_daemon, u
+from tests.support.slcan import call, ids
 
 pytestmark = pytest.mark.skipif(__import__("shutil").which("socat") is None, reason="socat not installed")
-
-
-def u(hexdata: str) -> int:
-    return int.from_bytes(bytes.fromhex(hexdata), "little")
 
 
 def slcan_config(tmp_path: Path, port: Path, extra: str = "") -> str:
@@ -44,8 +40,8 @@ def canopen_health(d: Daemon) -> Any:
     return next(r.output.health() for r in d.runners if r.name == "canopen")
 
 
-async def test_sdo_right_after_a_rebuilding_write_is_answered(tmp_path: Path, ptys: Any,  # noqa: F811
-                                                             remote: RemoteMaster) -> None:  # noqa: F811
+async def test_sdo_right_after_a_rebuilding_write_is_answered(tmp_path: Path, ptys: Any,
+                                                             remote: RemoteMaster) -> None:
     """Item 3: 6000h and 2300h writes rebuild the output; the read sent at once (no retry, 1.5 s
     timeout) must be answered. Before, the request fell into the gap between the old and the new node."""
     d, task = await start_daemon(slcan_config(tmp_path, ptys[0]))
@@ -69,8 +65,8 @@ async def test_sdo_right_after_a_rebuilding_write_is_answered(tmp_path: Path, pt
         await stop_daemon(d, task)
 
 
-async def test_sub_indices_emcy_cob_id_and_error_history(tmp_path: Path, ptys: Any,  # noqa: F811
-                                                         remote: RemoteMaster) -> None:  # noqa: F811
+async def test_sub_indices_emcy_cob_id_and_error_history(tmp_path: Path, ptys: Any,
+                                                         remote: RemoteMaster) -> None:
     """Items 4, 5 and 8: a VAR has only sub-index 0; 1014h bit 31 is accepted and silences EMCY (1003h
     still records); 1003h.0 takes only 0; 1009h/100Ah answer the EDS defaults."""
     keep = KeepBus()
@@ -110,7 +106,7 @@ async def test_sub_indices_emcy_cob_id_and_error_history(tmp_path: Path, ptys: A
         await stop_daemon(d, task)
 
 
-async def test_stuck_chip_is_one_emcy(tmp_path: Path, ptys: Any, remote: RemoteMaster) -> None:  # noqa: F811
+async def test_stuck_chip_is_one_emcy(tmp_path: Path, ptys: Any, remote: RemoteMaster) -> None:
     """Item 6: a chip that stays stuck across re-opens is one FF01h (no 0000h/FF01h per re-open, no
     duplicates in 1003h); it is reset once the daemon confirms the recovery."""
     keep = KeepBus()
@@ -131,7 +127,7 @@ async def test_stuck_chip_is_one_emcy(tmp_path: Path, ptys: Any, remote: RemoteM
         await stop_daemon(d, task)
 
 
-async def test_emcy_inhibit_survives_rebuilds(tmp_path: Path, ptys: Any, remote: RemoteMaster) -> None:  # noqa: F811
+async def test_emcy_inhibit_survives_rebuilds(tmp_path: Path, ptys: Any, remote: RemoteMaster) -> None:
     """Item 6: the 1015h inhibit time holds across output rebuilds (each 2300h write rebuilds)."""
     d, task = await start_daemon(slcan_config(tmp_path, ptys[0]))
     try:
@@ -150,8 +146,8 @@ async def test_emcy_inhibit_survives_rebuilds(tmp_path: Path, ptys: Any, remote:
         await stop_daemon(d, task)
 
 
-async def test_invalid_results_carry_the_error_value(tmp_path: Path, ptys: Any,  # noqa: F811
-                                                     remote: RemoteMaster) -> None:  # noqa: F811
+async def test_invalid_results_carry_the_error_value(tmp_path: Path, ptys: Any,
+                                                     remote: RemoteMaster) -> None:
     """Item 7: at +3 g the raw axes saturate; 6010h/6110h/2100h.2 and TPDO1 carry 0x8000 / 0x80000000
     and TPDO1's status byte says not valid + saturated (no clipped 80.44 deg that looks valid)."""
     keep = KeepBus()
@@ -182,8 +178,8 @@ async def test_invalid_results_carry_the_error_value(tmp_path: Path, ptys: Any, 
         await stop_daemon(d, task)
 
 
-async def test_lss_slave_and_heartbeat_consumer(tmp_path: Path, ptys: Any,  # noqa: F811
-                                                remote: RemoteMaster) -> None:  # noqa: F811
+async def test_lss_slave_and_heartbeat_consumer(tmp_path: Path, ptys: Any,
+                                                remote: RemoteMaster) -> None:
     """Item 9: python canopen's LSS master: identity, fastscan, selective switch, configure node-ID and
     bit timing, store (survives in parameters.toml), active after reset communication. 1016h: a
     watched node that stops its heartbeat raises EMCY 8130h, its return clears it."""
@@ -235,8 +231,8 @@ def emcys_of(m: RemoteMaster, since: int, node: int) -> list[tuple[int, int, int
     return [struct.unpack_from("<HBH", bytes.fromhex(d)) for _, d in ids(m, since, 0x80 + node)]
 
 
-async def test_daemon_counters_as_objects(tmp_path: Path, ptys: Any,  # noqa: F811
-                                          remote: RemoteMaster) -> None:  # noqa: F811
+async def test_daemon_counters_as_objects(tmp_path: Path, ptys: Any,
+                                          remote: RemoteMaster) -> None:
     """Item 10: 2500h carries the daemon's counters (the list of Modbus input registers 150-156)."""
     keep = KeepBus()
     d, task = await start_daemon(slcan_config(tmp_path, ptys[0]), open_bus=keep)
@@ -263,8 +259,8 @@ RESTRICTED = (0x000, 0x001, 0x07F, 0x101, 0x180, 0x581, 0x58A, 0x5FF, 0x601, 0x6
               0x701, 0x70A, 0x77F, 0x780, 0x7E5, 0x7FF)
 
 
-async def test_restricted_cob_ids_and_node_id_clash(tmp_path: Path, ptys: Any,  # noqa: F811
-                                                    remote: RemoteMaster) -> None:  # noqa: F811
+async def test_restricted_cob_ids_and_node_id_clash(tmp_path: Path, ptys: Any,
+                                                    remote: RemoteMaster) -> None:
     """Issue 21: a TPDO refuses the CiA 301 restricted CAN-IDs (and the SYNC COB-ID) with 0x06090030;
     a foreign heartbeat on our node-ID raises EMCY 8150h once and shows in the output's health."""
     d, task = await start_daemon(slcan_config(tmp_path, ptys[0]))
@@ -291,7 +287,7 @@ async def test_restricted_cob_ids_and_node_id_clash(tmp_path: Path, ptys: Any,  
 
 
 async def test_malformed_sdo_frames_are_ignored_or_aborted_without_a_log_flood(
-        tmp_path: Path, ptys: Any, remote: RemoteMaster,  # noqa: F811
+        tmp_path: Path, ptys: Any, remote: RemoteMaster,
         caplog: pytest.LogCaptureFixture) -> None:
     """Issue 21: short SDO frames are ignored (CiA 301: an SDO frame has 8 bytes), an unknown command
     specifier gets abort 0x05040001; no traceback, at most an aggregated line per 10 s."""

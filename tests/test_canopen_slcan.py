@@ -5,69 +5,20 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import os
 import shutil
-import signal
 import statistics
 import struct
-import subprocess
-import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from tests.canopen_master import RemoteMaster
-from tests.test_canopen_device import (
-    EDS,
-    NODE,
-    PSI,
-    THETA,
-    KeepBus,
-    config_text,
-    i16,
-    start_daemon,
-    stop_daemon,
-)
+from tests.helpers import KeepBus, stop_daemon
+from tests.support.canopen import NODE, PSI, THETA, config_text, i16, start_daemon
+from tests.support.slcan import call, ids
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (apt socat)")
-
-
-@pytest.fixture
-def ptys(tmp_path: Path) -> Any:
-    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
-    proc = subprocess.Popen(["socat", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
-                            stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 5
-    while not (a.exists() and b.exists()):
-        assert time.monotonic() < deadline and proc.poll() is None, "socat did not create the ptys"
-        time.sleep(0.01)
-    yield a, b
-    proc.send_signal(signal.SIGTERM)
-    proc.wait(5)
-
-
-@pytest.fixture
-def remote(ptys: tuple[Path, Path]) -> Any:
-    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("canopen_master.py")), "slcan",
-                             str(ptys[1]), str(NODE), EDS], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    m = RemoteMaster(proc)
-    yield m
-    try:
-        m.close()
-    finally:
-        proc.stdin.close()
-        proc.wait(5)
-
-
-def ids(m: RemoteMaster, since: int, can_id: int) -> list[tuple[float, str]]:
-    return [(t, d) for t, i, d in m.frames(since=since)["frames"] if i == can_id]
-
-
-async def call(m: RemoteMaster, op: str, **kw: Any) -> Any:
-    return await asyncio.to_thread(getattr(m, op), **kw)
 
 
 async def test_master_in_another_process_over_slcan(tmp_path: Path, ptys: tuple[Path, Path],
