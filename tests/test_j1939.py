@@ -15,12 +15,12 @@ from typing import Any
 import can
 import cantools
 import pytest
-from tests.test_canopen_device import NODE, SIGMA6_DEG, KeepBus, config_text, start_daemon, stop_daemon
 
 from gatewayd.outputs import can_bus
 from gatewayd.outputs.j1939.messages import PGN_ADDRESS_CLAIMED, dbc_text, frame_id, make_name
 from gatewayd.outputs.j1939.node import J1939Node
 from gatewayd.outputs.j1939.settings import J1939Settings
+from tests.test_canopen_device import NODE, SIGMA6_DEG, KeepBus, config_text, start_daemon, stop_daemon
 
 DBC = Path(__file__).resolve().parents[1] / "docs" / "gatewayd-j1939.dbc"
 PITCH, ROLL = 12.5, -3.25
@@ -53,7 +53,7 @@ def test_committed_dbc_is_current_and_loads() -> None:
     assert DBC.read_text(encoding="utf-8") == dbc_text(), \
         "stale: run `gatewayd j1939-dbc -o docs/gatewayd-j1939.dbc`"
     db = cantools.database.load_file(str(DBC))
-    assert {m.name for m in db.messages} == {"SSI2", "SSI"}
+    assert {m.name for m in db.messages} == {"SSI2", "SSI", "DM1"}
     assert db.get_message_by_name("SSI2").frame_id & 0x3FFFF00 == 0xF02900
 
 

@@ -14,9 +14,19 @@ PGN_SSI2 = 61481  # 0xF029
 PGN_SSI = 61459  # 0xF013
 PGN_ADDRESS_CLAIMED = 60928  # 0xEE00
 PGN_REQUEST = 59904  # 0xEA00
+PGN_ACKNOWLEDGMENT = 59392  # 0xE800: ACK (control 0) / NACK (control 1)
+PGN_TP_CM = 60416  # 0xEC00: transport protocol connection management (BAM, RTS/CTS)
+PGN_TP_DT = 60160  # 0xEB00: transport protocol data transfer
+PGN_DM1 = 65226  # 0xFECA: active diagnostic trouble codes
+PGN_DM2 = 65227  # 0xFECB: previously active diagnostic trouble codes
+PGN_DM3 = 65228  # 0xFECC: clear previously active DTCs (requested)
+PGN_DM11 = 65235  # 0xFED3: clear active DTCs (requested)
+PGN_COMMANDED_ADDRESS = 65240  # 0xFED8: NAME + new address, 9 bytes (always by transport protocol)
+PGN_SOFTWARE_ID = 65242  # 0xFEDA
+PGN_COMPONENT_ID = 65259  # 0xFEEB
 ADDRESS_NULL = 254  # "cannot claim"
 ADDRESS_GLOBAL = 255
-
+DBC_SOURCE_ADDRESS = 128  # J1939Settings().source_address: the frame IDs of docs/gatewayd-j1939.dbc
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,9 +49,11 @@ class Message:
     pgn: int
     signals: tuple[Signal, ...]
     comment: str
+    priority: int = 3  # the default priority (the DBC's frame ID carries it)
 
 
 _FOM = "00 fully functional, 01 degraded, 10 error, 11 not available"
+_LAMP = "00 off, 01 on, 11 not available"
 _COMP = "00 off (static mode), 01 on (dynamic mode), 10 error, 11 not available"
 MESSAGES: tuple[Message, ...] = (
     Message("SSI2", PGN_SSI2, (
@@ -66,6 +78,25 @@ MESSAGES: tuple[Message, ...] = (
         Signal("PitchRollCompensated", 54, 2, maximum=3, spn=3326, comment=_COMP),
         Signal("PitchRollLatency", 56, 8, 0.5, 0.0, 0.0, 125.0, "ms", 3327, "Age of the angles when sent"),
     ), "Slope Sensor Information"),
+    # DM1 as its single-frame form (no or one active DTC); with more DTCs it is sent by BAM
+    # (TP.CM/TP.DT, see dm.py and docs/j1939.md) and the DTCs repeat every 4 bytes after byte 2.
+    Message("DM1", PGN_DM1, (
+        Signal("ProtectLampStatus", 0, 2, maximum=3, spn=987, comment=_LAMP),
+        Signal("AmberWarningLampStatus", 2, 2, maximum=3, spn=624, comment=_LAMP),
+        Signal("RedStopLampStatus", 4, 2, maximum=3, spn=623, comment=_LAMP),
+        Signal("MalfunctionIndicatorLampStatus", 6, 2, maximum=3, spn=1213, comment=_LAMP),
+        Signal("FlashLamps", 8, 8, maximum=255, spn=3038,
+               comment="Lamp flash states: 0xFF (not used, no flashing)"),
+        Signal("DTC1_SPN", 16, 16, maximum=65535, spn=1214,
+               comment="Low 16 bits of the SPN of the first active DTC (0 = none; ours are 520192 + n)"),
+        Signal("DTC1_FMI", 32, 5, maximum=31, spn=1215, comment="Failure mode identifier"),
+        Signal("DTC1_SPN_High", 37, 3, maximum=7, spn=1214,
+               comment="High 3 bits of the SPN (SPN = DTC1_SPN + 65536 * DTC1_SPN_High)"),
+        Signal("DTC1_OccurrenceCount", 48, 7, maximum=127, spn=1216,
+               comment="Activations since the last clear (DM3/DM11), 127 = not available"),
+        Signal("DTC1_ConversionMethod", 55, 1, maximum=1, spn=1706,
+               comment="0: J1939-73 version 4 SPN layout"),
+    ), "Active Diagnostic Trouble Codes", priority=6),
 )
 BY_NAME = {m.name: m for m in MESSAGES}
 DEGRADING = ResultFlag.NOT_AT_REST | ResultFlag.EXTERNAL_ACCEL | ResultFlag.CALIBRATING
@@ -144,18 +175,21 @@ def make_name(s: J1939Settings, gateway_id: str = "gw1") -> int:
             | s.industry_group << 60 | int(s.arbitrary_address_capable) << 63)
 
 
-def dbc_text(source_address: int = 0xFE) -> str:
-    """docs/gatewayd-j1939.dbc: our messages, frame IDs with the given source address."""
+def dbc_text(source_address: int = DBC_SOURCE_ADDRESS) -> str:
+    """docs/gatewayd-j1939.dbc: our messages. J1939 DBC convention: 29-bit IDs with the default
+    priority, the PGN and the source address the node claims by default (so ``decode_message(0x0CF02980)``
+    finds SSI2), ``VFrameFormat`` J1939PG, ``ProtocolType`` J1939. A node on another address:
+    load with ``frame_id_mask=0x03FFFF00`` and look up with ``get_message_by_frame_id``."""
     lines = ['VERSION "gatewayd"', "", "NS_ :", "", "BS_:", "", "BU_: gatewayd", ""]
     attrs = []
     for m in MESSAGES:
-        fid = frame_id(3, m.pgn, source_address) | 0x80000000  # DBC: bit 31 = extended frame
+        fid = frame_id(m.priority, m.pgn, source_address) | 0x80000000  # DBC: bit 31 = extended frame
         lines.append(f"BO_ {fid} {m.name}: 8 gatewayd")
         for s in m.signals:
             lines.append(f' SG_ {s.name} : {s.start}|{s.length}@1+ ({s.scale:.10g},{s.offset:.10g}) '
                          f'[{s.minimum:.10g}|{s.maximum:.10g}] "{s.unit}" Vector__XXX')
         lines.append("")
-        attrs.append(f'CM_ BO_ {fid} "{m.comment} (PGN {m.pgn}), priority 3 default";')
+        attrs.append(f'CM_ BO_ {fid} "{m.comment} (PGN {m.pgn}), priority {m.priority} default";')
         attrs += [f'CM_ SG_ {fid} {s.name} "SPN {s.spn}: {s.comment}";' for s in m.signals]
         attrs.append(f"BA_ \"VFrameFormat\" BO_ {fid} 3;")
     lines += [*attrs, "",

@@ -1,5 +1,12 @@
-"""The J1939 node: address claim (J1939-81) and periodic SSI2/SSI on a shared CAN bus, and the
-`Output` the daemon runs (see the package docstring for the message semantics)."""
+"""The J1939 node: address claim (J1939-81), periodic SSI2/SSI, requests (J1939-21), diagnostics
+(J1939-73, `dm`), transport protocol (`transport`) on a shared CAN bus, and the `Output` the daemon runs
+(see the package docstring and docs/j1939.md for the message semantics and conformance choices).
+
+Threads: frames arrive on the shared bus's receive thread (`on_frame`); address-claim traffic is
+answered there at once (J1939-81 allows it during the claim wait); every other answer is queued for
+the node's own thread, which also sends the periodic frames and paces BAM packets. `update` comes
+from the daemon's loop. One lock guards the state the three share.
+"""
 
 from __future__ import annotations
 
@@ -7,15 +14,27 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 
 from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs.base import Output, Snapshot
+from gatewayd.outputs.j1939 import dm, transport
 from gatewayd.outputs.j1939.messages import (
     ADDRESS_GLOBAL,
     ADDRESS_NULL,
+    PGN_ACKNOWLEDGMENT,
     PGN_ADDRESS_CLAIMED,
+    PGN_COMMANDED_ADDRESS,
+    PGN_COMPONENT_ID,
+    PGN_DM1,
+    PGN_DM2,
+    PGN_DM3,
+    PGN_DM11,
+    PGN_SOFTWARE_ID,
     PGN_SSI,
     PGN_SSI2,
+    PGN_TP_CM,
+    PGN_TP_DT,
     encode_ssi,
     encode_ssi2,
     frame_id,
@@ -25,14 +44,21 @@ from gatewayd.outputs.j1939.settings import J1939Settings
 
 log = logging.getLogger("gatewayd.j1939")
 
-CLAIM_WAIT_S = 0.25  # J1939-81: wait after the claim before other traffic (addresses 128-247)
+CLAIM_WAIT_S = 0.25  # J1939-81: after a *new* claim, wait before other traffic (addresses 128-247)
+DM1_PERIOD_S = 1.0  # J1939-73: DM1 once a second, with or without active DTCs
+DM1_CHANGE_GAP_S = 1.0  # an on-change DM1 at most once a second (the periodic one carries later changes)
+ACK, NACK = 0, 1  # Acknowledgment PGN control byte
+NOT_AVAILABLE = b"\xff" * 8
+# requests answered with the parameter group (the rest: NACK when destination-specific)
+SUPPORTED = (PGN_ADDRESS_CLAIMED, PGN_SSI2, PGN_SSI, PGN_DM1, PGN_DM2, PGN_DM3, PGN_DM11,
+             PGN_SOFTWARE_ID, PGN_COMPONENT_ID)
 
 
 # --- the node -------------------------------------------------------------------------------------
 
 
 class J1939Node:
-    """Address claim and periodic SSI2/SSI on a `SharedBus` (own thread; `update` from the loop)."""
+    """Address claim, requests, diagnostics and periodic SSI2/SSI on a `SharedBus`."""
 
     def __init__(self, settings: J1939Settings, shared: object, gateway_id: str = "gw1") -> None:
         from gatewayd.outputs import can_bus
@@ -40,20 +66,31 @@ class J1939Node:
         self.s = settings
         self.shared: can_bus.SharedBus = shared  # type: ignore[assignment]
         self.stats = can_bus.SendStats()
+        self.gateway_id = gateway_id
         self.name = make_name(settings, gateway_id)
+        self.identity = self.name & 0x1FFFFF
         self.address = settings.source_address
-        self.claimed_at = math.inf
+        self.claimed_at = math.inf  # start of the current claim wait (new claims only)
         self.others: dict[int, int] = {}  # address -> NAME of other claimants
         self.lost = False  # cannot claim: silent
+        self.diag = dm.Diagnostics()
         self._lock = threading.RLock()
         self._wake = threading.Event()
         self._closing = False
         self._result: TiltResult | None = None
         self._arrived = 0.0
-        self.sent = {"SSI2": 0, "SSI": 0}
+        self._requests: deque[tuple[int, int, int]] = deque(maxlen=64)  # (requester, dest, pgn)
+        self._bam: transport.BamOut | None = None
+        self._bam_queue: list[transport.BamOut] = []
+        self._dm1_at = 0.0
+        self._dm1_change_at = -math.inf
+        self._rx = transport.Reassembler(self._tp_reply, self._on_long_message)
+        self.sent = {"SSI2": 0, "SSI": 0, "DM1": 0}
+        self.answered: dict[int, int] = {}  # requested PGN -> answers
+        self.nacks = 0
         self._listener = _Listener(self)
         self.shared.add_listener(self._listener)
-        self._claim()
+        self._claim(new=True)
         self._thread = threading.Thread(target=self._run, name="j1939", daemon=True)
         self._thread.start()
 
@@ -67,6 +104,11 @@ class J1939Node:
         with self._lock:
             self._result = result
             self._arrived = time.monotonic()
+            if self.diag.update(result):
+                now = time.monotonic()
+                if now - self._dm1_change_at >= DM1_CHANGE_GAP_S:
+                    self._dm1_change_at = self._dm1_at = now
+                    self._wake.set()
 
     # address claim ---------------------------------------------------------------------------------
     def _send(self, can_id: int, data: bytes) -> bool:
@@ -75,11 +117,14 @@ class J1939Node:
         msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True, check=True)
         return self.shared.send(msg, self.stats)
 
-    def _claim(self) -> None:
+    def _claim(self, new: bool) -> None:
+        """Send Address Claimed. ``new``: a new claim (start, lost contention, commanded address)
+        starts the J1939-81 wait; a defence, an answer to a request or a re-announce does not."""
         with self._lock:
             self._send(frame_id(6, PGN_ADDRESS_CLAIMED, self.address), self.name.to_bytes(8, "little"))
-            self.claimed_at = time.monotonic()
-            log.info("J1939: claiming address %d (NAME 0x%016X)", self.address, self.name)
+            if new:
+                self.claimed_at = time.monotonic()
+                log.info("J1939: claiming address %d (NAME 0x%016X)", self.address, self.name)
 
     def _cannot_claim(self) -> None:
         self.lost = True
@@ -87,31 +132,49 @@ class J1939Node:
         self._send(frame_id(6, PGN_ADDRESS_CLAIMED, ADDRESS_NULL), self.name.to_bytes(8, "little"))
         log.error("J1939: no address could be claimed; sent cannot-claim and stopped sending")
 
+    def _may_transmit(self, now: float) -> bool:
+        return not self.lost and (now - self.claimed_at >= CLAIM_WAIT_S or not 128 <= self.address <= 247)
+
     def on_frame(self, arbitration_id: int, data: bytes) -> None:
         pf = (arbitration_id >> 16) & 0xFF
         ps = (arbitration_id >> 8) & 0xFF
         sa = arbitration_id & 0xFF
+        dest = ps if pf < 240 else ADDRESS_GLOBAL
         with self._lock:
-            if self._closing:
+            if self._closing or (sa == self.address and pf != 0xEE):
                 return
             if pf == 0xEE and len(data) == 8:
-                other = int.from_bytes(data, "little")
-                if other == self.name:
-                    return
-                if sa != ADDRESS_NULL:
-                    self.others[sa] = other
-                if sa == self.address and not self.lost:
-                    if self.name < other:
-                        self._claim()  # we win: defend the address
-                    else:
-                        self._lose()
-            elif pf == 0xEA and len(data) >= 3 and ps in (ADDRESS_GLOBAL, self.address) \
-                    and int.from_bytes(data[:3], "little") == PGN_ADDRESS_CLAIMED:
-                if self.lost:
-                    name = self.name.to_bytes(8, "little")
-                    self._send(frame_id(6, PGN_ADDRESS_CLAIMED, ADDRESS_NULL), name)
-                else:
-                    self._claim()
+                self._on_claim(sa, int.from_bytes(data, "little"))
+            elif pf == 0xEA and len(data) >= 3 and dest in (ADDRESS_GLOBAL, self.address):
+                self._on_request(sa, dest, int.from_bytes(data[:3], "little"))
+            elif pf == 0xEC and dest in (ADDRESS_GLOBAL, self.address):
+                self._rx.on_cm(sa, dest, data, self.address)
+            elif pf == 0xEB and dest in (ADDRESS_GLOBAL, self.address):
+                self._rx.on_dt(sa, dest, data)
+
+    def _on_claim(self, sa: int, other: int) -> None:
+        if other == self.name:
+            return
+        if sa != ADDRESS_NULL:
+            self.others[sa] = other
+        if sa == self.address and not self.lost:
+            if self.name < other:
+                self._claim(new=False)  # we win: defend the address (no new claim wait)
+            else:
+                self._lose()
+
+    def _on_request(self, sa: int, dest: int, pgn: int) -> None:
+        if (pgn >> 8) & 0xFF < 240:
+            pgn &= 0x3FF00  # a PDU1 PGN is requested with PS = 0
+        if pgn == PGN_ADDRESS_CLAIMED:
+            if self.lost:
+                self._send(frame_id(6, PGN_ADDRESS_CLAIMED, ADDRESS_NULL), self.name.to_bytes(8, "little"))
+            else:
+                self._claim(new=False)
+            self.answered[pgn] = self.answered.get(pgn, 0) + 1
+        elif not self.lost:
+            self._requests.append((sa, dest, pgn))
+            self._wake.set()
 
     def _lose(self) -> None:
         if not self.s.arbitrary_address_capable:
@@ -124,19 +187,98 @@ class J1939Node:
             return
         old, self.address = self.address, candidates[0]
         log.warning("J1939: address %d lost to a higher-priority NAME; claiming %d", old, self.address)
-        self._claim()
+        self._claim(new=True)
+
+    # transport protocol, commanded address --------------------------------------------------------
+    def _tp_reply(self, dest: int, data: bytes) -> None:
+        self._send(frame_id(7, PGN_TP_CM, self.address, dest), data)
+
+    def _on_long_message(self, pgn: int, data: bytes, sa: int, dest: int) -> None:
+        if pgn != PGN_COMMANDED_ADDRESS or len(data) < 9:
+            return
+        if int.from_bytes(data[:8], "little") != self.name or data[8] > 253:
+            return
+        new = data[8]
+        if new == self.address and not self.lost:
+            self._claim(new=False)
+            return
+        old, self.address, self.lost = self.address, new, False
+        log.warning("J1939: commanded address %d (was %d) by source %d; claiming it", new, old, sa)
+        self._claim(new=True)
+
+    # answers ---------------------------------------------------------------------------------------
+    def _ack(self, control: int, requester: int, pgn: int) -> None:
+        """Acknowledgment PGN to global (J1939-21): control, group function 0xFF, the requester, PGN."""
+        data = bytes((control, 0xFF, 0xFF, 0xFF, requester)) + pgn.to_bytes(3, "little")
+        self._send(frame_id(6, PGN_ACKNOWLEDGMENT, self.address, ADDRESS_GLOBAL), data)
+
+    def _send_pg(self, pgn: int, data: bytes, priority: int = 6) -> None:
+        """One parameter group: a frame when it fits, else a queued BAM (one at a time, newest wins)."""
+        if len(data) <= 8:
+            self._send(frame_id(priority, pgn, self.address), data)
+            return
+        self._bam_queue = [b for b in self._bam_queue if b.pgn != pgn]
+        self._bam_queue.append(transport.BamOut(pgn, data))
+
+    def _slope(self, pgn: int) -> bytes:
+        if self._result is None:
+            return NOT_AVAILABLE
+        latency = (time.monotonic() - self._arrived) * 1000
+        return (encode_ssi2 if pgn == PGN_SSI2 else encode_ssi)(self._result, latency)
+
+    def _answer(self, requester: int, dest: int, pgn: int) -> None:
+        specific = dest != ADDRESS_GLOBAL
+        if pgn not in SUPPORTED:
+            if specific:  # J1939-21: a global request for an unsupported PGN gets no NACK
+                self._ack(NACK, requester, pgn)
+                self.nacks += 1
+            return
+        if pgn in (PGN_SSI2, PGN_SSI):
+            self._send(frame_id(self.s.priority, pgn, self.address), self._slope(pgn))
+        elif pgn == PGN_DM1:
+            self._send_pg(PGN_DM1, self.diag.dm1())
+        elif pgn == PGN_DM2:
+            self._send_pg(PGN_DM2, self.diag.dm2())
+        elif pgn in (PGN_DM3, PGN_DM11):
+            if pgn == PGN_DM3:
+                self.diag.clear_previous()
+            else:
+                self.diag.clear_active()
+            log.info("J1939: DM%d from source %d: diagnostic information cleared", 3 if pgn == PGN_DM3
+                     else 11, requester)
+            if specific:
+                self._ack(ACK, requester, pgn)
+        elif pgn == PGN_SOFTWARE_ID:
+            self._send_pg(pgn, dm.software_identification())
+        elif pgn == PGN_COMPONENT_ID:
+            self._send_pg(pgn, dm.component_identification(self.identity, self.gateway_id))
+        self.answered[pgn] = self.answered.get(pgn, 0) + 1
 
     # sending ---------------------------------------------------------------------------------------
     def _run(self) -> None:
         due = {"SSI2": 0.0, "SSI": 0.0}
         periods = {"SSI2": self.s.ssi2_period_ms / 1000, "SSI": self.s.ssi_period_ms / 1000}
+        generation = self.shared.generation
         while not self._closing:
+            self._wake.clear()
             now = time.monotonic()
-            with self._lock:
-                may_send = not self.lost and (now - self.claimed_at >= CLAIM_WAIT_S or self.address < 128
-                                              or self.address > 247)
-                result, arrived, sa = self._result, self._arrived, self.address
+            if self.shared.generation != generation:  # the bus was reopened (adapter replugged, bus-off)
+                generation = self.shared.generation
+                with self._lock:
+                    if not self.lost:
+                        self._claim(new=False)  # announce the address to whoever missed it
             nxt = now + 0.5
+            with self._lock:
+                may_send = self._may_transmit(now)
+                result, arrived, sa = self._result, self._arrived, self.address
+                if may_send:
+                    while self._requests:
+                        self._answer(*self._requests.popleft())
+                    if now >= self._dm1_at:
+                        self._send_pg(PGN_DM1, self.diag.dm1())
+                        self.sent["DM1"] += 1
+                        self._dm1_at = now + DM1_PERIOD_S
+                    nxt = min(nxt, self._dm1_at, self._pace_bam(now))
             for name, period in periods.items():
                 if period <= 0:
                     continue
@@ -151,6 +293,25 @@ class J1939Node:
             if not may_send:
                 nxt = min(nxt, now + 0.01)
             self._wake.wait(max(0.0, nxt - time.monotonic()))
+
+    def _pace_bam(self, now: float) -> float:
+        """Send the BAM step that is due; the time of the next one (inf when none is pending)."""
+        if self._bam is None or self._bam.done:
+            self._bam = self._bam_queue.pop(0) if self._bam_queue else None
+        b = self._bam
+        if b is None:
+            return math.inf
+        if not b.announced:
+            self._send(frame_id(7, PGN_TP_CM, self.address), transport.bam_announce(b.pgn, b.data))
+            b.announced, b.next_at = True, now + transport.BAM_GAP_S
+        elif now >= b.next_at:
+            self._send(frame_id(7, PGN_TP_DT, self.address), b.packets[b.sent])
+            b.sent += 1
+            b.next_at = now + transport.BAM_GAP_S
+        if b.done:
+            self._bam = None
+            return now + transport.BAM_GAP_S if self._bam_queue else math.inf
+        return b.next_at
 
 
 class _Listener:
@@ -207,8 +368,11 @@ class J1939Output(Output):
         self.node.update(snapshot.result)
         h = self._health
         h.errors = self.node.stats.errors
-        h.ok = not self.node.stats.failing and not self.node.lost
-        if self.node.stats.failing:
+        down = self.node.shared.problem()
+        h.ok = down is None and not self.node.stats.failing and not self.node.lost
+        if down is not None:
+            h.last_error = down
+        elif self.node.stats.failing:
             h.last_error = self.node.stats.last_error
         elif self.node.lost:
             h.last_error = "J1939: no source address could be claimed"
