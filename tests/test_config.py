@@ -233,16 +233,24 @@ def test_factory_bus_needs_module_callable(tmp_path: Path) -> None:
                       '"mypkg.bridge:open_bus") for sensor.bus.kind = "factory"')
     _, p = one_problem(tmp_path, '[sensor.bus]\nkind = "factory"\nfactory = "mypkg.bridge.open_bus"\n')
     assert p.value == "mypkg.bridge.open_bus"
-    cfg = loads_config('[sensor.bus]\nkind = "factory"\nfactory = "mypkg.bridge:open_bus"\n', "x.toml")
-    assert cfg.sensor.bus.factory == "mypkg.bridge:open_bus"  # checked for form only, never imported
+    # probed, never called (issue 21: a factory check-config accepted crashed the daemon on start/reload)
+    _, p = one_problem(tmp_path, '[sensor.bus]\nkind = "factory"\nfactory = "mypkg.bridge:open_bus"\n')
+    assert "cannot import module 'mypkg.bridge'" in p.expected
+    _, p = one_problem(tmp_path, '[sensor.bus]\nkind = "factory"\nfactory = "os:system"\n')
+    assert "cannot be called without arguments" in p.expected
+    cfg = loads_config('[sensor.bus]\nkind = "factory"\nfactory = "os:getcwd"\n', "x.toml")
+    assert cfg.sensor.bus.factory == "os:getcwd"  # resolves; what it returns is checked at open
 
 
 def test_replay_scenario_needs_a_file(tmp_path: Path) -> None:
     path, p = one_problem(tmp_path, '[sensor.emulator]\nscenario = "replay"\n')
     assert str(p) == (f'{path}: sensor.emulator.replay_file = "": expected the path of a motion CSV for '
                       'sensor.emulator.scenario = "replay"')
-    cfg = loads_config('[sensor.emulator]\nscenario = "replay"\nreplay_file = "m.csv"\n', "x.toml")
-    assert cfg.sensor.emulator.replay_file == "m.csv"
+    _, p = one_problem(tmp_path, '[sensor.emulator]\nscenario = "replay"\nreplay_file = "m.csv"\n')
+    assert "no such file" in p.expected  # stat'ed by check-config (issue 21)
+    (tmp_path / "m.csv").write_text("t,pitch_deg,roll_deg\n0,0,0\n")
+    cfg = loads_config(f'[sensor.emulator]\nscenario = "replay"\nreplay_file = "{tmp_path / "m.csv"}"\n', "x.toml")
+    assert cfg.sensor.emulator.replay_file == str(tmp_path / "m.csv")
 
 
 def test_backoff_not_above_its_maximum(tmp_path: Path) -> None:

@@ -8,7 +8,9 @@ protocol: a rule about Modbus lives in the Modbus settings module.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from gatewayd.calibration import mounting
@@ -31,6 +33,45 @@ def _backoff_rule(c: Any) -> str | None:
     return f"at most daemon.recovery_backoff_max_s = {format_value(d.recovery_backoff_max_s)}"
 
 
+def _factory_rule(c: Any) -> str | None:
+    if c.sensor.bus.kind != "factory":
+        return None
+    from gatewayd.sensors.open import resolve_factory
+
+    try:
+        resolve_factory(c.sensor.bus.factory)
+    except ValueError as exc:
+        why = str(exc).split(": ", 1)[-1]  # the message without its "key = value: " prefix
+        return f"an importable \"module:callable\" that takes no argument ({why})"
+    return None
+
+
+def _replay_file_rule(c: Any) -> str | None:
+    emu = c.sensor.emulator
+    if c.sensor.bus.kind != "emulator" or emu.scenario != "replay":
+        return None
+    if not emu.replay_file:
+        return "the CSV file the replay scenario plays (it is empty)"
+    p = Path(emu.replay_file)
+    if not p.is_file():
+        return "an existing CSV file (" + ("is a directory" if p.is_dir() else "no such file") + ")"
+    if not os.access(p, os.R_OK):
+        return "a readable CSV file (permission denied)"
+    return None
+
+
+def _probe_rules() -> list[Rule]:
+    """What check-config can probe without side effects: the factory resolves (imported, not
+    called), the replay file is there (stat). So a file check-config accepts does not crash at start
+    or on a reload."""
+    return [
+        Rule("sensor.bus.factory", ("sensor.bus.kind",), "Importable, callable without arguments "
+             "(checked, not called).", _factory_rule),
+        Rule("sensor.emulator.replay_file", ("sensor.bus.kind", "sensor.emulator.scenario"),
+             "An existing, readable file when scenario = \"replay\".", _replay_file_rule),
+    ]
+
+
 def _gateway_rules() -> list[Rule]:
     """Rules of the sections the schema declares itself ([gateway], [daemon])."""
     return [
@@ -48,6 +89,7 @@ RULE_SOURCES: tuple[Callable[[], list[Rule]], ...] = (
     estimator_settings.rules,
     sensor_rules.rules,
     _gateway_rules,
+    _probe_rules,
     canopen_settings.rules,
     j1939_rules,
     zenoh_rules,

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING
+import inspect
+from typing import TYPE_CHECKING, Any
 
 from gatewayd.sensors import registers as R
 from gatewayd.sensors.base import SensorDriver
@@ -51,19 +52,37 @@ def open_bus(settings: SensorSettings, clock: Clock) -> SensorBus:
     raise ValueError(f"sensor.bus.kind = {kind!r}: expected one of 'i2c', 'emulator', 'factory'")
 
 
-def _factory_bus(spec: str, settings: SensorSettings) -> SensorBus:
-    key = "sensor.bus.factory"
+def resolve_factory(spec: str, key: str = "sensor.bus.factory") -> Any:
+    """The callable a ``"module:callable"`` spec names, checked without calling it: the module imports
+    (importing is what a factory module is for), the attribute exists, is callable and accepts a
+    call without arguments. ValueError naming the key otherwise (check-config and open alike)."""
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
         raise ValueError(f"{key} = {spec!r}: expected \"module:callable\", e.g. \"mypkg.bridge:open_bus\"")
     try:
         module = importlib.import_module(module_name)
-    except ImportError as exc:
+    except Exception as exc:  # ImportError, or whatever the module raises while importing
         raise ValueError(f"{key} = {spec!r}: cannot import module {module_name!r}: {exc}") from exc
     factory = getattr(module, attr, None)
     if not callable(factory):
         raise ValueError(f"{key} = {spec!r}: module {module_name!r} has no callable {attr!r}")
-    bus = factory()
+    try:
+        inspect.signature(factory).bind()
+    except TypeError as exc:
+        raise ValueError(f"{key} = {spec!r}: {attr} cannot be called without arguments ({exc}); expected a "
+                         "function returning the bus") from None
+    except ValueError:
+        pass  # no signature to inspect (some builtins): the call decides
+    return factory
+
+
+def _factory_bus(spec: str, settings: SensorSettings) -> SensorBus:
+    key = "sensor.bus.factory"
+    factory = resolve_factory(spec, key)
+    try:
+        bus = factory()
+    except Exception as exc:
+        raise ValueError(f"{key} = {spec!r}: the factory raised {type(exc).__name__}: {exc}") from exc
     missing = [m for m in REQUIRED_BUS_METHODS if not callable(getattr(bus, m, None))]
     if missing:
         raise ValueError(f"{key} = {spec!r}: the returned {type(bus).__name__} lacks the bus method(s) "
