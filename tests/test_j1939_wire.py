@@ -15,10 +15,7 @@ receiver's timestamps jitter).
 from __future__ import annotations
 
 import itertools
-import os
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,7 +30,7 @@ from gatewayd.outputs.j1939 import dm
 from gatewayd.outputs.j1939.node import J1939Node
 from gatewayd.outputs.j1939.settings import J1939Settings
 from tests.j1939_peer import TOOL_ADDRESS, RemotePeer
-from tests.test_can_recovery import CanPair
+from tests.support.j1939 import CanPair, start_peer, stop_peer
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (apt socat)")
 
@@ -69,27 +66,6 @@ def pair(tmp_path: Path) -> Iterator[CanPair]:
     p = CanPair(tmp_path)
     yield p
     p.unplug()
-
-
-def start_peer(channel: str) -> tuple[subprocess.Popen[str], RemotePeer]:
-    script = str(Path(__file__).with_name("j1939_peer.py"))
-    proc = subprocess.Popen([sys.executable, script, "slcan", channel],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    return proc, RemotePeer(proc)
-
-
-def stop_peer(proc: subprocess.Popen[str], peer: RemotePeer) -> None:
-    try:
-        peer.close()
-    finally:
-        assert proc.stdin is not None
-        proc.stdin.close()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 @pytest.fixture
