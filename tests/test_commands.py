@@ -17,25 +17,8 @@ from gatewayd.commands import (
     CommandSpec,
     register_command,
 )
-from gatewayd.config.load import loads_config
 from gatewayd.persist import atomic_write_text
-from gatewayd.runtime.daemon import Daemon
-from gatewayd.runtime.systemd import Notifier
-from tests.test_daemon import Collect, config_text
-
-
-async def start(tmp_path: Path, **kw: Any) -> tuple[Daemon, asyncio.Task[int], Collect]:
-    out = Collect()
-    cfg = loads_config(config_text(tmp_path, **kw), "<test>")
-    d = Daemon(cfg, None, notifier=Notifier(env={}), outputs=[("collect", out, 0.0)])
-    task = asyncio.create_task(d.run(install_signals=False))
-    await asyncio.wait_for(d.ready.wait(), 5.0)
-    return d, task, out
-
-
-async def stop(d: Daemon, task: asyncio.Task[int]) -> None:
-    d.request_stop()
-    assert await asyncio.wait_for(task, 5.0) == 0
+from tests.support.daemon import start, stop
 
 
 async def test_bad_write_is_refused_like_a_config_file_and_changes_nothing(tmp_path: Path) -> None:
@@ -44,14 +27,19 @@ async def test_bad_write_is_refused_like_a_config_file_and_changes_nothing(tmp_p
     assert gw is d.commands  # outputs are bound to the command layer before they start
     before = d.config
     with pytest.raises(CommandError) as err:
-        await gw.set_config({"sensor.odr_hz": 1666.0}, source="modbus")
+        await gw.set_config({"estimator.average_samples": 0}, source="modbus")
     assert err.value.kind is CommandErrorKind.INVALID_VALUE
-    # the exact line check-config would print for the same value in a file
-    assert err.value.problems == ("modbus: sensor.odr_hz = 1666.0: expected one of 12.5, 26, 52, 104, 208, "
-                                  "416, 833 for chip iis2iclx",)
-    with pytest.raises(CommandError) as err:
-        await gw.set_config({"estimator.no_such_key": 1}, source="sdo")
-    assert "unknown key" in str(err.value)
+    # the line check-config would print for the same value in a file
+    assert len(err.value.problems) == 1
+    problem = err.value.problems[0]
+    assert problem.startswith("modbus: estimator.average_samples = 0: expected"), problem
+    # a key no protocol may write is refused before validation (issue 21: PROTOCOL_WRITABLE_KEYS)
+    for key, value in (("sensor.odr_hz", 1666.0), ("estimator.no_such_key", 1),
+                       ("outputs.modbus.writes_enabled", True), ("outputs.zenoh.commands", True)):
+        with pytest.raises(CommandError) as err:
+            await gw.set_config({key: value}, source="sdo")
+        assert err.value.kind is CommandErrorKind.UNKNOWN
+        assert f"{key}: not writable over a protocol" in str(err.value)
     assert d.config is before and d.commands.overrides == {}
     await stop(d, task)
 
@@ -122,4 +110,40 @@ async def test_call_threadsafe_from_a_library_thread(tmp_path: Path) -> None:
     result = await asyncio.to_thread(gw.call_threadsafe, gw.set_config({"estimator.lowpass_hz": 2.0},
                                                                         source="sdo"))
     assert result == ["estimator"] and d.config.estimator.lowpass_hz == 2.0
+    await stop(d, task)
+
+
+def test_every_protocol_key_is_in_the_writable_set() -> None:
+    """The one set of protocol-writable keys covers every key the Modbus holding map, the CANopen object
+    dictionary and the LSS store write (they would be refused otherwise)."""
+    from gatewayd.commands import protocol_writable
+    from gatewayd.outputs.canopen.od import OBJECTS
+    from gatewayd.outputs.modbus.map import HOLDING_REGISTERS
+
+    keys = {r.key for r in HOLDING_REGISTERS if r.key}
+    keys |= {e.key for o in OBJECTS for e in o.entries if getattr(e, "key", None)}
+    keys |= {"outputs.canopen.node_id", "outputs.canopen.bitrate"}  # CANopen LSS store (lss.py)
+    assert len(keys) > 25
+    assert sorted(k for k in keys if not protocol_writable(k)) == []
+    for key in ("outputs.modbus.writes_enabled", "outputs.modbus.tcp.host", "outputs.zenoh.commands",
+                "outputs.jsonlines.path", "gateway.state_dir", "sensor.bus.factory"):
+        assert not protocol_writable(key), key
+
+
+async def test_planted_parameters_file_applies_only_protocol_keys(tmp_path: Path,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
+    """A parameters.toml written into the state directory by hand (or an attacker) may only carry
+    what a protocol could have saved: the rest is refused with a WARNING naming the key."""
+    atomic_write_text(tmp_path / "parameters.toml", "[estimator]\naverage_samples = 4\n"
+                      "[outputs.modbus]\nwrites_enabled = true\n[outputs.modbus.tcp]\nhost = \"0.0.0.0\"\n"
+                      "[outputs.jsonlines]\npath = \"/tmp/elsewhere.jsonl\"\n")
+    with caplog.at_level(logging.WARNING, logger="gatewayd.commands"):
+        d, task, _ = await start(tmp_path)
+    assert d.config.estimator.average_samples == 4  # a protocol key: applied
+    assert d.config.outputs.modbus.writes_enabled is False and d.config.outputs.modbus.tcp.host != "0.0.0.0"
+    assert d.config.outputs.jsonlines.path != "/tmp/elsewhere.jsonl"
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    for key in ("outputs.modbus.writes_enabled", "outputs.modbus.tcp.host", "outputs.jsonlines.path"):
+        assert any(key in m and "refused" in m for m in warned), (key, warned)
+    assert sorted(d.commands.overrides) == ["estimator.average_samples"]
     await stop(d, task)

@@ -7,6 +7,7 @@ from gatewayd.commands import calibration, profiles
 from gatewayd.commands.layer import (
     COMMANDS,
     PARAMETERS_FILE,
+    PROTOCOL_WRITABLE_KEYS,
     Arg,
     CommandError,
     CommandErrorKind,
@@ -17,6 +18,7 @@ from gatewayd.commands.layer import (
     Handler,
     firmware_version,
     load_saved_parameters,
+    protocol_writable,
     register_command,
 )
 
@@ -27,6 +29,7 @@ from gatewayd.outputs.snapshot import GatewayStatus
 __all__ = [
     "COMMANDS",
     "PARAMETERS_FILE",
+    "PROTOCOL_WRITABLE_KEYS",
     "Arg",
     "CommandError",
     "CommandErrorKind",
@@ -40,5 +43,6 @@ __all__ = [
     "firmware_version",
     "load_saved_parameters",
     "profiles",
+    "protocol_writable",
     "register_command",
 ]

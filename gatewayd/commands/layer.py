@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import enum
+import fnmatch
 import logging
 import math
 import time
@@ -43,6 +44,26 @@ if TYPE_CHECKING:
 log = logging.getLogger("gatewayd.commands")
 
 PARAMETERS_FILE = "parameters.toml"  # saved protocol writes, under gateway.state_dir
+
+# The config keys a protocol may write (fnmatch patterns), defined once: `set_config` refuses any
+# other key, and parameters.toml (saved protocol writes) loads only these, so a file planted in the
+# state directory cannot turn on writes, move a listener or enable zenoh commands. Every key in the
+# Modbus holding map, the CANopen object dictionary and the LSS store is in here (tests/test_commands.py).
+PROTOCOL_WRITABLE_KEYS: tuple[str, ...] = (
+    "slope.source", "slope.*.invert", "slope.*.offset_deg", "slope.*.differential_offset_deg",
+    "estimator.mode", "estimator.average_samples", "estimator.lowpass_hz",
+    "outputs.modbus.tcp.unit_id", "outputs.modbus.rtu.unit_id", "outputs.modbus.rtu.baudrate",
+    "outputs.modbus.rtu.parity", "outputs.modbus.rtu.stop_bits", "outputs.modbus.word_order",
+    "outputs.canopen.node_id", "outputs.canopen.bitrate", "outputs.canopen.heartbeat_consumers",
+    "outputs.canopen.alarm_long_deg", "outputs.canopen.alarm_lat_deg", "outputs.canopen.resolution",
+    "profiles.alarms.*.warn", "profiles.alarms.*.trip", "profiles.rollover.margin.warn",
+    "profiles.rollover.margin.trip", "profiles.leveling.state", "profiles.solar.wind_stow",
+)
+
+
+def protocol_writable(key: str) -> bool:
+    """True if a protocol may write ``key`` (see PROTOCOL_WRITABLE_KEYS)."""
+    return any(fnmatch.fnmatchcase(key, pattern) for pattern in PROTOCOL_WRITABLE_KEYS)
 
 
 class CommandErrorKind(enum.Enum):
@@ -209,6 +230,12 @@ class CommandLayer:
 
     async def set_config(self, changes: Mapping[str, Any], *, source: str) -> list[str]:
         """Validate dotted-key ``changes`` like a config file, then apply them; nothing changes on error."""
+        refused = sorted(k for k in changes if not protocol_writable(k))
+        if refused:
+            raise CommandError(CommandErrorKind.UNKNOWN,
+                               f"{', '.join(refused)}: not writable over a protocol (only the keys in "
+                               "gatewayd.commands.layer.PROTOCOL_WRITABLE_KEYS; the rest belongs in the "
+                               "config file)")
         async with self._lock:
             merged = {**self.overrides, **changes}
             try:
@@ -304,6 +331,9 @@ def load_saved_parameters(base: Config) -> tuple[Config, dict[str, Any], str | N
         return base, {}, None
     try:
         flat = _flatten(tomllib.loads(path.read_text(encoding="utf-8")))
+        for key in sorted(k for k in flat if not protocol_writable(k)):
+            log.warning("%s: %s = %r refused: not a key a protocol may write (set it in the config file)",
+                        path, key, flat.pop(key))
         return apply_overrides(base, flat, source=str(path)), flat, None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         return base, {}, f"{path}: cannot read saved parameters: {exc}"
@@ -316,6 +346,7 @@ def firmware_version() -> str:
 
 
 __all__ = [
-    "COMMANDS", "Arg", "CommandError", "CommandErrorKind", "CommandLayer", "CommandSpec", "Gateway",
-    "GatewayStatus", "firmware_version", "load_saved_parameters", "register_command",
+    "COMMANDS", "PROTOCOL_WRITABLE_KEYS", "Arg", "CommandError", "CommandErrorKind", "CommandLayer",
+    "CommandSpec", "Gateway", "GatewayStatus", "firmware_version", "load_saved_parameters",
+    "protocol_writable", "register_command",
 ]
