@@ -1,0 +1,83 @@
+"""Issue 18 cost guards: outputs get what they send, and the daemon's CPU ratios (loosely).
+
+Each configuration runs the real daemon in its own process through ``benchmarks/cost.py --child``
+(IIS2ICLX 833 Hz on the emulator in real time, 3 s measured after 1 s of start-up). CPU is process
+CPU minus the emulator's thread CPU. Ratios of two runs on the same box, with margins of 2-3x over
+the benchmark's figures, so a loaded machine cannot make them flake; `benchmarks/cost.py` holds the
+real numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+COST = ROOT / "benchmarks" / "cost.py"
+ODR_HZ = 833.0
+
+
+def run_child(watermark: int, outputs: str, seconds: float = 3.0) -> dict[str, Any]:
+    spec = {"chip": "iis2iclx", "odr_hz": ODR_HZ, "watermark": watermark, "outputs": outputs,
+            "mode": "static", "seconds": seconds, "label": f"test w{watermark} {outputs}"}
+    proc = subprocess.run([sys.executable, str(COST), "--child", json.dumps(spec)], capture_output=True,
+                          text=True, timeout=120, check=False)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    assert proc.returncode == 0 and lines, proc.stderr[-2000:]
+    return json.loads(lines[-1])
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[str, dict[str, Any]]:
+    return {"json": run_child(0, "json"), "all": run_child(0, "all"), "json16": run_child(16, "json")}
+
+
+def test_canopen_preoperational_takes_far_fewer_than_every_sample(runs: dict[str, dict[str, Any]]) -> None:
+    # CANopen starts PRE-OPERATIONAL (start_operational = false): it sends only its heartbeat, so it
+    # declares 10 Hz (IDLE_RATE_HZ) instead of taking all 833 results/s. Bound 100/s: 10x the
+    # declared rate (a late batch may bring two intervals' firsts), still 8x below every sample.
+    r = runs["all"]
+    assert r["samples_per_s"] > 0.8 * ODR_HZ, r  # the sensor ran at speed
+    got = r["published_per_s"]["canopen"]
+    assert 1.0 <= got <= 100.0, got
+    # rate-limited outputs get their rate in sensor time, not one result per batch or per sample
+    assert r["published_per_s"]["jsonlines"] <= 20.0 and r["published_per_s"]["zenoh"] <= 20.0
+
+
+def test_all_default_outputs_cost_at_most_3_5x_json_only(runs: dict[str, dict[str, Any]]) -> None:
+    # issue 18 target: <= 1.5x (benchmarks/cost.py measured 1.41 at the latency-target watermark).
+    # Two runs one after the other on a loaded box differ by up to ~2x (issue 18: 1.6-3.2x between
+    # runs of the same peers), so the guard is 3.5x: every output taking every sample again would
+    # break it, load alone should not
+    ratio = runs["all"]["daemon_cpu_pct"] / runs["json"]["daemon_cpu_pct"]
+    assert ratio <= 3.5, (ratio, runs["all"]["daemon_cpu_pct"], runs["json"]["daemon_cpu_pct"])
+
+
+def test_fresh_data_costs_at_most_6x_watermark_16(runs: dict[str, dict[str, Any]]) -> None:
+    # the latency-target watermark at 833 Hz is 3 samples (~4-6x the batches of watermark 16). The
+    # issue's target is <= 1x (fixed cost per batch cut to ~100 us); measured 2.5x so far
+    # (2.2-2.9x in repeated runs here, benchmarks/results/cost.json). 6x (2x the worst run, for load)
+    # guards the per-batch fast paths already in place from rotting; it is not the target.
+    json_l, json16 = runs["json"], runs["json16"]
+    assert json_l["batches_per_s"] > 1.5 * json16["batches_per_s"]  # it really ran smaller batches
+    ratio = json_l["daemon_cpu_pct"] / json16["daemon_cpu_pct"]
+    assert ratio <= 6.0, (ratio, json_l["daemon_cpu_pct"], json16["daemon_cpu_pct"])
+
+
+@pytest.mark.xfail(strict=True, reason="the [outputs.canopen] TPDO rule (outputs/canopen/settings.py "
+                   "tpdo_settings_problem) imports outputs/canopen/od.py, which imports canopen, even for "
+                   "a disabled table; fix there (owner of the CANopen settings), then drop this mark")
+def test_validating_a_json_only_config_imports_no_can_stack(tmp_path: Path) -> None:
+    cfg = tmp_path / "gatewayd.toml"
+    cfg.write_text("[sensor]\nchip = \"iis2iclx\"\nodr_hz = 833\n" + "".join(
+        f"[outputs.{n}]\nenabled = false\n" for n in ("zenoh", "modbus", "canopen", "j1939", "web")))
+    code = ("import sys; from gatewayd.config.load import load_config; load_config(sys.argv[1]); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'can', 'canopen', 'zenoh', 'pymodbus'}))")
+    out = subprocess.run([sys.executable, "-c", code, str(cfg)], capture_output=True, text=True, timeout=60,
+                         check=True).stdout.strip()
+    assert out == "[]", out
