@@ -17,8 +17,7 @@ from gatewayd.config.load import loads_config
 from gatewayd.daemon import Daemon
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.systemd import Notifier
-from tests.test_commands import start, stop
-from tests.test_daemon import Collect
+from tests.support.daemon import Collect, start, stop
 
 EMULATED = SensorIdentity("iis2iclx", "emulator", 0x6A)
 

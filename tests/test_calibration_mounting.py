@@ -21,7 +21,7 @@ from gatewayd.emulator.scenarios import PoseTrajectory
 from gatewayd.geometry import pose_matrix
 from gatewayd.pipeline import Pipeline
 from tests.calibration_rig import rig
-from tests.test_commands import start, stop
+from tests.support.daemon import start, stop
 
 MACHINE_POSES = [(10.0, -20.0), (-25.0, 5.0), (3.0, 40.0)]  # (pitch, roll) of the machine, deg
 HOLD_S = 3.0

@@ -26,9 +26,8 @@ import pytest
 
 from tests.canopen_master import RemoteMaster
 from tests.helpers import free_port
-from tests.test_canopen_device import EDS, NODE
-from tests.test_modbus_tcp import config_text
-from tests.test_modbus_wire import DaemonProc
+from tests.support.canopen import EDS, NODE
+from tests.support.modbus import DaemonProc, config_text
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (apt socat)")
 

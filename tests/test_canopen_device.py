@@ -22,7 +22,6 @@ from tests.support.canopen import (
     EDS,
     NODE,
     PSI,
-    SIGMA6_DEG,  # noqa: F401  (test_j1939 imports it from here until CJ moves it)
     THETA,
     config_text,
     i16,

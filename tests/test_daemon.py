@@ -24,30 +24,18 @@ import pytest
 
 from gatewayd.config.load import loads_config
 from gatewayd.config.schema import Config
-from gatewayd.estimators.result import ResultFlag, TiltResult
-from gatewayd.outputs.base import GatewayStatus, Output, Snapshot
+from gatewayd.estimators.result import ResultFlag
+from gatewayd.outputs.base import GatewayStatus, Snapshot
 from gatewayd.pipeline import fault_result
 from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.fanout import Mailbox, OutputRunner
 from gatewayd.runtime.systemd import Notifier
 from tests.helpers import KeepBus
+from tests.support.daemon import Collect, angle_sigmas_deg, config_text
 
-# --- the noise bound -------------------------------------------------------------------------------
-# AN5551 gives the IIS2ICLX noise as ~95 µg RMS at ODR 50 Hz (bandwidth ODR/2 = 25 Hz); white noise
-# scales with sqrt(bandwidth). The 16-bit quantisation at +-2 g (61 µg/LSB) adds 61/sqrt(12) µg RMS.
-# For a 2-axis sensor pitch = asin(x) and roll = asin(y / cos(pitch)), so one sample's angle noise
-# is sigma_a / cos(pitch) and sigma_a / (cos(pitch) cos(roll)) radians. A single line may be off
-# by 6 sigma at most (Gaussian: p ~ 2e-9 per line); the mean of n lines by 5 sigma / sqrt(n).
-
-
-def accel_sigma_g(odr_hz: float) -> float:
-    return math.hypot(95e-6 * math.sqrt((odr_hz / 2) / 25.0), 61e-6 / math.sqrt(12))
-
-
-def angle_sigmas_deg(odr_hz: float, pitch_deg: float, roll_deg: float) -> tuple[float, float]:
-    s = accel_sigma_g(odr_hz)
-    cp, cr = math.cos(math.radians(pitch_deg)), math.cos(math.radians(roll_deg))
-    return math.degrees(s / cp), math.degrees(s / (cp * cr))
+# --- the noise bound (the model: tests/support/daemon.py angle_sigmas_deg) -------------------------
+# A single line may be off by 6 sigma at most (Gaussian: p ~ 2e-9 per line); the mean of n lines by
+# 5 sigma / sqrt(n).
 
 
 def assert_pose(lines: list[dict[str, Any]], odr_hz: float, pitch: float, roll: float) -> None:
@@ -59,39 +47,6 @@ def assert_pose(lines: list[dict[str, Any]], odr_hz: float, pitch: float, roll: 
     n = len(lines)
     assert abs(statistics.fmean(d["pitch_deg"] for d in lines) - pitch) < 5 * sp / math.sqrt(n)
     assert abs(statistics.fmean(d["roll_deg"] for d in lines) - roll) < 5 * sr / math.sqrt(n)
-
-
-def config_text(tmp_path: Path, *, pitch: float = 10.0, roll: float = -20.0, odr: int = 104,
-                speed: float = 4.0, rate_hz: float = 10.0, extra: str = "") -> str:
-    return f"""
-[gateway]
-id = "test-gw"
-state_dir = "{tmp_path}"
-[sensor]
-chip = "iis2iclx"
-odr_hz = {odr}
-accel_full_scale_g = 2.0
-[sensor.bus]
-kind = "emulator"
-[sensor.emulator]
-scenario = "fixed"
-pitch_deg = {pitch}
-roll_deg = {roll}
-errors = "ideal"
-seed = 3
-speed = {speed}
-[daemon]
-recovery_backoff_s = 0.05
-recovery_backoff_max_s = 0.2
-[outputs.jsonlines]
-path = "-"
-rate_hz = {rate_hz}
-[outputs.modbus]
-enabled = false  # these tests are about the daemon, not the servers (which have their own tests)
-[outputs.zenoh]
-enabled = false
-{extra}
-"""
 
 
 # --- the real process ------------------------------------------------------------------------------
@@ -234,22 +189,6 @@ def test_sighup_with_the_embedded_default_has_nothing_to_reload(tmp_path: Path, 
 
 
 # --- in process: outputs ---------------------------------------------------------------------------
-
-
-class Collect(Output):
-    name = "collect"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.results: list[TiltResult] = []
-
-    async def start(self) -> None: ...
-
-    async def publish(self, snapshot: Snapshot) -> None:
-        self.last_snapshot = snapshot
-        self.results.append(snapshot.result)
-
-    async def stop(self) -> None: ...
 
 
 class Slow(Collect):

@@ -25,6 +25,7 @@ from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
 from gatewayd.systemd import Notifier
 from tests.helpers import free_port
+from tests.support.config import build_config
 
 N_MODBUS = 10_000
 N_SDO = 10_000
@@ -38,34 +39,14 @@ POSE_TOL_DEG = 0.1
 
 
 def config_text(tmp: Path, port: int, channel: str) -> str:
-    return f"""
-[gateway]
-state_dir = "{tmp}"
-[sensor]
-chip = "iis2iclx"
-odr_hz = 104
-[sensor.bus]
-kind = "emulator"
-[sensor.emulator]
-scenario = "fixed"
-pitch_deg = {PITCH}
-roll_deg = {ROLL}
-errors = "ideal"
-[outputs.jsonlines]
-enabled = false
-[outputs.zenoh]
-enabled = false
-[outputs.j1939]
-enabled = false
-[outputs.web]
-enabled = false
-[outputs.modbus.tcp]
-port = {port}
-[outputs.canopen]
-enabled = true
-channel = "{channel}"
-node_id = {NODE}
-"""
+    return build_config({
+        "gateway.state_dir": tmp,
+        "sensor": {"chip": "iis2iclx", "odr_hz": 104, "bus.kind": "emulator"},
+        "sensor.emulator": {"scenario": "fixed", "pitch_deg": PITCH, "roll_deg": ROLL, "errors": "ideal"},
+        "outputs": {"jsonlines.enabled": False, "zenoh.enabled": False, "j1939.enabled": False,
+                    "web.enabled": False, "modbus.tcp.port": port,
+                    "canopen": {"enabled": True, "channel": channel, "node_id": NODE}},
+    })
 
 
 def s16(v: int) -> int:

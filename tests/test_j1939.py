@@ -20,7 +20,8 @@ from gatewayd.outputs import can_bus
 from gatewayd.outputs.j1939.messages import PGN_ADDRESS_CLAIMED, dbc_text, frame_id, make_name
 from gatewayd.outputs.j1939.node import J1939Node
 from gatewayd.outputs.j1939.settings import J1939Settings
-from tests.test_canopen_device import NODE, SIGMA6_DEG, KeepBus, config_text, start_daemon, stop_daemon
+from tests.helpers import KeepBus, stop_daemon
+from tests.support.canopen import NODE, SIGMA6_DEG, config_text, start_daemon
 
 DBC = Path(__file__).resolve().parents[1] / "docs" / "gatewayd-j1939.dbc"
 PITCH, ROLL = 12.5, -3.25

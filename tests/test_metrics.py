@@ -13,7 +13,7 @@ import aiohttp
 from prometheus_client.parser import text_string_to_metric_families
 
 from tests.helpers import KeepBus, free_port, stop_daemon, wait_for
-from tests.test_web import PITCH, ROLL, base, config_text, start
+from tests.support.web import PITCH, ROLL, base, config_text, start
 
 UNITS = ("_seconds", "_degrees", "_celsius", "_total", "_info")
 Scrape = dict[str, dict[tuple[tuple[str, str], ...], float]]

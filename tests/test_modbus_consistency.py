@@ -16,8 +16,9 @@ from pathlib import Path
 from gatewayd.config.load import loads_config
 from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs.modbus.server import ModbusOutput
-from tests.test_daemon import Collect
-from tests.test_modbus_tcp import config_text, connect, free_port, start_daemon, stop_daemon
+from tests.helpers import free_port, stop_daemon
+from tests.support.daemon import Collect
+from tests.support.modbus import config_text, connect, start_daemon
 
 CLIENTS, RATE_HZ, SECONDS = 8, 100.0, 10.0
 

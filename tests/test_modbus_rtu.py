@@ -20,18 +20,17 @@ from pymodbus.client import AsyncModbusSerialClient
 from pymodbus.exceptions import ModbusIOException
 from pymodbus.framer import FramerType
 
-from tests.test_modbus_tcp import (
+from tests.helpers import free_port, stop_daemon
+from tests.support.modbus import (
     ROLL,
     SR,
     assert_pose,
     config_text,
     connect,
-    free_port,
     mbpoll,
     mbpoll_values,
     s16,
     start_daemon,
-    stop_daemon,
     wait_serving,
 )
 

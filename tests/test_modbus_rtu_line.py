@@ -24,8 +24,7 @@ import pytest
 from gatewayd.outputs.modbus import map as M
 from gatewayd.outputs.modbus.rtu_framer import crc_ok, with_crc
 from tests.helpers import free_port
-from tests.test_modbus_tcp import config_text
-from tests.test_modbus_wire import DaemonProc, transact
+from tests.support.modbus import DaemonProc, config_text, transact
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None,
                                 reason="socat not installed (.ci/run installs it)")

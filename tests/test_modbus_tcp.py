@@ -12,88 +12,32 @@ import asyncio
 import contextlib
 import shutil
 import socket
-import struct
 from pathlib import Path
 from typing import Any
 
 import pytest
-from pymodbus.client import AsyncModbusTcpClient
 
 from gatewayd.commands import COMMANDS, Arg, CommandSpec, register_command
-from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
 from gatewayd.outputs.modbus import map as M
 from gatewayd.outputs.modbus.server import ModbusOutput
-from gatewayd.systemd import Notifier
 from tests.helpers import free_port, stop_daemon
-from tests.test_daemon import angle_sigmas_deg
-
-PITCH, ROLL, ODR = 10.0, -20.0, 104
-SP, SR = angle_sigmas_deg(ODR, PITCH, ROLL)
-F32_EPS = 1e-5  # float32 keeps 24 bits: 20 deg * 2^-24 = 1.2e-6 deg
-
-
-
-
-def config_text(tmp_path: Path, port: int, *, writes: bool = False, odr: int = ODR, scenario: str = "fixed",
-                window_s: float = 10.0, extra: str = "") -> str:
-    return f"""
-[gateway]
-id = "mb-test"
-state_dir = "{tmp_path}"
-[sensor]
-chip = "iis2iclx"
-odr_hz = {odr}
-[sensor.bus]
-kind = "emulator"
-[sensor.emulator]
-scenario = "{scenario}"
-pitch_deg = {PITCH}
-roll_deg = {ROLL}
-errors = "ideal"
-seed = 5
-[slope]
-source = "pitch_roll"
-[outputs.jsonlines]
-enabled = false
-[outputs.zenoh]
-enabled = false
-[outputs.web]
-enabled = false
-[outputs.modbus]
-writes_enabled = {"true" if writes else "false"}
-unlock_window_s = {window_s}
-[outputs.modbus.tcp]
-port = {port}
-{extra}
-"""
-
-
-async def start_daemon(text: str, **kw: Any) -> tuple[Daemon, asyncio.Task[int]]:
-    d = Daemon(loads_config(text, "<test>"), None, notifier=Notifier(env={}), **kw)
-    task = asyncio.create_task(d.run(install_signals=False))
-    await asyncio.wait_for(d.ready.wait(), 5.0)
-    return d, task
-
-
-
-
-def output_of(d: Daemon) -> ModbusOutput:
-    out = next(r.output for r in d.runners if r.name == "modbus")
-    assert isinstance(out, ModbusOutput)
-    return out
-
-
-async def wait_serving(d: Daemon, timeout: float = 5.0) -> ModbusOutput:
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout
-    while loop.time() < end:
-        with contextlib.suppress(StopIteration):
-            out = output_of(d)
-            if out.tcp_port is not None and out.registers.result is not None:
-                return out
-        await asyncio.sleep(0.02)
-    raise AssertionError("modbus output not serving")
+from tests.support.modbus import (
+    F32_EPS,
+    PITCH,
+    ROLL,
+    SP,
+    SR,
+    assert_pose,
+    config_text,
+    connect,
+    f32,
+    mbpoll,
+    mbpoll_values,
+    output_of,
+    s16,
+    start_daemon,
+    wait_serving,
+)
 
 
 async def fresh_valid(out: ModbusOutput, seconds: float = 0.6, timeout: float = 5.0) -> None:
@@ -116,57 +60,8 @@ async def fresh_valid(out: ModbusOutput, seconds: float = 0.6, timeout: float = 
     raise AssertionError("no fresh valid results")
 
 
-async def connect(port: int) -> AsyncModbusTcpClient:
-    c = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=3, retries=0)  # 3 s: a loaded 2-core box
-    for _ in range(50):
-        if await c.connect():
-            return c
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"cannot connect to 127.0.0.1:{port}")
-
-
-def f32(words: list[int], order: str = "big") -> float:
-    w = words if order == "big" else words[::-1]
-    return float(struct.unpack(">f", struct.pack(">HH", *w))[0])
-
-
-def s16(word: int) -> int:
-    return word - 65536 if word >= 32768 else word
-
-
-async def mbpoll(*args: str) -> tuple[int, str]:
-    proc = await asyncio.create_subprocess_exec("mbpoll", *args, stdout=asyncio.subprocess.PIPE,
-                                                stderr=asyncio.subprocess.STDOUT)
-    try:
-        out, _ = await asyncio.wait_for(proc.communicate(), 10.0)
-    except TimeoutError:
-        proc.kill()
-        await proc.wait()
-        raise
-    return int(proc.returncode or 0), out.decode()
-
-
-def mbpoll_values(text: str) -> dict[int, float]:
-    """``[ref]: value`` lines of mbpoll's output (1-based references)."""
-    vals = {}
-    for line in text.splitlines():
-        line = line.strip()
-        if line.startswith("[") and "]:" in line:
-            ref, _, rest = line[1:].partition("]:")
-            vals[int(ref)] = float(rest.split()[0])
-    return vals
-
-
 needs_mbpoll = pytest.mark.skipif(shutil.which("mbpoll") is None,
                                   reason="mbpoll not installed (.ci/run installs it)")
-
-
-def assert_pose(regs: list[int], pitch: float = PITCH, roll: float = ROLL) -> None:
-    assert regs[0] & 1, f"status {regs[0]:#06x}: not valid"
-    assert abs(s16(regs[1]) / 100 - pitch) <= 0.005 + 6 * SP, regs[1]
-    assert abs(s16(regs[2]) / 100 - roll) <= 0.005 + 6 * SR, regs[2]
-    assert abs(f32(regs[100:102]) - pitch) <= 6 * SP + F32_EPS
-    assert abs(f32(regs[102:104]) - roll) <= 6 * SR + F32_EPS
 
 
 async def test_pymodbus_and_mbpoll_read_the_pose(tmp_path: Path) -> None:

@@ -13,7 +13,6 @@ import socket
 import struct
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,65 +21,8 @@ import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from gatewayd.outputs.modbus import map as M
-from gatewayd.runtime.status import query, socket_path
 from tests.helpers import free_port
-from tests.test_modbus_tcp import config_text
-
-ANSWER_S = 5.0  # an answer on a loaded box
-
-
-class DaemonProc:
-    """`python -m gatewayd run --config FILE` with its log (stderr) collected by a thread."""
-
-    def __init__(self, tmp_path: Path, text: str, tcp_port: int) -> None:
-        self.tmp_path = tmp_path
-        self.port = tcp_port
-        cfg = tmp_path / "gatewayd.toml"
-        cfg.write_text(text)
-        self.proc = subprocess.Popen([sys.executable, "-m", "gatewayd", "run", "--config", str(cfg)],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        self.log: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        self.wait_serving()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.log.append(line.rstrip("\n"))
-
-    def wait_serving(self, timeout: float = 20.0) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            assert self.proc.poll() is None, "daemon exited:\n" + "\n".join(self.log)
-            with contextlib.suppress(OSError, AssertionError), \
-                    socket.create_connection(("127.0.0.1", self.port), timeout=1.0) as s:
-                if transact(s, 1, 1, bytes((4, 0, 0, 0, 1)))[0] == 4:
-                    return
-            time.sleep(0.1)
-        raise AssertionError("daemon not serving Modbus TCP:\n" + "\n".join(self.log))
-
-    def wait_log(self, text: str, timeout: float = 10.0) -> list[str]:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            hits = [line for line in self.log if text in line]
-            if hits:
-                return hits
-            time.sleep(0.05)
-        raise AssertionError(f"no log line with {text!r} in {timeout} s:\n" + "\n".join(self.log[-40:]))
-
-    def status(self) -> dict[str, object]:
-        return query(socket_path(self.tmp_path))
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._reader.join(5)
+from tests.support.modbus import ANSWER_S, DaemonProc, config_text, mbap, read_reply, transact
 
 
 @pytest.fixture
@@ -96,35 +38,6 @@ def daemon_factory(tmp_path: Path) -> Iterator[object]:
     yield start
     for d in started:
         d.stop()
-
-
-def mbap(tid: int, unit: int, pdu: bytes) -> bytes:
-    return struct.pack(">HHHB", tid, 0, len(pdu) + 1, unit) + pdu
-
-
-def recv_exact(s: socket.socket, n: int) -> bytes:
-    buf = b""
-    while len(buf) < n:
-        chunk = s.recv(n - len(buf))
-        if not chunk:
-            raise ConnectionError(f"closed after {len(buf)} of {n} bytes")
-        buf += chunk
-    return buf
-
-
-def read_reply(s: socket.socket) -> tuple[int, int, bytes]:
-    """(transaction id, unit, PDU) of one MBAP reply."""
-    tid, pid, length, unit = struct.unpack(">HHHB", recv_exact(s, 7))
-    assert pid == 0
-    return tid, unit, recv_exact(s, length - 1)
-
-
-def transact(s: socket.socket, tid: int, unit: int, pdu: bytes) -> bytes:
-    s.settimeout(ANSWER_S)
-    s.sendall(mbap(tid, unit, pdu))
-    rtid, runit, reply = read_reply(s)
-    assert (rtid, runit) == (tid, unit)
-    return reply
 
 
 def closed_at_once(s: socket.socket, timeout: float = 2.0) -> bool:
@@ -326,7 +239,8 @@ def test_refused_writes_and_bad_frames_are_logged_aggregated(daemon_factory: obj
 
 async def test_register_image_is_encoded_once_per_snapshot(tmp_path: Path) -> None:
     """Reads slice the image of the newest snapshot: 800 requests cost no encoding of their own."""
-    from tests.test_modbus_tcp import connect, start_daemon, stop_daemon, wait_serving
+    from tests.helpers import stop_daemon
+    from tests.support.modbus import connect, start_daemon, wait_serving
 
     port = free_port()
     d, task = await start_daemon(config_text(tmp_path, port))

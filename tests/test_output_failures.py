@@ -19,7 +19,8 @@ import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from gatewayd.outputs import can_bus
-from tests.test_modbus_tcp import config_text, free_port, start_daemon, stop_daemon
+from tests.helpers import free_port, stop_daemon
+from tests.support.modbus import config_text, start_daemon
 
 ODR_HZ = 104.0
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from gatewayd.runtime.systemd import Notifier
+from tests.support.config import build_config
 
 REPO = Path(__file__).resolve().parents[1]
 UNIT = REPO / "systemd" / "gatewayd.service"
@@ -139,27 +140,14 @@ def test_vanished_socket_does_not_raise(tmp_path: Path, caplog: pytest.LogCaptur
 
 def daemon_config(tmp_path: Path) -> Path:
     cfg = tmp_path / "gatewayd.toml"
-    cfg.write_text(f"""
-[gateway]
-state_dir = "{tmp_path}"
-[sensor]
-chip = "iis2iclx"
-odr_hz = 104
-[sensor.bus]
-kind = "emulator"
-[sensor.emulator]
-scenario = "fixed"
-errors = "ideal"
-speed = 4.0
-[daemon]
-status_interval_s = 0.5
-[outputs.jsonlines]
-path = "{tmp_path / 'out.jsonl'}"
-[outputs.modbus]
-enabled = false
-[outputs.zenoh]
-enabled = false
-""")
+    cfg.write_text(build_config({
+        "gateway.state_dir": tmp_path,
+        "sensor": {"chip": "iis2iclx", "odr_hz": 104, "bus.kind": "emulator",
+                   "emulator": {"scenario": "fixed", "errors": "ideal", "speed": 4.0}},
+        "daemon.status_interval_s": 0.5,
+        "outputs": {"jsonlines.path": tmp_path / "out.jsonl", "modbus.enabled": False,
+                    "zenoh.enabled": False},
+    }))
     return cfg
 
 

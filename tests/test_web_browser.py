@@ -33,7 +33,7 @@ from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.physics import SensorPhysics
 from tests.helpers import free_port, stop_daemon
-from tests.test_web import PITCH, ROLL, config_text, start
+from tests.support.web import PITCH, ROLL, config_text, start
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
