@@ -258,12 +258,12 @@ class J1939Node:
     def _run(self) -> None:
         due = {"SSI2": 0.0, "SSI": 0.0}
         periods = {"SSI2": self.s.ssi2_period_ms / 1000, "SSI": self.s.ssi_period_ms / 1000}
-        generation = self.shared.generation
+        recoveries = self.stats.recoveries
         while not self._closing:
             self._wake.clear()
             now = time.monotonic()
-            if self.shared.generation != generation:  # the bus was reopened (adapter replugged, bus-off)
-                generation = self.shared.generation
+            if self.stats.recoveries != recoveries:  # sending works again (adapter back, bus-off over)
+                recoveries = self.stats.recoveries
                 with self._lock:
                     if not self.lost:
                         self._claim(new=False)  # announce the address to whoever missed it
