@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from gatewayd import __version__
+from gatewayd.sensors.registers import CHIPS as REPLAY_CHIPS  # a table module (no numpy, no driver)
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -198,7 +199,7 @@ def cmd_config_doc(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Offline: run a recorded CSV through calibration and the estimator into another CSV."""
-    from gatewayd.config.load import ConfigError, apply_overrides
+    from gatewayd.config.load import ConfigError
 
     in_path, out_path = Path(args.input), Path(args.output)
     if not in_path.is_file():
@@ -212,27 +213,29 @@ def cmd_replay(args: argparse.Namespace) -> int:
         _err(f"gatewayd replay: -o {out_path} would overwrite the input")
         return EXIT_USAGE
     cfg, _ = _load(args.config)
-    if args.mode:
-        try:  # --mode must pass the same rules as estimator.mode in a file (dynamic needs a gyro)
-            cfg = apply_overrides(cfg, {"estimator.mode": args.mode}, "--mode")
-        except ConfigError as exc:
-            _print_problems(exc)
-            return EXIT_USAGE
     try:
-        from gatewayd.replay import replay_csv
+        from gatewayd.replay import read_columns, replay, replay_config
     except ModuleNotFoundError as exc:
         if exc.name != "gatewayd.replay":
             raise
         _err("gatewayd replay: offline replay (gatewayd.replay) is not part of this build")
         return EXIT_FAILURE
     try:
-        return int(replay_csv(in_path, out_path, cfg, args.mode))
+        # the chip that can have recorded these columns, then --mode, --range-g/--range-dps: each
+        # passes the same rules as in a file (dynamic needs a gyro, a range the chip has)
+        cfg, notes = replay_config(cfg, read_columns(in_path), args.chip, args.mode, args.range_g,
+                                   args.range_dps)
+        for note in notes:
+            _err(f"gatewayd replay: {note}")
+        summary = replay(in_path, out_path, cfg, args.mode, range_g=args.range_g, range_dps=args.range_dps)
     except ConfigError as exc:
         _print_problems(exc)
         return EXIT_USAGE
     except (ValueError, OSError) as exc:  # malformed CSV, unreadable rows: the replay names file and line
         _err(f"gatewayd replay: {exc}")
         return EXIT_USAGE
+    _err(summary.line(in_path))
+    return EXIT_OK
 
 
 # --- parser ------------------------------------------------------------------------------------
@@ -272,6 +275,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="OUT.csv", required=True)
     p.add_argument("--config", metavar="FILE", help="config file (default as for `run`)")
     p.add_argument("--mode", choices=("static", "dynamic"), help="override estimator.mode")
+    p.add_argument("--chip", choices=REPLAY_CHIPS, help="the recording's chip (default: the config's, or "
+                   "ism330dhcx when the CSV has gx, gy, gz and the config's chip has no gyro)")
+    p.add_argument("--range-g", type=float, metavar="G", help="the recorder's accelerometer range (+-G): "
+                   "readings at it are marked saturated (a CSV states none: unmarked without this)")
+    p.add_argument("--range-dps", type=float, metavar="DPS", help="the recorder's gyro range, as --range-g")
     p.set_defaults(handler=cmd_replay)
 
     for plugin in PLUGIN_COMMANDS:

@@ -16,12 +16,19 @@ columns of each enabled profile: ``leveling_error_long_deg, leveling_error_lat_d
 solar_tracking_error_deg, solar_mode`` (index in `profiles.solar.MODES`). The profiles keep no log
 file in a replay (no state directory).
 
-The sensor is described by the config's sensor section (chip, full scale, LPF2) and by the file
-itself: the ODR is 1 / median sample interval of the first chunk, the axis count comes from the
-columns. Rows are read and processed in chunks, so a file of any length runs in bounded memory.
-As the driver would, the replay marks batches: ACCEL_SATURATED where a reading reaches the full
-scale, TIMESTAMP_GAP on the first sample after an interval of more than 1.5 sample periods, and
-TEMPERATURE_RANGE outside the chips' -40..105 degrees C.
+The sensor is described by the file and by the config's sensor section (chip, LPF2): the ODR is
+1 / median sample interval of the first chunk, the axis count comes from the columns, and so does the
+chip when the config's cannot have recorded them: gx, gy, gz columns on a config without a gyro chip
+(the embedded default is the 2-axis IIS2ICLX) replay as the 6-axis ISM330DHCX (``--chip`` chooses).
+A CSV carries no measurement range, so the config's full scale (the range the daemon would program,
+not the recording's) is not used to mark saturation: ACCEL_SATURATED / GYRO_SATURATED are set only
+where ``range_g`` / ``range_dps`` (``--range-g`` / ``--range-dps``) give the recorder's range, at
+readings that reach it. A BROAD trial (+-16 g, +-2000 dps) replayed against +-2 g / +-500 dps would
+otherwise be flagged saturated all through its fast parts.
+Rows are read and processed in chunks, so a file of any length runs in bounded memory. As the driver
+would, the replay also marks TIMESTAMP_GAP on the first sample after an interval of more than 1.5
+sample periods and TEMPERATURE_RANGE outside the chips' -40..105 degrees C. `replay` returns a
+`ReplaySummary` (samples, rate, gaps, saturated count) that the CLI prints as one line on stderr.
 
 Bad input raises `ReplayError` (a ValueError) naming the file, line and column; the CLI prints it
 and exits 2. The output is written to a temporary file beside the target and renamed at the end,
@@ -37,12 +44,14 @@ import math
 import os
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from operator import itemgetter
 from pathlib import Path
 from typing import NoReturn, TextIO
 
 import numpy as np
 
+from gatewayd.config.load import apply_overrides
 from gatewayd.config.schema import Config
 from gatewayd.estimators.result import TiltBatch
 from gatewayd.pipeline import Pipeline
@@ -51,6 +60,7 @@ from gatewayd.profiles.settings import ALARM_SOURCES, ProfileSettings
 from gatewayd.profiles.stage import ProfileReport
 from gatewayd.sensors import registers as regs
 from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
+from gatewayd.sensors.datasheet import GYRO_CHIPS, has_gyro
 
 CHUNK_ROWS = 50_000
 GAP_PERIODS = 1.5  # an interval longer than this many sample periods is a timestamp gap (as the driver)
@@ -74,8 +84,99 @@ class ReplayError(ValueError):
     """Bad replay input: the message names the file, line and column."""
 
 
-def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None = None) -> int:
+@dataclass(frozen=True, slots=True)
+class Columns:
+    """What a replay CSV's header says about the recording."""
+
+    axes: int  # 2 (no az column) or 3
+    has_gyro: bool
+
+
+@dataclass(slots=True)
+class ReplaySummary:
+    """What a replay read: the CLI's one line on stderr."""
+
+    chip: str
+    axes: int
+    has_gyro: bool
+    samples: int = 0
+    rate_hz: float = math.nan
+    gaps: int = 0
+    saturated: int | None = None  # samples at the recorder's range; None: range not given (not checked)
+    range_g: float | None = None
+    range_dps: float | None = None
+
+    def line(self, path: Path | str) -> str:
+        what = f"{self.axes}-axis accel" + (" + gyro" if self.has_gyro else "")
+        if self.saturated is None:
+            sat = "saturation not checked (a CSV has no range: give --range-g/--range-dps)"
+        else:
+            ranges = [f"±{self.range_g:g} g"] if self.range_g is not None else []
+            ranges += [f"±{self.range_dps:g} dps"] if self.range_dps is not None else []
+            sat = f"{self.saturated} saturated (at {' / '.join(ranges)})"
+        return (f"replay {path}: {self.samples} samples, {self.rate_hz:.6g} Hz, {what} as {self.chip}, "
+                f"{self.gaps} gap{'s' if self.gaps != 1 else ''}, {sat}")
+
+
+def read_columns(in_path: Path) -> Columns:
+    """The header's axis count and gyro presence (ReplayError for a bad header or unreadable file)."""
+    in_path = Path(in_path)
+    try:
+        with open(in_path, newline="", encoding="utf-8") as fh:
+            reader = _CsvReader(fh, in_path)
+    except OSError as exc:
+        raise ReplayError(f"{in_path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ReplayError(f"{in_path}: not UTF-8 text (expected a CSV with a header row)") from None
+    return Columns(reader.axes, reader.has_gyro)
+
+
+def replay_config(config: Config, columns: Columns, chip: str | None = None, mode: str | None = None,
+                  range_g: float | None = None, range_dps: float | None = None,
+                  ) -> tuple[Config, list[str]]:
+    """The config a replay runs with: the chip that can have recorded these columns, the mode, and the
+    recorder's ranges when given, each validated as in a file. Returns it and notes for the user.
+    Raises ReplayError when the columns and the chip or mode cannot go together, ConfigError for a
+    value the chip does not have."""
+    notes: list[str] = []
+    want = chip or config.sensor.chip
+    if chip is None and columns.has_gyro and not has_gyro(want):
+        want = GYRO_CHIPS[0]
+        notes.append(f"gx, gy, gz columns: replayed as {want} (config chip {config.sensor.chip} has no gyro; "
+                     "--chip to choose)")
+    if columns.has_gyro and not has_gyro(want):
+        raise ReplayError(f"--chip {want} has no gyro, but the CSV has gx, gy, gz columns (gyro chips: "
+                          f"{', '.join(GYRO_CHIPS)}; or drop the columns)")
+    if (mode or config.estimator.mode) == "dynamic" and not columns.has_gyro:
+        raise ReplayError("dynamic mode needs the gyro readings, and the CSV has no gx, gy, gz columns "
+                          "(use --mode static)")
+    changes: dict[str, object] = {}
+    if want != config.sensor.chip:
+        changes["sensor.chip"] = want
+        if range_g is None:  # the config's range may not exist on the other chip; unused for saturation
+            changes["sensor.accel_full_scale_g"] = max(rng for rng, _ in regs.ACCEL_FS[want].values())
+    if range_g is not None:
+        changes["sensor.accel_full_scale_g"] = range_g
+    if range_dps is not None:
+        if not columns.has_gyro:
+            raise ReplayError(f"--range-dps {range_dps:g}: the CSV has no gx, gy, gz columns")
+        changes["sensor.gyro_full_scale_dps"] = range_dps
+    if mode is not None:
+        changes["estimator.mode"] = mode
+    return (apply_overrides(config, changes, "replay options") if changes else config), notes
+
+
+def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None = None, *,
+               range_g: float | None = None, range_dps: float | None = None) -> int:
     """Replay ``in_path`` into ``out_path``; returns 0 (raises ReplayError on bad input)."""
+    replay(in_path, out_path, config, mode, range_g=range_g, range_dps=range_dps)
+    return 0
+
+
+def replay(in_path: Path, out_path: Path, config: Config, mode: str | None = None, *,
+           range_g: float | None = None, range_dps: float | None = None) -> ReplaySummary:
+    """Replay ``in_path`` into ``out_path`` with ``config`` as it is (see `replay_config` for the chip);
+    ``range_g`` / ``range_dps``: the recorder's ranges, for the saturation flags (None: not flagged)."""
     in_path, out_path = Path(in_path), Path(out_path)
     if in_path.resolve() == out_path.resolve():
         raise ReplayError(f"{out_path}: the output would overwrite the input")
@@ -90,8 +191,15 @@ def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None =
         first = next(chunks, None)
         if first is None or len(first.t) < 2:
             raise ReplayError(f"{in_path}: needs at least 2 samples to derive the sampling rate")
-        info = sensor_info(config, in_path, first.t, reader.axes, reader.has_gyro)
-        pipeline = Pipeline(config, info, mode=mode)
+        info = sensor_info(config, in_path, first.t, reader.axes, reader.has_gyro, range_g=range_g,
+                           range_dps=range_dps)
+        try:
+            pipeline = Pipeline(config, info, mode=mode)
+        except ValueError as exc:  # e.g. dynamic without gyro columns: name the file, not only the config
+            raise ReplayError(f"{in_path}: {exc}") from None
+        summary = ReplaySummary(info.chip, info.accel_axes, info.has_gyro, rate_hz=info.odr_hz,
+                                range_g=range_g, range_dps=range_dps,
+                                saturated=0 if range_g is not None or range_dps is not None else None)
         columns = (OUT_COLUMNS + (DYNAMIC_COLUMNS if pipeline.mode == "dynamic" else ())
                    + profile_columns(config.profiles, pipeline.profiles.active))
         fmt = [_FMT.get(c, "%d" if c in _INT_COLUMNS or c.startswith("alarm_") else _DEFAULT_FMT)
@@ -101,15 +209,20 @@ def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None =
             out.write(",".join(columns) + "\n")
             period = 1.0 / info.odr_hz
             last_t = -math.inf
-            for chunk in _chain(first, chunks):
-                for batch in _batches(chunk, info, period, last_t):
-                    res = pipeline.update(batch)
-                    _write(out, res, columns, fmt)
-                last_t = float(chunk.t[-1])
+            try:
+                for chunk in _chain(first, chunks):
+                    for batch in _batches(chunk, info, period, last_t, summary):
+                        res = pipeline.update(batch)
+                        _write(out, res, columns, fmt)
+                    last_t = float(chunk.t[-1])
+            except UnicodeDecodeError:
+                raise ReplayError(f"{in_path}: not UTF-8 text after line {reader.line_num}") from None
         os.chmod(tmp_name, 0o644)
         os.replace(tmp_name, out_path)
         tmp_name = None
-        return 0
+        return summary
+    except UnicodeDecodeError:
+        raise ReplayError(f"{in_path}: not UTF-8 text (expected a CSV with a header row)") from None
     finally:
         fh.close()
         if tmp_name is not None:
@@ -117,19 +230,25 @@ def replay_csv(in_path: Path, out_path: Path, config: Config, mode: str | None =
                 os.unlink(tmp_name)
 
 
-def sensor_info(config: Config, in_path: Path, t: np.ndarray, axes: int, has_gyro: bool) -> SensorInfo:
-    """The SensorInfo a replay runs with: config's sensor section plus the file's rate and axes."""
+def sensor_info(config: Config, in_path: Path, t: np.ndarray, axes: int, has_gyro: bool, *,
+                range_g: float | None = None, range_dps: float | None = None) -> SensorInfo:
+    """The SensorInfo a replay runs with: config's sensor section plus the file's rate and axes. The
+    full scales are the recorder's ranges when given, else infinite: nothing is marked saturated
+    (the estimators' own rail checks included) for a range the CSV does not state."""
     s = config.sensor
     dt = float(np.median(np.diff(t)))
     odr = 1.0 / dt
+    fs_g = s.accel_full_scale_g if range_g is None else range_g
     sens_g = next((mg * 1e-3 for rng, mg in regs.ACCEL_FS.get(s.chip, {}).values()
-                   if rng == s.accel_full_scale_g), s.accel_full_scale_g / 32768.0)
+                   if rng == fs_g), fs_g / 32768.0)
     gyro_fs, gyro_sens = 0.0, 0.0
     if has_gyro:
-        gyro_fs = s.gyro_full_scale_dps
-        gyro_sens = regs.GYRO_FS.get(gyro_fs, (0, gyro_fs / 32.768))[1] * 1e-3
+        fs_dps = s.gyro_full_scale_dps if range_dps is None else range_dps
+        gyro_sens = regs.GYRO_FS.get(fs_dps, (0, fs_dps / 32.768))[1] * 1e-3
+        gyro_fs = math.inf if range_dps is None else range_dps
     return SensorInfo(chip=s.chip, bus=f"replay {in_path}", address=s.address, accel_axes=axes,
-                      has_gyro=has_gyro, odr_hz=odr, accel_full_scale_g=s.accel_full_scale_g,
+                      has_gyro=has_gyro, odr_hz=odr,
+                      accel_full_scale_g=math.inf if range_g is None else range_g,
                       accel_sensitivity_g_per_lsb=sens_g, gyro_full_scale_dps=gyro_fs,
                       gyro_sensitivity_dps_per_lsb=gyro_sens, lpf2_divisor=s.lpf2_divisor)
 
@@ -181,6 +300,11 @@ class _CsvReader:
             + (["temp"] if "temp" in seen else [])
         self._idx = [seen[n] for n in self.names]
         self._get = itemgetter(*self._idx)
+
+    @property
+    def line_num(self) -> int:
+        """The last line read (for messages about the file's encoding)."""
+        return self._reader.line_num
 
     def chunks(self) -> Iterator[_Chunk]:
         rows: list[tuple[str, ...]] = []
@@ -250,10 +374,11 @@ def _chain(first: _Chunk, rest: Iterator[_Chunk]) -> Iterator[_Chunk]:
 
 # --- batching as the driver would ---------------------------------------------------------------
 
-def _batches(chunk: _Chunk, info: SensorInfo, period: float, last_t: float) -> Iterator[SampleBatch]:
+def _batches(chunk: _Chunk, info: SensorInfo, period: float, last_t: float,
+             summary: ReplaySummary | None = None) -> Iterator[SampleBatch]:
     """Split a chunk where the driver's batch flags would change: a gap sample is a batch of its own
     with TIMESTAMP_GAP (the estimator carries the flag through its filter memory), and runs of
-    out-of-range temperature are batches with TEMPERATURE_RANGE."""
+    out-of-range temperature are batches with TEMPERATURE_RANGE. Counts into ``summary``."""
     n = len(chunk.t)
     dt = np.diff(np.concatenate([[last_t], chunk.t]))
     gap = dt > GAP_PERIODS * period
@@ -261,6 +386,13 @@ def _batches(chunk: _Chunk, info: SensorInfo, period: float, last_t: float) -> I
     lo, hi = OPERATING_TEMPERATURE_C
     hot = np.zeros(n, dtype=bool) if chunk.temp is None else (chunk.temp < lo) | (chunk.temp > hi)
     sat = np.any(np.abs(chunk.accel[:, : info.accel_axes]) >= info.accel_full_scale_g, axis=1)
+    gyro_sat = (np.zeros(n, dtype=bool) if chunk.gyro is None
+                else np.any(np.abs(chunk.gyro) >= info.gyro_full_scale_dps, axis=1))
+    if summary is not None:
+        summary.samples += n
+        summary.gaps += int(gap.sum())
+        if summary.saturated is not None:
+            summary.saturated += int((sat | gyro_sat).sum())
     cuts = set(np.flatnonzero(gap).tolist()) | set((np.flatnonzero(gap) + 1).tolist())
     cuts |= set((np.flatnonzero(np.diff(hot)) + 1).tolist())
     bounds = sorted({0, n, *(c for c in cuts if 0 < c < n)})
@@ -272,6 +404,8 @@ def _batches(chunk: _Chunk, info: SensorInfo, period: float, last_t: float) -> I
             flags |= BatchFlag.TEMPERATURE_RANGE
         if sat[s:e].any():
             flags |= BatchFlag.ACCEL_SATURATED
+        if gyro_sat[s:e].any():
+            flags |= BatchFlag.GYRO_SATURATED
         temp = math.nan if chunk.temp is None else float(chunk.temp[e - 1])
         yield SampleBatch(t=chunk.t[s:e], accel_g=chunk.accel[s:e],
                           gyro_dps=None if chunk.gyro is None else chunk.gyro[s:e],

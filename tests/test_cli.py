@@ -129,11 +129,12 @@ def test_replay_bad_input_exits_2(tmp_path: Path) -> None:
     assert r.returncode == 2 and f"directory {tmp_path / 'no-dir'} does not exist" in r.stderr
     r = gatewayd("replay", rec, "-o", rec, tmp_path=tmp_path)
     assert r.returncode == 2 and "would overwrite the input" in r.stderr
-    # --mode passes the same rules as the file: the default chip (IIS2ICLX) has no gyro for dynamic tilt.
+    # dynamic tilt needs gyro readings: a CSV without gx, gy, gz is refused for what it lacks (the chip
+    # follows the columns: with them the default config replays as the ISM330DHCX, test_replay.py)
     r = gatewayd("replay", rec, "-o", out, "--mode", "dynamic", tmp_path=tmp_path)
     assert r.returncode == 2
-    assert r.stderr.splitlines()[0] == ('--mode: estimator.mode = "dynamic": expected "static" for chip '
-                                        'iis2iclx: dynamic tilt fuses the gyro (sensor.chip = "ism330dhcx")')
+    assert r.stderr.splitlines()[0] == ("gatewayd replay: dynamic mode needs the gyro readings, and the CSV "
+                                        "has no gx, gy, gz columns (use --mode static)")
     r = gatewayd("replay", rec, tmp_path=tmp_path)  # -o is required
     assert r.returncode == 2 and "-o/--output" in r.stderr
 

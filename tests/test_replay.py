@@ -130,7 +130,8 @@ def test_gap_saturation_and_temperature_flags(tmp_path: Path) -> None:
     lines = src.read_text().splitlines()
     lines[1 + 35] = lines[1 + 35].rsplit(",", 1)[0] + ",110.0"  # above 105 degC
     src.write_text("\n".join(lines) + "\n")
-    assert rp.replay_csv(src, tmp_path / "o.csv", Config(sensor=SensorSettings(chip="ism330dhcx"))) == 0
+    cfg = Config(sensor=SensorSettings(chip="ism330dhcx"))
+    assert rp.replay_csv(src, tmp_path / "o.csv", cfg, range_g=2.0) == 0  # the recorder's range, given
     o = read_out(tmp_path / "o.csv")
     flags = o["flags"].astype(int)
     gap = (flags & ResultFlag.TIMESTAMP_GAP) != 0
@@ -236,3 +237,103 @@ def test_replay_without_profiles_has_no_profile_columns(tmp_path: Path) -> None:
     cfg.write_text(TOML.format(chip="iis2iclx", n=1))
     assert run_cli(src, "-o", out, "--config", cfg).returncode == 0
     assert not {"alarm_level", "slope_long_deg"} & set(read_out(out))
+
+
+def write_imu_csv(path: Path, t: np.ndarray, a: np.ndarray, g: np.ndarray | None) -> None:
+    names = ["t", "ax", "ay", "az"] + (["gx", "gy", "gz"] if g is not None else [])
+    rows = np.column_stack([t, a] + ([g] if g is not None else []))
+    np.savetxt(path, rows, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+
+
+def fast_rotation(n: int, shocks: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll +-60 deg at 0.5 Hz about x, optionally with 3 g shocks on x (a BROAD 'fast' trial's kind of
+    motion): the gyro reaches 188 dps, the accel 3 g; times, accel (g), gyro (dps)."""
+    t = np.arange(n) / ODR
+    roll = np.radians(60.0) * np.sin(2 * np.pi * 0.5 * t)
+    rate = np.degrees(np.radians(60.0) * 2 * np.pi * 0.5 * np.cos(2 * np.pi * 0.5 * t))
+    a = np.column_stack([np.zeros(n), np.sin(roll), np.cos(roll)])
+    if shocks:
+        a[(t % 2.0) < 0.05, 0] = 3.0  # short 3 g shocks along x
+    g = np.column_stack([rate, np.zeros(n), np.zeros(n)])
+    return t, a, g
+
+
+def test_gyro_csv_on_the_default_config_replays_as_the_6_axis_chip(tmp_path: Path) -> None:
+    # Issue 17: gx/gy/gz on the default (IIS2ICLX) config was a KeyError, --mode dynamic was refused.
+    t, a, g = fast_rotation(1040)
+    src = tmp_path / "imu.csv"
+    write_imu_csv(src, t, a, g)
+    for mode in ("static", "dynamic"):
+        out = tmp_path / f"{mode}.csv"
+        proc = run_cli(src, "-o", out, "--mode", mode)
+        assert proc.returncode == 0, proc.stderr
+        assert "Traceback" not in proc.stderr
+        assert "gx, gy, gz columns: replayed as ism330dhcx" in proc.stderr
+        summary = proc.stderr.splitlines()[-1]
+        assert summary.startswith(f"replay {src}: 1040 samples, 104 Hz, 3-axis accel + gyro as ism330dhcx, "
+                                  "0 gaps, saturation not checked"), summary
+        o = read_out(out)
+        # no range given: the 3 g shocks and 188 dps are not 'saturated' against the config's +-2 g
+        assert not np.any(o["flags"].astype(int) & ResultFlag.SATURATED)
+    truth = np.degrees(np.arctan2(a[:, 1], a[:, 2]))
+    quiet = (t % 2.0) > 0.3  # away from the shocks (their 3 g on x is not a tilt)
+    o = read_out(tmp_path / "static.csv")
+    assert np.abs(o["roll_deg"] - truth)[quiet].max() < 1e-3  # noise-free input: the formula exactly
+    # dynamic on the same motion without shocks: the EKF follows the 60 deg swing at 188 dps within 5 deg
+    # after 2 s (measured ~2.7 deg in the first 2 s, ~1.5 deg later: the gyro bias settling)
+    t, a, g = fast_rotation(1040, shocks=False)
+    write_imu_csv(src, t, a, g)
+    proc = run_cli(src, "-o", tmp_path / "dynamic.csv", "--mode", "dynamic")
+    assert proc.returncode == 0, proc.stderr
+    d = read_out(tmp_path / "dynamic.csv")
+    assert np.isfinite(d["qw"]).all() and d["valid"][t > 2.0].all()  # valid once settled
+    truth = np.degrees(np.arctan2(a[:, 1], a[:, 2]))
+    assert np.abs(d["roll_deg"] - truth)[t > 2.0].max() < 5.0
+
+
+def test_saturation_only_where_the_range_is_given(tmp_path: Path) -> None:
+    t, a, g = fast_rotation(520)
+    src = tmp_path / "imu.csv"
+    write_imu_csv(src, t, a, g)
+    out = tmp_path / "o.csv"
+    proc = run_cli(src, "-o", out, "--range-g", "2", "--range-dps", "250")
+    assert proc.returncode == 0, proc.stderr
+    shocks = int(np.count_nonzero(a[:, 0] >= 2.0))
+    assert shocks > 0
+    # gyro peak 188 dps < 250: only the accel shocks count
+    assert proc.stderr.splitlines()[-1].endswith(f", 0 gaps, {shocks} saturated (at ±2 g / ±250 dps)")
+    sat = (read_out(out)["flags"].astype(int) & ResultFlag.SATURATED) != 0
+    np.testing.assert_array_equal(np.flatnonzero(sat), np.flatnonzero(a[:, 0] >= 2.0))
+    proc = run_cli(src, "-o", out, "--range-g", "16", "--range-dps", "125")  # 188 dps beyond 125
+    assert proc.returncode == 0, proc.stderr
+    over = int(np.count_nonzero(np.abs(g[:, 0]) >= 125.0))
+    assert proc.stderr.splitlines()[-1].endswith(f", {over} saturated (at ±16 g / ±125 dps)")
+
+
+@pytest.mark.parametrize(("toml", "args", "message"), [
+    ('[sensor]\nchip = "ism330dhcx"\n', ("--mode", "dynamic"),
+     "dynamic mode needs the gyro readings, and the CSV has no gx, gy, gz columns (use --mode static)"),
+    ("", ("--chip", "ism330dhcx", "--range-dps", "500"),
+     "--range-dps 500: the CSV has no gx, gy, gz columns"),
+    ("", ("--range-g", "5"), "sensor.accel_full_scale_g = 5.0: expected one of"),
+])
+def test_replay_option_conflicts_exit_2(tmp_path: Path, toml: str, args: tuple[str, ...],
+                                        message: str) -> None:
+    t, up, _ = trajectory(50)
+    src = tmp_path / "accel.csv"
+    write_imu_csv(src, t, up, None)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(toml)
+    proc = run_cli(src, "-o", tmp_path / "o.csv", "--config", cfg, *args)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert "chip iis2iclx" not in proc.stderr and "has none" not in proc.stderr  # the file lacks the gyro
+    assert "Traceback" not in proc.stderr and not (tmp_path / "o.csv").exists()
+
+
+def test_chip_without_gyro_for_gyro_columns_exits_2(tmp_path: Path) -> None:
+    t, a, g = fast_rotation(50)
+    src = tmp_path / "imu.csv"
+    write_imu_csv(src, t, a, g)
+    proc = run_cli(src, "-o", tmp_path / "o.csv", "--chip", "iis2iclx")
+    assert proc.returncode == 2
+    assert "--chip iis2iclx has no gyro, but the CSV has gx, gy, gz columns" in proc.stderr
