@@ -123,6 +123,10 @@ def test_every_protocol_key_is_in_the_writable_set() -> None:
     keys = {r.key for r in HOLDING_REGISTERS if r.key}
     keys |= {e.key for o in OBJECTS for e in o.entries if getattr(e, "key", None)}
     keys |= {"outputs.canopen.node_id", "outputs.canopen.bitrate"}  # CANopen LSS store (lss.py)
+    from gatewayd.outputs.canopen.comm import Comm
+    from gatewayd.outputs.canopen.settings import CanOpenSettings
+
+    keys |= set(Comm.from_settings(CanOpenSettings()).as_config(10))  # what 1010h "save" stores
     assert len(keys) > 25
     assert sorted(k for k in keys if not protocol_writable(k)) == []
     for key in ("outputs.modbus.writes_enabled", "outputs.modbus.tcp.host", "outputs.zenoh.commands",

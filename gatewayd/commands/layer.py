@@ -56,6 +56,9 @@ PROTOCOL_WRITABLE_KEYS: tuple[str, ...] = (
     "outputs.modbus.rtu.parity", "outputs.modbus.rtu.stop_bits", "outputs.modbus.word_order",
     "outputs.canopen.node_id", "outputs.canopen.bitrate", "outputs.canopen.heartbeat_consumers",
     "outputs.canopen.alarm_long_deg", "outputs.canopen.alarm_lat_deg", "outputs.canopen.resolution",
+    # CiA 301 communication parameters that 1010h "save" stores (outputs/canopen/comm.py Comm.as_config)
+    "outputs.canopen.heartbeat_ms", "outputs.canopen.sync_cob_id", "outputs.canopen.emcy_inhibit_100us",
+    "outputs.canopen.error_behaviour", "outputs.canopen.tpdo[0-9].*", "outputs.canopen.tpdo[0-9][0-9].*",
     "profiles.alarms.*.warn", "profiles.alarms.*.trip", "profiles.rollover.margin.warn",
     "profiles.rollover.margin.trip", "profiles.leveling.state", "profiles.solar.wind_stow",
 )
