@@ -15,7 +15,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+
+from gatewayd.outputs.base import EVERY_RESULT, LATEST_ONLY, GatewayStatus, Output, Snapshot
+from gatewayd.pipeline import fault_result
+from gatewayd.runtime.fanout import OutputRunner, StatusOnce
 
 ROOT = Path(__file__).resolve().parent.parent
 COST = ROOT / "benchmarks" / "cost.py"
@@ -81,3 +86,91 @@ def test_validating_a_json_only_config_imports_no_can_stack(tmp_path: Path) -> N
     out = subprocess.run([sys.executable, "-c", code, str(cfg)], capture_output=True, text=True, timeout=60,
                          check=True).stdout.strip()
     assert out == "[]", out
+
+
+# --- the fan-out in process: declared rates, latest-only, the status computed only when used -------
+
+class Declared(Output):
+    """An output that declares ``need`` (a test output; the fan-out treats it like any other)."""
+
+    name = "declared"
+
+    def __init__(self, need: float) -> None:
+        super().__init__()
+        self.need = need
+        self.published: list[Snapshot] = []
+        self.held = 0
+
+    def needed_rate_hz(self) -> float:
+        return self.need
+
+    def hold_latest(self, snapshot: Snapshot) -> None:
+        super().hold_latest(snapshot)
+        self.held += 1
+
+    async def start(self) -> None:
+        return None
+
+    async def publish(self, snapshot: Snapshot) -> None:
+        self.last_snapshot = snapshot
+        self.published.append(snapshot)
+
+    async def stop(self) -> None:
+        return None
+
+
+def _status() -> GatewayStatus:
+    return GatewayStatus(gateway_id="gw", sensor_id="s", chip="iis2iclx", firmware_version="0", uptime_s=0.0,
+                         samples=0, faults=0, fault=None, ready=True, last_result=None)
+
+
+def test_fan_out_hands_each_output_what_it_declares() -> None:
+    # 2 s of 833 Hz in batches of 3 (the latency-target watermark): every result, 10 Hz and latest-only
+    every, ten, latest = Declared(EVERY_RESULT), Declared(10.0), Declared(LATEST_ONLY)
+    runners = [OutputRunner(n, o, 0.0) for n, o in zip(("every", "ten", "latest"), (every, ten, latest),
+                                                        strict=True)]
+    capped = OutputRunner("capped", Declared(EVERY_RESULT), 25.0)  # the table's rate_hz caps a need
+    runners.append(capped)
+    t = 1.0 + np.arange(2 * 833) / ODR_HZ
+    made = 0
+
+    def make() -> GatewayStatus:
+        nonlocal made
+        made += 1
+        return _status()
+
+    batches = 0
+    taken: dict[str, int] = {}
+    for i in range(0, len(t), 3):
+        status = StatusOnce(make)
+        for r in runners:
+            r.offer_batch(fault_result(t[i:i + 3], i), status)
+            while r.mailbox.take() is not None:
+                taken[r.name] = taken.get(r.name, 0) + 1
+        batches += 1
+    assert runners[0].offered == len(t)  # every result, as declared
+    assert 19 <= runners[1].offered <= 21  # 10 Hz for 2 s of sensor time
+    assert 49 <= capped.offered <= 51  # min(every result, 25 Hz)
+    # latest-only: one hold per batch in the sensor task, nothing through its mailbox or publish
+    assert latest.held == batches and "latest" not in taken
+    assert taken["every"] == 2 * 833 and taken["ten"] == runners[1].offered
+    assert latest.published == [] and latest.last_snapshot is not None
+    assert latest.last_snapshot.result.t == t[-1]
+    # the status was computed once per batch (shared), never per output or per result
+    assert made == batches
+
+
+def test_status_is_not_computed_for_a_batch_nobody_takes() -> None:
+    ten = OutputRunner("ten", Declared(10.0), 0.0)
+    t = 1.0 + np.arange(833) / ODR_HZ
+    made = 0
+
+    def make() -> GatewayStatus:
+        nonlocal made
+        made += 1
+        return _status()
+
+    for i in range(0, len(t), 3):
+        ten.offer_batch(fault_result(t[i:i + 3], i), StatusOnce(make))
+    # 1 s of 833 Hz in 278 batches, 10 due results (one per 0.1 s): 10 statuses, not 278
+    assert 9 <= made <= 11 and made == ten.offered

@@ -11,7 +11,7 @@ import contextlib
 import logging
 import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from gatewayd.estimators.result import TiltBatch, TiltResult
 from gatewayd.outputs.base import EVERY_RESULT, LATEST_ONLY, GatewayStatus, Output, Snapshot
@@ -88,6 +88,30 @@ class _RowCache:
 ROWS = _RowCache()
 
 
+class StatusOnce:
+    """The status of one push, computed on first use and shared by every output that takes a result
+    of the batch: at the daemon's small batches most batches have no due result for any output
+    (10 Hz outputs of an 833 Hz sensor), and those should cost no status at all.
+
+    The daemon passes ``StatusOnce(self.push_status)`` to `OutputRunner.offer_batch` (a plain
+    `GatewayStatus` works too)."""
+
+    __slots__ = ("_make", "_status")
+
+    def __init__(self, make: Callable[[], GatewayStatus]) -> None:
+        self._make = make
+        self._status: GatewayStatus | None = None
+
+    def __call__(self) -> GatewayStatus:
+        if self._status is None:
+            self._status = self._make()
+        return self._status
+
+
+def _resolve(status: GatewayStatus | StatusOnce) -> GatewayStatus:
+    return status() if isinstance(status, StatusOnce) else status
+
+
 class OutputRunner:
     """One output's task: start (retried), then publish what its mailbox holds, at the output's rate.
 
@@ -123,14 +147,15 @@ class OutputRunner:
         batch = max(1, batch_samples)
         self.mailbox.capacity = max(1, math.ceil(min(per_s, odr_hz) * batch / odr_hz))
 
-    def offer_batch(self, tb: TiltBatch, status: GatewayStatus) -> None:
-        """The due results of one batch, each with the status the daemon computed for this push."""
+    def offer_batch(self, tb: TiltBatch, status: GatewayStatus | StatusOnce) -> None:
+        """The due results of one batch, each with the status the daemon computed for this push
+        (computed here, once, only if some output takes a result: `StatusOnce`)."""
         n = len(tb)
         if n == 0:
             return
         rate = self.effective_rate_hz()
         if rate <= LATEST_ONLY:
-            snapshot = Snapshot(ROWS.at(tb, n - 1), status)
+            snapshot = Snapshot(ROWS.at(tb, n - 1), _resolve(status))
             if len(self.mailbox):  # an urgent snapshot is waiting: keep the order, publish after it
                 self.mailbox.put(snapshot)
             else:
@@ -140,7 +165,8 @@ class OutputRunner:
             return
         idx = range(n) if rate == EVERY_RESULT else self._due(tb.t.tolist(), rate)
         if idx:
-            self.mailbox.put_many(Snapshot(ROWS.at(tb, i), status) for i in idx)
+            st = _resolve(status)
+            self.mailbox.put_many(Snapshot(ROWS.at(tb, i), st) for i in idx)
             self.offered += len(idx)
             self.output.health().dropped = self.mailbox.dropped
 
