@@ -41,7 +41,7 @@ from gatewayd.outputs import REGISTRY, build_outputs
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.pipeline import Pipeline
 from gatewayd.profiles.stage import ProfileStage
-from gatewayd.runtime.fanout import STOP_TIMEOUT_S, OutputRunner
+from gatewayd.runtime.fanout import ROWS, STOP_TIMEOUT_S, OutputRunner, StatusOnce
 from gatewayd.runtime.faults import CONFIRM_SAMPLES, FaultEpisodes, Stale, Stuck, fault_kind
 from gatewayd.runtime.logs import set_log_level, setup_logging
 from gatewayd.runtime.sensor import (
@@ -225,9 +225,10 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
             self.runners.append(runner)
 
     def _publish_batch(self, tb: TiltBatch) -> None:
-        """One push per batch: the newest result and one status computed for it, to every output."""
-        self.last_result = tb.latest()
-        status = self.push_status()
+        """One push per batch: the newest result and one status for it, to every output (the status
+        is computed only if some output takes a result of this batch, then shared: `StatusOnce`)."""
+        self.last_result = ROWS.at(tb, len(tb) - 1)  # built once, shared with the outputs that take it
+        status = StatusOnce(self.push_status)
         for r in self.runners:
             r.offer_batch(tb, status)
 
