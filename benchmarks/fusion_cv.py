@@ -62,15 +62,17 @@ GRID: dict[str, tuple[float, ...]] = {
     "blend_gyro_error": (0.0015, 0.002, 0.003),
     "gyro_delay_s": (0.001, 0.002, 0.003),
 }
-#: Held fixed in every candidate unless it says otherwise: the values the folds chose unanimously (rate)
-#: or 4 of 5 (fast low-pass) in a first cross-validation over (blend_gyro_error, accel_lowpass_fast_s
-#: {1.2, 1.5}, accel_fast_rate_dps {3, 4}) without delay compensation (docs/fusion.md).
-BASE: dict[str, float] = {"accel_lowpass_fast_s": 1.2, "accel_fast_rate_dps": 3.0}
-#: Extra candidates beyond the product of GRID (other fitted constants varied around the grid's centre).
+#: Held fixed in every candidate: accel_fast_rate_dps 4 dps and the 1.5 s fast low-pass, because 3 dps /
+#: 1.2 s (chosen by 5/5 and 4/5 folds in a first cross-validation without delay compensation, and worth
+#: about 0.005-0.01 deg there) cost the emulator's solar tracker and vehicle scenarios, which must not get
+#: worse (issue 19); the measured-drift term of the blend is on.
+BASE: dict[str, float | bool] = {"accel_lowpass_fast_s": 1.5, "accel_fast_rate_dps": 4.0,
+                                 "blend_drift_measured": True}
+#: Extra candidates beyond the product of GRID (other values around the grid's centre).
 EXTRA: tuple[dict[str, float], ...] = (
-    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.002, "accel_lowpass_fast_s": 1.5},
-    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.002, "accel_fast_rate_dps": 4.0},
+    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.002, "accel_lowpass_fast_s": 1.2},
     {"blend_gyro_error": 0.002, "gyro_delay_s": 0.0},
+    {"blend_gyro_error": 0.002, "gyro_delay_s": 0.002, "blend_drift_measured": False},
 )
 
 

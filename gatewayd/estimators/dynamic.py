@@ -114,6 +114,7 @@ class DynamicTilt:
         self._w_fast = 0.0
         self._vel = [0.0, 0.0]  # horizontal velocity from the earth-frame linear acceleration, m/s (leaky)
         self._v2 = 0.0  # smoothed horizontal velocity power, (m/s)^2
+        self._d2 = 0.0  # smoothed squared horizontal difference of the fast and slow low-pass (g^2)
         self._g_prev: tuple[float, float, float] | None = None  # previous raw rate, rad/s (gyro_delay_s)
         pb = (s.gyro_bias_init_dps * D2R) ** 2
         pt = (s.init_tilt_deg * D2R) ** 2
@@ -612,6 +613,15 @@ class DynamicTilt:
         v2g = self._v2 / (G_MS2 * G_MS2)
         tf2 = s.accel_lowpass_fast_s ** 2
         ts2 = s.accel_lowpass_s ** 2
+        if s.blend_drift_measured:
+            # measured frame drift: the slow low-pass lags a drifting frame by r tau_s, the fast one by
+            # r tau_f, so their horizontal difference is r (tau_s - tau_f) plus the leakage difference
+            tf, ts = math.sqrt(tf2), math.sqrt(ts2)
+            dx = ly[3] - ly[0]
+            dy = ly[4] - ly[1]
+            self._d2 += al * (dx * dx + dy * dy - self._d2)
+            leak = v2g * (1.0 / tf - 1.0 / ts) ** 2
+            eg2 += max(self._d2 - leak, 0.0) / ((ts - tf) ** 2)
         # the time constant that minimises (e w tau)^2 + (v / (g tau))^2, then the blend that sits there
         if eg2 <= 0.0:
             return 0.0

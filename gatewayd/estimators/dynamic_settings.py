@@ -23,7 +23,7 @@ class DynamicTiltSettings:
             "inertial) earth frame before it corrects the tilt. Longer rejects sustained linear "
             "acceleration (vehicles, shaking) better but lets gyro errors live longer.")
     accel_lowpass_fast_s: float = setting(
-        1.2, unit="s", min=0.05, max=60.0,
+        1.5, unit="s", min=0.05, max=60.0,
         doc="Time constant of the second, faster earth-frame low-pass, preferred while rotation "
             "dominates over external acceleration (gyro scale errors then matter more than leakage).")
     blend_ratio: float = setting(
@@ -39,6 +39,10 @@ class DynamicTiltSettings:
             "gets the variance (e w tau)^2 + (v / (g tau))^2 (frame lag from gyro errors at rate w, leaked "
             "velocity change at horizontal speed v) and they are blended by inverse variance. "
             "0 = the older rate / (|a| - 1 g) crossover (blend_ratio, blend_sharpness).")
+    blend_drift_measured: bool = setting(
+        True,
+        doc="Add the frame drift rate measured from the fast/slow low-pass difference to the blend's "
+            "gyro-error model (adapts to the actual gyro instead of blend_gyro_error alone).")
     blend_tau_s: float = setting(
         5.0, unit="s", min=0.1, max=120.0,
         doc="Averaging time of the rotation-rate and |a| - 1 g powers that drive the blend.")
@@ -60,7 +64,7 @@ class DynamicTiltSettings:
         doc="The direct path is used only while its innovation is below this (or 3 predicted sigmas, "
             "whichever is larger): horizontal external acceleration beyond it is rejected.")
     accel_fast_rate_dps: float = setting(
-        3.0, unit="dps", min=0.01, max=5000.0,
+        4.0, unit="dps", min=0.01, max=5000.0,
         doc="Rotation rate at which the direct path's noise variance doubles (it grows with rate^2): "
             "fast motion brings linear acceleration that correlates with the motion.")
     accel_fast_shock_g: float = setting(
