@@ -3,8 +3,13 @@
 Why this shape: an accelerometer alone is wrong under motion, a gyro alone drifts. The filter
 integrates the gyro at every sample into a quaternion q (sensor -> earth, heading arbitrary) and
 rotates each accelerometer sample into that almost-inertial earth frame, where it is low-passed
-(2nd-order Butterworth, like VQF). Linear acceleration averages out there because velocity is
-bounded, so the low-passed vector is gravity even during 5-11 g of shaking. A 5-state error-state
+(2nd-order Butterworth, like VQF) by two filters, a fast and a slow one. Linear acceleration averages
+out there because velocity is bounded, so the low-passed vector is gravity even during 5-11 g of
+shaking. The two are blended at the time constant that minimises the physical error of a low-pass of
+time tau: frame drift from gyro errors (~ drift rate x tau, the rate from a gyro-error model plus the
+measured fast/slow difference) against leaked velocity change (~ v / (g tau), v from the earth-frame
+linear acceleration). The gyro's delay behind the timestamps is compensated by extrapolating the
+rate (an uncompensated 2 ms is 2 deg at 1000 dps). A 5-state error-state
 Kalman filter (2 tilt errors in the earth frame, 3 gyro-bias errors in the sensor frame) then
 corrects q and the bias from that vector, with a measurement noise that adapts to detected external
 acceleration, innovation gating, and a strong bias update whenever a rest detector fires.

@@ -2,8 +2,10 @@
 
 The knobs follow ST MotionDI's spirit: how much the accelerometer is trusted when undisturbed and when
 external acceleration is detected, the gyro's noise and bias behaviour, and the rest detector that
-lets the filter learn the gyro bias fast. The defaults are one parameter set for every motion (tuned
-once on the BROAD trials, see docs/fusion.md); they suit the ISM330DHCX at 104-1666 Hz.
+lets the filter learn the gyro bias fast. The defaults are one parameter set for every motion. The
+fitted ones (blend_gyro_error, gyro_delay_s) are chosen by leave-one-motion-group-out cross-validation
+on BROAD (benchmarks/fusion_cv.py; every fitted constant and its spread over the folds in
+docs/fusion.md); they suit the ISM330DHCX at 104-1666 Hz.
 """
 
 from __future__ import annotations
