@@ -120,7 +120,7 @@ def main() -> int:
         "wall_s": time.perf_counter() - t_start}, indent=2) + "\n")
     fig, ax = plt.subplots(figsize=(9, 5))
     names = [r["case"] for r in rows if not r["case"].startswith("uncal")]
-    ax.boxplot([cols[n] for n in names], vert=False, whis=(0, 95))
+    ax.boxplot([cols[n] for n in names], orientation="horizontal", whis=(0, 95))
     ax.set_yticks(range(1, len(names) + 1), [n.strip() for n in names], fontsize=7)
     ax.set_xscale("log")
     ax.axvline(0.02, color="k", ls=":", lw=0.8)
