@@ -176,3 +176,31 @@ def test_registry_builds_enabled_outputs_with_their_rate() -> None:
     assert build_outputs(OutputsSettings(jsonlines=JsonLinesSettings(enabled=False), **others_off)) == []
     # with the defaults every registered output is enabled, in registry order
     assert [n for n, _, _ in build_outputs(defaults)] == list(REGISTRY)
+
+
+def test_line_carries_wall_time_beside_sensor_time() -> None:
+    # Issue 17: sensor time t (the sensor's clock) and the UTC wall clock when the line was written,
+    # ISO 8601 with microseconds and Z (docs/flags.md and the module docstring say so)
+    line = json.loads(encode_line(result(), wall_time=1748858400.123456))
+    assert list(line)[:2] == ["t", "wall_time"]
+    assert line["t"] == 12.5 and line["wall_time"] == "2025-06-02T10:00:00.123456Z"
+    before = time.time()
+    stamp = json.loads(encode_line(result()))["wall_time"]
+    from datetime import datetime
+
+    written = datetime.strptime(stamp, "%Y-%m-%dT%H:%M:%S.%f%z").timestamp()
+    assert before - 1e-6 <= written <= time.time() + 1e-6  # now, in UTC (the Z is +00:00)
+
+
+def test_flags_doc_is_current_and_lists_every_invalidating_flag() -> None:
+    from gatewayd.estimators.result import INVALIDATING, flag_items
+    from gatewayd.outputs.flags_doc import COMMAND, render_markdown
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "flags.md").read_text(encoding="utf-8")
+    assert text == render_markdown(), f"docs/flags.md is stale: run `{COMMAND}`"
+    rows = [r for r in text.splitlines() if r.startswith("| ") and "0x" in r]
+    assert len(rows) == len(flag_items())
+    yes = {r.split("`")[1] for r in rows if r.endswith("**yes** |")}
+    assert yes == {f.name for f in flag_items() if f & INVALIDATING}
+    assert "docs/flags.md" in (root / "README.md").read_text(encoding="utf-8")

@@ -1,5 +1,11 @@
 """JSON lines: one `TiltResult.as_dict()` object per line, to standard output or appended to a file.
 
+Each line carries two times: ``t``, the sensor time of the result (seconds on the sensor's clock, for
+rates and intervals), and ``wall_time``, the UTC wall clock when the line was written, as ISO 8601 with
+microseconds and a ``Z`` (``2025-06-02T10:00:00.123456Z``: sorts as text, reads in every log tool and
+``jq``'s ``fromdateiso8601`` after trimming the fraction). Which ``flags`` make a result invalid:
+docs/flags.md.
+
 The line is written with ``os.write`` on the file descriptor, so it is flushed as soon as it is
 written (a reader such as ``jq``, journald or a log shipper sees every line at once) and a line of
 less than PIPE_BUF bytes reaches a pipe whole, never interleaved with other writers.
@@ -21,6 +27,8 @@ import os
 import select
 import sys
 import threading
+import time
+from datetime import UTC, datetime
 
 from gatewayd.config.schema import JsonLinesSettings
 from gatewayd.estimators.result import TiltResult
@@ -29,10 +37,21 @@ from gatewayd.outputs.base import Output, Snapshot
 log = logging.getLogger(__name__)
 
 
-def encode_line(result: TiltResult) -> bytes:
-    """The JSON line for one result: compact, NaN already mapped to null by ``as_dict``."""
+def wall_time_text(unix_s: float) -> str:
+    """ISO 8601 UTC with microseconds: ``2025-06-02T10:00:00.123456Z``."""
+    return datetime.fromtimestamp(unix_s, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def encode_line(result: TiltResult, wall_time: float | None = None) -> bytes:
+    """The JSON line for one result: compact, NaN already mapped to null by ``as_dict``; ``wall_time``
+    (unix seconds, default now) is written beside the sensor time ``t``."""
+    body = result.as_dict()
+    stamp = wall_time_text(time.time() if wall_time is None else wall_time)
+    ordered = {"t": body.pop("t")} if "t" in body else {}
+    ordered["wall_time"] = stamp
+    ordered.update(body)
     # allow_nan=False turns any non-finite float as_dict missed into an error instead of invalid JSON.
-    return (json.dumps(result.as_dict(), separators=(",", ":"), allow_nan=False) + "\n").encode()
+    return (json.dumps(ordered, separators=(",", ":"), allow_nan=False) + "\n").encode()
 
 
 class JsonLinesOutput(Output):
