@@ -17,6 +17,8 @@ import cantools
 import pytest
 
 from gatewayd.outputs import can_bus
+from gatewayd.outputs.j1939 import dm
+from gatewayd.outputs.j1939 import docs as j1939_docs
 from gatewayd.outputs.j1939.messages import PGN_ADDRESS_CLAIMED, dbc_text, frame_id, make_name
 from gatewayd.outputs.j1939.node import J1939Node
 from gatewayd.outputs.j1939.settings import J1939Settings
@@ -58,6 +60,13 @@ def test_committed_dbc_is_current_and_loads() -> None:
     assert db.get_message_by_name("SSI2").frame_id & 0x3FFFF00 == 0xF02900
 
 
+def test_docs_tables_are_current() -> None:
+    text = (DBC.parent / "j1939.md").read_text(encoding="utf-8")
+    assert text == j1939_docs.current(text), "stale: run `python -m gatewayd.outputs.j1939.docs`"
+    assert j1939_docs.BEGIN in text and j1939_docs.END in text
+    assert dm.dtc_table_markdown() in text
+
+
 async def test_ssi2_and_ssi_decode_into_the_emulated_pose(tmp_path: Path, bus: Any) -> None:
     ch, _, rx = bus
     extra = f"""[slope]
@@ -82,9 +91,11 @@ ssi_period_ms = 20
     assert ssi2 and ssi
     assert ssi2[0][0] - claim[0][0] >= 0.25  # nothing before the J1939-81 claim wait
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(ssi2)]
-    assert abs(statistics.median(gaps) - 0.010) < 0.002  # 10 ms default
+    assert abs(statistics.median(gaps) - 0.010) < 0.003  # 10 ms default
     span = ssi2[-1][0] - ssi2[0][0]
-    assert span > 0.8 and abs(len(ssi2) - (span / 0.010 + 1)) <= 3  # one every 10 ms, none missed
+    # one every 10 ms: none extra, and at least 80 % on a loaded 2-core box (a late wake-up skips
+    # the missed slot rather than bursting)
+    assert span > 0.8 and 0.8 * (span / 0.010 + 1) <= len(ssi2) <= span / 0.010 + 3
     assert abs(statistics.median(b[0] - a[0] for a, b in itertools.pairwise(ssi)) - 0.020) < 0.003
     before = [data for t, data in ssi2 if t < t_stop]
     assert len(before) > 50

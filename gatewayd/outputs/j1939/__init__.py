@@ -1,4 +1,6 @@
-"""SAE J1939 slope sensor node: SSI2 (PGN 61481) and SSI (PGN 61459), with address claiming.
+"""SAE J1939 slope sensor node: SSI2 (PGN 61481) and SSI (PGN 61459), address claiming, requests,
+diagnostics (DM1/DM2/DM3/DM11), identification and commanded address (docs/j1939.md has the PGNs,
+SPNs/FMIs, request handling and the conformance choices).
 
 The messages are defined once in `MESSAGES`: the encoder packs frames from it and `dbc_text`
 writes docs/gatewayd-j1939.dbc from it (a test decodes our frames with cantools and that file).
@@ -14,14 +16,18 @@ writes docs/gatewayd-j1939.dbc from it (a test decodes our frames with cantools 
 - Latency (SPN 4982/3327): time the result waited in this output before the frame, 0.5 ms/bit.
 - Address claim (J1939-81): NAME with the arbitrary-address-capable bit; on a lost contention the
   node takes the next free address in ``[address_min, address_max]`` or, if not capable, sends
-  "cannot claim" (source address 254) and goes silent. It answers requests for PGN 60928.
+  "cannot claim" (source address 254) and goes silent. The 250 ms wait follows new claims only, not
+  defences or answers to requests (issue 21).
+- Requests (J1939-21): every supported PGN answered; others NACKed when destination-specific.
+- Diagnostics (J1939-73, `dm`): result flags become proprietary-SPN DTCs in DM1 (once a second and
+  on change, BAM with several DTCs; `transport`).
 
 Why no J1939 library: ``can-j1939`` 2.0.12 (2022) opens its own bus and Notifier, which cannot share
-the wire with the CANopen node (python-can allows one Notifier per bus); address claiming and two
-broadcast PGNs are a page of code.
+the wire with the CANopen node; the tests use it as the independent peer.
 
-Modules: `settings` (``[outputs.j1939]`` and its rules), `messages` (the table, encoders, DBC),
-`node` (address claim, periodic frames, the `Output`). Importing the package does not import
+Modules: `settings` (``[outputs.j1939]`` and its rules), `messages` (the table, encoders, DBC), `dm`
+(DTCs, DM payloads, identification), `transport` (BAM, RTS/CTS), `docs` (docs/j1939.md tables),
+`node` (address claim, requests, timing, the `Output`). Importing the package does not import
 python-can; `node` does (through the shared bus).
 """
 

@@ -41,7 +41,7 @@ DTCS: tuple[Dtc, ...] = (
     Dtc(ResultFlag.STALE, SPN_BASE + 0, 9, "sensor stale (no new sample within the timeout)",
         "9 abnormal update rate"),
     Dtc(ResultFlag.CALIBRATION_INVALID, SPN_BASE + 1, 13, "calibration invalid", "13 out of calibration"),
-    Dtc(ResultFlag.TEMPERATURE_RANGE, SPN_BASE + 2, 16, "temperature outside the calibrated range",
+    Dtc(ResultFlag.TEMPERATURE_RANGE, SPN_BASE + 2, 16, "die temperature outside the chip's operating range",
         "16 above normal (moderately severe) / 18 below normal (moderately severe)"),
     Dtc(ResultFlag.SATURATED, SPN_BASE + 3, 0, "accelerometer saturated (an axis at full scale)",
         "0 above normal operational range (most severe)"),
