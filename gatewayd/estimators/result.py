@@ -66,6 +66,26 @@ FLAG_LABELS: dict[ResultFlag, str] = {
 }
 
 
+# A sentence per flag for people (the web page, docs/flags.md): same table, longer words.
+FLAG_DESCRIPTIONS: dict[ResultFlag, str] = {
+    ResultFlag.SENSOR_FAULT: "sensor fault: no fresh data from the chip",
+    ResultFlag.SATURATED: "an axis hit the accelerometer's full scale",
+    ResultFlag.FIFO_OVERRUN: "samples were lost in the chip's FIFO",
+    ResultFlag.SETTLING: "filters still settling after start",
+    ResultFlag.STALE: "no new sample within the read timeout",
+    ResultFlag.NOT_AT_REST: "moving or shaken: static tilt disturbed",
+    ResultFlag.CALIBRATING: "calibration collecting",
+    ResultFlag.CALIBRATION_INVALID: "stored calibration refused",
+    ResultFlag.TEMPERATURE_RANGE: "die temperature out of range",
+    ResultFlag.DYNAMIC: "dynamic (gyro + accelerometer) estimate",
+    ResultFlag.TIMESTAMP_GAP: "gap in the chip's timestamps",
+    ResultFlag.STUCK: "output stuck: same reading repeated",
+    ResultFlag.EXTERNAL_ACCEL: "external acceleration detected",
+    ResultFlag.AT_REST: "at rest (gyro bias learning)",
+    ResultFlag.OVER_1G: "2-axis reading just over 1 g, rescaled to unit length",
+}
+
+
 def flag_items() -> tuple[ResultFlag, ...]:
     """Every single flag, lowest bit first (NONE left out)."""
     return tuple(f for f in ResultFlag if f)

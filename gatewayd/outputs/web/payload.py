@@ -12,25 +12,10 @@ import math
 from typing import Any
 
 from gatewayd.commands import COMMANDS
-from gatewayd.estimators.result import INVALIDATING, ResultFlag, TiltResult
+from gatewayd.estimators.result import FLAG_DESCRIPTIONS, INVALIDATING, ResultFlag, TiltResult, flag_items
 
-# One line per ResultFlag for the page (tests check that every flag has one).
-FLAG_WORDS: dict[str, str] = {
-    "SENSOR_FAULT": "sensor fault: no fresh data from the chip",
-    "SATURATED": "an axis hit the accelerometer's full scale",
-    "FIFO_OVERRUN": "samples were lost in the chip's FIFO",
-    "SETTLING": "filters still settling after start",
-    "STALE": "no new sample within the read timeout",
-    "NOT_AT_REST": "moving or shaken: static tilt disturbed",
-    "CALIBRATING": "calibration collecting",
-    "CALIBRATION_INVALID": "stored calibration refused",
-    "TEMPERATURE_RANGE": "die temperature out of range",
-    "DYNAMIC": "dynamic (gyro + accelerometer) estimate",
-    "TIMESTAMP_GAP": "gap in the chip's timestamps",
-    "STUCK": "output stuck: same reading repeated",
-    "EXTERNAL_ACCEL": "external acceleration detected",
-    "AT_REST": "at rest (gyro bias learning)",
-}
+# The page spells every flag out in words: from the one flag table (estimators/result.py).
+FLAG_WORDS: dict[str, str] = {f.name: FLAG_DESCRIPTIONS[f] for f in flag_items()}
 TUMBLE_COMMANDS = ("tumble_start", "tumble_step", "tumble_cancel")  # daemon side: see docs/web.md
 STILL_STD_G = 0.002  # the tumble's stillness threshold (gatewayd.calibration.cli.STILL_STD_G)
 
