@@ -107,3 +107,54 @@ def test_captured_frames_decode_with_the_dbc(peer: RemotePeer) -> None:
     # a node that moved to another address: mask the source address (docs/j1939.md)
     masked = cantools.database.load_file(str(DBC), frame_id_mask=0x03FFFF00)
     assert masked.get_message_by_frame_id(0x0CF02985).name == "SSI2"
+
+
+def test_dm1_from_the_daemons_own_faults(tmp_path: Path, pair: CanPair) -> None:
+    """Saturation and over-temperature from the emulated chip (a replay: 3 g of linear acceleration
+    and 115 degC die temperature from t = 4 s to 8 s) reach DM1 as two DTCs by BAM, clear, and are
+    listed in DM2. Bounds: the faults within 15 s of the start (daemon start-up on a loaded box), the
+    clear within 10 s of the fault's end (the estimator's window, one DM1 period)."""
+    trace = tmp_path / "fault.csv"
+    trace.write_text("t,pitch_deg,roll_deg,ax,ay,az,temp\n"
+                     f"0,{PITCH},{ROLL},0,0,0,25\n4,{PITCH},{ROLL},0,0,0,25\n"
+                     f"4.01,{PITCH},{ROLL},3,0,0,115\n8,{PITCH},{ROLL},3,0,0,115\n"
+                     f"8.01,{PITCH},{ROLL},0,0,0,25\n600,{PITCH},{ROLL},0,0,0,25\n")
+    port = free_port()
+    text = config_text(tmp_path, port, scenario="replay", extra=f"""
+[outputs.canopen]
+enabled = false
+[outputs.j1939]
+enabled = true
+interface = "slcan"
+channel = "{pair.gateway}"
+""").replace('scenario = "replay"', f'scenario = "replay"\nreplay_file = "{trace}"')
+    d = DaemonProc(tmp_path, text, port)
+    proc, peer = start_peer(pair.peer)
+    try:
+        def dm1s() -> list[bytes]:
+            return [bytes.fromhex(x) for _, pgn, sa, x in peer.groups(since=0)["groups"]
+                    if pgn == 65226 and sa == 128]
+
+        end = time.monotonic() + 15.0
+        while not any(len(x) > 8 for x in dm1s()):
+            assert time.monotonic() < end, f"no DM1 with two DTCs: {[x.hex() for x in dm1s()]}"
+            time.sleep(0.1)
+        faulted = next(x for x in dm1s() if len(x) > 8)  # reassembled from BAM by can-j1939
+        spns = {(x[0] | x[1] << 8 | (x[2] & 0xE0) << 11, x[2] & 0x1F)
+                for x in (faulted[i:i + 4] for i in range(2, len(faulted), 4))}
+        assert spns == {(520194, 16), (520195, 0)} and faulted[0] == 0x04, faulted.hex()  # amber lamp
+        end = time.monotonic() + 10.0
+        while dm1s()[-1] != bytes.fromhex("00ff00000000ffff"):
+            assert time.monotonic() < end, "DM1 did not clear after the fault"
+            time.sleep(0.1)
+        since = peer.mark()["pgs"]
+        peer.request(pgn=65227, dest=128)
+        end = time.monotonic() + 2.0
+        while not [g for g in peer.groups(since=since)["groups"] if g[1] == 65227]:
+            assert time.monotonic() < end, "no DM2"
+            time.sleep(0.05)
+        dm2 = bytes.fromhex(next(g for g in peer.groups(since=since)["groups"] if g[1] == 65227)[3])
+        assert len(dm2) >= 10 and dm2[0] == 0  # the two previously active, lamps off
+    finally:
+        stop_peer(proc, peer)
+        d.stop()
