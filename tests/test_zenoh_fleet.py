@@ -137,6 +137,14 @@ def test_router_late_gone_and_back(tmp_path: Path) -> None:
         assert st["zenoh"]["routers"] == 1 and st["faults"] == 0 and st["valid"], st
         assert reconnect_s < 10
         assert "no router" in daemon.log()  # the outage was reported (once), not silent
+        # issue 16 item 2: once each way, and the error is cleared with the router back (the old code
+        # logged "router connected again" four times a second for ever and kept last_error)
+        time.sleep(1.5)  # six status-watch rounds
+        assert daemon.log().count("router connected again") == 1, daemon.log()
+        assert daemon.log().count("client session has no router") == 1, daemon.log()
+        replies = list(s.get("gatewayd/gwA/tilt0/status", timeout=3))
+        st = json.loads(replies[0].ok.payload.to_bytes())
+        assert st["zenoh"]["routers"] == 1 and "no router" not in st["zenoh"]["last_error"], st["zenoh"]
     finally:
         if s is not None:
             s.close()

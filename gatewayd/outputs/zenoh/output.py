@@ -43,6 +43,7 @@ from gatewayd.outputs.zenoh.settings import ZenohSettings, expand_key
 log = logging.getLogger("gatewayd.outputs.zenoh")
 
 WATCH_S = 0.25  # wall s between checks of the status snapshot for changes (calibration state, faults)
+NO_ROUTER = "client session has no router: publications go nowhere until it is back"
 OPEN_WAIT_S = 2.0  # wall s start() waits for the first open attempt (later attempts go on in the background)
 DRAIN_S = 1.0  # wall s stop() waits for queries being answered (a reply goes out before we close)
 DEADBAND_FIELDS = (*ANGLE_FIELDS, "slope_long_deg", "slope_lat_deg")
@@ -79,6 +80,7 @@ class ZenohOutput(QueryAnswers, Output):
         self._last_sent: TiltResult | None = None
         self._last_seen: tuple[bool, int] | None = None
         self._open_error = ""
+        self._no_router = False  # a client session without a router right now (logged once each way)
         # counters for the status key and tests
         self.tilt_published = 0
         self.tilt_skipped = 0  # not sent: no session yet
@@ -354,11 +356,23 @@ class ZenohOutput(QueryAnswers, Output):
             if d["calibration"] != last_cal:
                 self._send("calibration", codec.dumps(d["calibration"]))
                 last_cal = d["calibration"]
-            if self.settings.mode == "client" and not d["zenoh"]["routers"]:
-                self._set_error("client session has no router: publications go nowhere until it is back")
-            elif not self._open_error and self._health.last_error.startswith("client session has no router"):
-                log.info("zenoh: router connected again")
+            self._watch_router(d["zenoh"]["routers"])
+
+    def _watch_router(self, routers: int) -> None:
+        """A client session's router: logged once when it goes and once when it is back (the error
+        is cleared then, so status.zenoh.last_error does not say "no router" beside routers = 1)."""
+        if self.settings.mode != "client":
+            return
+        if not routers:
+            if not self._no_router:
+                self._no_router = True
+                self._set_error(NO_ROUTER)
+        elif self._no_router:
+            self._no_router = False
+            log.info("zenoh: router connected again")
+            if self._health.last_error == NO_ROUTER and not self._open_error:
                 self._health.ok = True
+                self._health.last_error = ""
 
     def _send(self, which: str, payload: bytes) -> None:
         try:
