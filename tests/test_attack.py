@@ -12,9 +12,11 @@ import json
 import os
 import queue
 import resource
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -455,3 +457,50 @@ def test_silent_chip_is_a_fault_within_the_claim_at_52hz(tmp_path: Path, spawn: 
         p.wait_log("sensor recovered", timeout=10, count=n)
     assert sorted(delays)[1] < 0.150, delays  # the median of 3
     assert p.stop() == 0
+
+
+# --- not root (issue 17) ---------------------------------------------------------------------------
+
+NOBODY = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups",
+          # only to reach the venv under /root (0700): search/read, never write; access(2) and every
+          # write are still checked as nobody
+          "--inh-caps=+dac_read_search", "--ambient-caps=+dac_read_search"]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="becoming user nobody needs root (setpriv)")
+def test_non_root_user_gets_a_per_user_state_dir(tmp_path: Path, spawn: Any,
+                                                 request: pytest.FixtureRequest) -> None:
+    """Old code: a PermissionError traceback (rollover-events.json) under /var/lib/gatewayd (root,
+    0750). The default state dir is not writable for nobody here, configured or not."""
+    # under /tmp itself: pytest's tmp_path sits in root-only (0700) directories nobody cannot search
+    top = Path(tempfile.mkdtemp(prefix="gatewayd-nobody-", dir="/tmp"))
+    request.addfinalizer(lambda: shutil.rmtree(top, ignore_errors=True))
+    top.chmod(0o755)
+    home = top / "home"
+    home.mkdir()
+    home.chmod(0o777)
+    cfg = top / "g.toml"
+    text = emulator_config(tmp_path).replace(f'state_dir = "{tmp_path}"\n', "")
+    cfg.write_text(text)
+    cfg.chmod(0o644)
+    env = {k: v for k, v in os.environ.items() if k != "XDG_STATE_HOME"}
+    env.update(HOME=str(home), PYTHONPATH=str(REPO))
+    run = [*NOBODY, sys.executable, "-m", "gatewayd", "run", "--config", str(cfg)]
+    p = spawn(cfg, argv=run, env={"HOME": str(home)})
+    p.results(3, timeout=30)
+    line = p.wait_log("using the per-user", timeout=5)
+    user_dir = home / ".local" / "state" / "gatewayd"
+    assert str(user_dir) in line and "WARNING" in line, line
+    st = subprocess.run([*NOBODY, sys.executable, "-m", "gatewayd", "status", "--config", str(cfg)],
+                        capture_output=True, text=True, cwd=REPO, timeout=30, env=env)
+    assert st.returncode == 0 and "state    ready" in st.stdout, st  # `status` finds the same socket
+    assert p.stop() == 0 and "Traceback" not in p.text()
+    assert (user_dir / "status.sock").exists() is False  # removed on a clean stop
+
+    # a configured directory that cannot be used: one clear line, exit 2
+    cfg.write_text(emulator_config(Path("/var/lib/gatewayd-nobody-cannot/state")))
+    r = subprocess.run(run, capture_output=True, text=True, cwd=REPO, timeout=60, env=env)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    errors = [x for x in r.stderr.splitlines() if "ERROR" in x]
+    assert len(errors) == 1, r.stderr
+    assert "gateway.state_dir = '/var/lib/gatewayd-nobody-cannot/state'" in errors[0], r.stderr
