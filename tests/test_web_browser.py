@@ -27,13 +27,10 @@ from selenium import webdriver
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 
-from gatewayd.calibration.fixture import Fixture, pose_rotation
-from gatewayd.emulator import make_emulated_bus
+from gatewayd.calibration.fixture import pose_rotation
 from gatewayd.emulator import motion as m
-from gatewayd.emulator.errors import ErrorModel
-from gatewayd.emulator.physics import SensorPhysics
 from tests.helpers import free_port, stop_daemon
-from tests.support.web import PITCH, ROLL, config_text, start
+from tests.support.web import PITCH, ROLL, FixtureBus, config_text, start
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -44,26 +41,6 @@ pytestmark = pytest.mark.skipif(
     not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)),
     reason="headless browser tests need Debian's chromium and chromium-driver "
            "(apt-get install chromium chromium-driver; .ci/run installs them)")
-
-
-class FixtureBus:
-    """An ``open_bus`` whose emulated chip sits on a fixture the test can turn (kept across re-opens)."""
-
-    def __init__(self, pitch_deg: float, roll_deg: float) -> None:
-        self.fixture = Fixture(m.pose_matrix(pitch_deg, roll_deg)[0])
-        self.bus: Any = None
-        self.clock: Any = None
-
-    def __call__(self, settings: Any, clock: Any) -> Any:
-        if self.bus is None:
-            model = ErrorModel.from_name("ideal", settings.chip, 3)
-            self.bus = make_emulated_bus(settings, clock, SensorPhysics(self.fixture, model, seed=3,
-                                                                        lookahead_s=0.0))
-            self.clock = clock
-        return self.bus
-
-    def turn(self, rotation: Any, seconds: float = 0.3) -> None:
-        self.fixture.move_to(self.clock.now(), rotation, seconds)
 
 
 class Browser:

@@ -108,6 +108,8 @@ class CalibrationStage:
         self._runtime_t0: float | None = None
         self._runtime_t: float = 0.0
         self._windower: Any = None
+        # a daemon-side guided tumble (gatewayd.calibration.tumble_session), fed the raw batches
+        self.tumble: Any = None
         self._gyro: GyroSeeding | None = None
         # the seed of the latest batch (also in its CalibratedBatch.gyro_seed): kept while the
         # pipeline still reads it here and sets it to None
@@ -404,6 +406,8 @@ class CalibrationStage:
         with self._lock:
             if self._runtime is not None:
                 self._feed_runtime(batch)
+            if self.tumble is not None:
+                self.tumble.feed(batch)
             gbias, seed = (None, None) if self._gyro is None else self._gyro.feed(batch, self._mount)
             if self._gyro is not None and batch.gyro_dps is not None:
                 self._maybe_save_gyro(float(batch.t[-1]))

@@ -3,7 +3,11 @@
 - ``zero_set {axis: "both"|"longitudinal"|"lateral"}``: the current slope reads 0 on that axis;
 - ``preset {axis: "longitudinal"|"lateral", value_deg}``: the current slope reads ``value_deg``
   (CiA 410 6012h/6022h: the slope offset 6013h/6023h becomes preset - current angle);
-- ``calibration_start {method: "runtime"}``, ``calibration_stop {}``, ``calibration_reset {}``.
+- ``calibration_start {method: "runtime"}``, ``calibration_stop {}``, ``calibration_reset {}``;
+- ``tumble_start {}``, ``tumble_step {position}``, ``tumble_cancel {}``: the guided multi-position
+  calibration in the running daemon (`gatewayd.calibration.tumble_session`): a step records the still
+  mean of the raw stream in that position (waiting up to ``timeout_s`` for stillness), the last step
+  fits, and a result of OK or better is applied and stored like ``gatewayd calibrate tumble``'s.
 
 Zero-set and preset write ``slope.<axis>.offset_deg`` through `CommandLayer.set_config`, so they are
 validated like the config file, kept as protocol writes and persisted by the save command. The
@@ -100,6 +104,89 @@ async def calibration_stop(gateway: CommandLayer, args: Mapping[str, Any]) -> Ma
         raise CommandError(CommandErrorKind.FAILED, f"calibration result not saved: {exc}") from None
 
 
+def _tumble(layer: CommandLayer) -> Any:
+    tumble = _stage(layer).tumble
+    if tumble is None or not tumble.active:
+        raise CommandError(CommandErrorKind.DENIED, "no tumble running: send tumble_start first")
+    return tumble
+
+
+async def tumble_start(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    from gatewayd.calibration.tumble_session import TumbleSession
+
+    stage = _stage(gateway)
+    if stage.info is None:
+        raise CommandError(CommandErrorKind.DENIED, "no sensor information yet")
+    if stage.calibrating:
+        raise CommandError(CommandErrorKind.DENIED, "a runtime calibration is running: stop it first")
+    stage.tumble = TumbleSession(stage.info)
+    stage.tumble.message = "tumble started"
+    return stage.tumble.status()
+
+
+async def tumble_step(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    from gatewayd.calibration.tumble_session import STILL_STD_G, TumbleError
+
+    session = _tumble(gateway)
+    try:
+        name = session.canonical(args["position"])
+    except TumbleError as exc:
+        raise CommandError(CommandErrorKind.INVALID_VALUE, str(exc)) from None
+    loop = asyncio.get_running_loop()
+    end = loop.time() + args["timeout_s"]
+    while True:
+        w = session.window()
+        if w is not None and session.still(w):
+            break
+        if loop.time() >= end:
+            std = "no full window yet" if w is None else \
+                f"std {[round(float(v) * 1e3, 2) for v in w.std_g[: session.info.accel_axes]]} mg"
+            raise CommandError(CommandErrorKind.DENIED,
+                               f"position {name}: not still for {session.dwell_s:g} s within "
+                               f"{args['timeout_s']:g} s ({std}; needs < {STILL_STD_G * 1e3:g} mg)")
+        await asyncio.sleep(0.1)
+    if session is not _stage(gateway).tumble or not session.active:
+        raise CommandError(CommandErrorKind.DENIED, "the tumble was cancelled or restarted meanwhile")
+    try:
+        session.record(name, w)
+    except TumbleError as exc:
+        raise CommandError(CommandErrorKind.DENIED, str(exc)) from None
+    session.message = f"position {name} recorded ({len(session.done)}/{len(session.tumble.required)})"
+    if session.result is not None:
+        await _finish_tumble(gateway, session)
+    return {"done": session.done, "next": session.next, "result": session.result_doc(),
+            "message": session.message}
+
+
+async def _finish_tumble(gateway: CommandLayer, session: Any) -> None:
+    """Apply and store a result of OK or better through the stage, as the CLI tumble stores it."""
+    from gatewayd.calibration.stage import identity_of
+    from gatewayd.calibration.store import StoreError
+
+    stage = _stage(gateway)
+    fit = session.result
+    if not fit.usable:
+        session.message = f"tumble result quality {fit.quality} ({fit.reason}): not applied"
+        return
+    # the learnt gyro model is kept: the stage writes it into its record as it saves it
+    gyro = stage.record.gyro if stage.record is not None else None
+    rec = session.to_record(identity_of(stage.info), gyro)
+    try:
+        await asyncio.to_thread(stage.apply_record, rec)  # writes the store (fsync)
+    except (OSError, StoreError) as exc:
+        session.message = f"tumble result quality {fit.quality}: not saved: {exc}"
+        raise CommandError(CommandErrorKind.FAILED, session.message) from None
+    session.applied = True
+    session.message = f"tumble result quality {fit.quality}, residual {fit.residual_mg:.3f} mg: applied"
+
+
+async def tumble_cancel(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    stage = _stage(gateway)
+    was = stage.tumble is not None and stage.tumble.active
+    stage.tumble = None
+    return {"cancelled": was}
+
+
 async def calibration_reset(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
     stage = _stage(gateway)
     try:
@@ -146,6 +233,23 @@ SPECS = (
     CommandSpec(
         "calibration_reset", "Forget the calibration and delete the stored record.", (), calibration_reset
     ),
+    CommandSpec(
+        "tumble_start",
+        "Start the guided multi-position calibration (4 positions about Z on a 2-axis chip, 6 on 3-axis).",
+        (),
+        tumble_start,
+    ),
+    CommandSpec(
+        "tumble_step",
+        "Record the still raw reading in this position; the last one fits and applies an OK/GOOD result.",
+        (
+            Arg("position", str, "tumble position (2-axis: 0, 90, 180, 270; 3-axis: x_up ... z_down)"),
+            Arg("timeout_s", float, "how long to wait for stillness", unit="s", min=0.0, max=60.0,
+                default=10.0),
+        ),
+        tumble_step,
+    ),
+    CommandSpec("tumble_cancel", "Abandon the guided tumble (nothing is applied).", (), tumble_cancel),
 )
 
 for _spec in SPECS:
@@ -157,6 +261,13 @@ def calibration_status(stage: CalibrationStage | None) -> dict[str, Any]:
     if stage is None:
         return {"state": "no sensor", "quality": "UNKNOWN", "valid": False, "reason": "sensor not open yet"}
     try:
-        return stage.status()
+        out = stage.status()
+        if stage.tumble is not None:
+            out["tumble"] = stage.tumble.status()
+        elif stage.info is not None:
+            from gatewayd.calibration.tumble_session import idle_status
+
+            out["tumble"] = idle_status(stage.info.accel_axes)
+        return out
     except Exception as exc:  # a status read must never take the daemon down
         return {"state": "error", "quality": "UNKNOWN", "valid": False, "reason": repr(exc)}

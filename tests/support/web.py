@@ -7,13 +7,42 @@ import asyncio
 from pathlib import Path
 from typing import Any
 
+from gatewayd.calibration.fixture import Fixture
 from gatewayd.config.load import loads_config
+from gatewayd.emulator import make_emulated_bus
+from gatewayd.emulator import motion as m
+from gatewayd.emulator.errors import ErrorModel
+from gatewayd.emulator.physics import SensorPhysics
 from gatewayd.outputs.web.server import WebOutput
 from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.systemd import Notifier
 from tests.helpers import wait_for
 
 PITCH, ROLL = 4.0, -3.0
+
+
+class FixtureBus:
+    """An ``open_bus`` whose emulated chip sits on a fixture the test can turn (kept across re-opens).
+
+    ``errors`` overrides the ideal (noise-only) model, e.g. ``{"accel_bias_mg": (8, -5, 0)}`` for a
+    device a calibration has something to find on."""
+
+    def __init__(self, pitch_deg: float, roll_deg: float, errors: dict[str, Any] | None = None) -> None:
+        self.fixture = Fixture(m.pose_matrix(pitch_deg, roll_deg)[0])
+        self.errors = errors or {}
+        self.bus: Any = None
+        self.clock: Any = None
+
+    def __call__(self, settings: Any, clock: Any) -> Any:
+        if self.bus is None:
+            model = ErrorModel.from_name("ideal", settings.chip, 3).replace(**self.errors)
+            self.bus = make_emulated_bus(settings, clock, SensorPhysics(self.fixture, model, seed=3,
+                                                                        lookahead_s=0.0))
+            self.clock = clock
+        return self.bus
+
+    def turn(self, rotation: Any, seconds: float = 0.3) -> None:
+        self.fixture.move_to(self.clock.now(), rotation, seconds)
 
 
 def config_text(tmp: Path, web_port: int, *, writes: bool = True, modbus_port: int | None = None,

@@ -11,13 +11,13 @@ import json
 import math
 from typing import Any
 
+from gatewayd.calibration.tumble_session import STILL_STD_G  # the tumble's stillness threshold
 from gatewayd.commands import COMMANDS
 from gatewayd.estimators.result import FLAG_DESCRIPTIONS, INVALIDATING, ResultFlag, TiltResult, flag_items
 
 # The page spells every flag out in words: from the one flag table (estimators/result.py).
 FLAG_WORDS: dict[str, str] = {f.name: FLAG_DESCRIPTIONS[f] for f in flag_items()}
 TUMBLE_COMMANDS = ("tumble_start", "tumble_step", "tumble_cancel")  # daemon side: see docs/web.md
-STILL_STD_G = 0.002  # the tumble's stillness threshold (gatewayd.calibration.cli.STILL_STD_G)
 
 
 def _num(x: Any) -> float | None:
