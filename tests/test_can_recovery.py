@@ -27,36 +27,13 @@ import pytest
 from tests.canopen_master import RemoteMaster
 from tests.helpers import free_port
 from tests.support.canopen import EDS, NODE
+from tests.support.j1939 import CanPair
 from tests.support.modbus import DaemonProc, config_text
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (apt socat)")
 
 HEARTBEAT, TPDO1, EMCY = 0x700 + NODE, 0x180 + NODE, 0x80 + NODE
 SSI2 = 0x0CF02980  # priority 3, PGN 61481, source address 128
-
-
-class CanPair:
-    """socat's linked ptys: the gateway's adapter and the peer's, killable and recreatable."""
-
-    def __init__(self, tmp_path: Path) -> None:
-        self.gateway, self.peer = str(tmp_path / "ttyCAN0"), str(tmp_path / "ttyPEER")
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.plug()
-
-    def plug(self) -> None:
-        self.proc = subprocess.Popen(["socat", f"pty,raw,echo=0,link={self.gateway}",
-                                      f"pty,raw,echo=0,link={self.peer}"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        end = time.monotonic() + 5.0
-        while not (os.path.exists(self.gateway) and os.path.exists(self.peer)):
-            assert time.monotonic() < end, "socat did not create the pty pair"
-            time.sleep(0.01)
-
-    def unplug(self) -> None:
-        if self.proc is not None:
-            self.proc.terminate()
-            self.proc.wait(5)
-            self.proc = None
 
 
 class Peer:
