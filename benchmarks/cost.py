@@ -187,9 +187,13 @@ def run_one(spec: dict[str, Any], pythonpath: str | None = None) -> dict[str, An
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
                           capture_output=True, text=True, env=env, timeout=spec["seconds"] + 90, check=False)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if proc.returncode != 0 or not lines:
+    if not lines:
         return {**spec, "error": (proc.stderr.strip().splitlines() or ["no output"])[-1]}
-    return json.loads(lines[-1])
+    out = json.loads(lines[-1])
+    if proc.returncode != 0:  # measured, then the process failed at exit: keep the figures, say so
+        last = (proc.stderr.strip().splitlines() or [""])[-1]
+        out["exit_problem"] = f"exit code {proc.returncode}: {last}"
+    return out
 
 
 def spec(chip: str, odr: float, watermark: int, outputs: str, seconds: float, mode: str = "static",
