@@ -82,6 +82,9 @@ state_dir = "{state}"
 chip = "{chip}"
 odr_hz = {odr}
 fifo_watermark = 8
+# a loaded 2-core machine can hold the loop for a few tenths of a second: stale (a fault) only after 3 s,
+# far beyond scheduling delays and far below the tests' event bounds (the product default stays tight)
+read_timeout_s = 3.0
 [sensor.emulator]
 speed = {speed}
 errors = "ideal"
@@ -187,7 +190,9 @@ activation_delay_s = 0.5
 release_delay_s = 1.0
 latched = true
 """
-    text = base_config(tmp_path, mport, zport, channel, 4.0, extra)
+    # speed 1.5: the 8 s lead-in is 5.3 s of wall time for the zenoh subscriber process to start and
+    # connect (at speed 4, 2 s was too short on a loaded 2-core machine: it connected at 25.6 s)
+    text = base_config(tmp_path, mport, zport, channel, 1.5, extra)
     d, task, col = await run_daemon(text, side_slope_drive())
     zen = Zenoh(zport)
     master = Master("virtual", channel, NODE, EDS)
@@ -197,13 +202,13 @@ latched = true
         # the subscriber is up (it got the first periodic alarm report) before the bump at 8 s
         await wait_for(lambda: zen.alarms, 8.0, "the zenoh subscriber's first alarm report")
         assert zen.alarms[0]["t"] < 8.0, "zenoh subscriber connected too late to see the bump"
-        await wait_for(lambda: col.results and col.results[-1].t > 12.5, 10.0, "12.5 s of the drive")
+        await wait_for(lambda: col.results and col.results[-1].t > 12.5, 25.0, "12.5 s of the drive")
         rows = [r for r in col.results if r.profile is not None and r.valid]
         lat = np.array([r.slope_lat_deg for r in rows])
         t = np.array([r.t for r in rows])
         level = np.array([int(r.profile.alarm("rollover").level) for r in rows])
         # the bump reached 27 deg (margin 10 %) but did not trip
-        assert lat[(t > 8.0) & (t < 8.4)].max() > 26.0
+        assert lat[(t > 8.0) & (t < 8.4)].max() > 26.0, (t[np.argmax(lat)], lat.max(), t[0], t[-1])
         assert not (level[t < 10.0] == 2).any()
         # the sustained slope trips once the margin has been below 20 % (lateral load > 24 deg) for 0.5 s:
         # the trip comes 0.5 s (+ one sample) after the first sample beyond 24 deg

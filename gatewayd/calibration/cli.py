@@ -93,6 +93,10 @@ def main(args: argparse.Namespace) -> int:
             print("calibration deleted" if store.remove(state) else "no calibration stored")
             return EXIT_OK
         if args.action == "export":
+            if args.file != "-" and (Path(args.file).is_dir() or not Path(args.file).parent.is_dir()):
+                what = "is a directory" if Path(args.file).is_dir() else "its directory does not exist"
+                print(f"calibrate export: {args.file}: {what}", file=sys.stderr)
+                return EXIT_USAGE
             rec = store.load(state)
             if rec is None:
                 print(f"no calibration stored ({store.store_path(state)})", file=sys.stderr)
@@ -213,6 +217,15 @@ def _tumble(cfg: Any, args: argparse.Namespace) -> int:
     from gatewayd.calibration.windows import accel_noise_sigma_g
     from gatewayd.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 
+    script_text = None
+    if args.script:  # read first: a bad script file is bad input (exit 2) before the sensor is opened
+        try:
+            script_text = sys.stdin.read() if args.script == "-" else Path(args.script).read_text(
+                encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+            print(f"calibrate tumble: --script {args.script}: cannot read: {why}", file=sys.stderr)
+            return EXIT_USAGE
     sensor = _Sensor(cfg)
     info = sensor.info
     axes = info.accel_axes
@@ -226,7 +239,7 @@ def _tumble(cfg: Any, args: argparse.Namespace) -> int:
     if args.position:
         names = [args.position]
     elif args.script:
-        text = sys.stdin.read() if args.script == "-" else Path(args.script).read_text()
+        text = script_text or ""
         names = [ln.split("#")[0].strip() for ln in text.splitlines() if ln.split("#")[0].strip()]
     else:
         names = tb.required
