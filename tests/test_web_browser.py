@@ -139,7 +139,44 @@ async def test_live_value_follows_the_emulators_pose(tmp_path: Path, browser: Br
         await browser.until(lambda: contains(browser, "tumble-pose", "in position"), 10.0, "in position")
         await browser.until(lambda: contains(browser, "tumble-still", "still"), 10.0, "still")
         assert await browser.text("tumble-next") == "0"
-        await browser.screenshot("web-tumble.png", scroll_to="commission")
+    finally:
+        await stop_daemon(d, task)
+
+
+async def test_guided_tumble_from_the_page(tmp_path: Path, browser: Browser) -> None:
+    """Start, four positions recorded by clicking (the fixture turned to each), the result shown and
+    stored: the buttons are live because the command layer has tumble_start/_step/_cancel."""
+    from gatewayd.calibration import store
+
+    rig = FixtureBus(0.0, 0.0, errors={"accel_bias_mg": (6.0, -4.0, 0.0)})
+    d, task, web = await start(config_text(tmp_path, free_port(), writes=True), open_bus=rig)
+    token = (tmp_path / "web-token").read_text().strip()
+    try:
+        await browser.get(web.url)
+        await browser.until(lambda: contains(browser, "tumble-next", "0"), 15.0, "guide loaded")
+        assert await asyncio.to_thread(lambda: browser._el("tumble-step").is_enabled())
+        await browser.type("token", token)
+        await browser.click("token-save")
+        await browser.click("tumble-start")
+        await browser.until(lambda: contains(browser, "msg", "tumble_start: done"), 5.0, "started")
+        for i, name in enumerate(("0", "90", "180", "270")):
+            rig.turn(pose_rotation(name, 2), 0.3)
+            await browser.until(lambda: contains(browser, "tumble-pose", "in position"), 10.0, "in position")
+            await browser.until(lambda: contains(browser, "tumble-still", "still"), 10.0, "still")
+            if i == 2:  # two done, the third in place: the docs' screenshot of a tumble step
+                await browser.screenshot("web-tumble.png", scroll_to="commission")
+            await browser.click("tumble-step")
+            count = f"{i + 1}/4"
+            await browser.until(lambda c=count: contains(browser, "tumble-count", c), 25.0, f"step {name}")
+        text = await browser.until(lambda: browser.text("tumble-result"), 5.0, "result shown")
+        quality = text.split("quality ")[1].split(",")[0]
+        assert quality in ("GOOD", "OK"), text
+        residual = float(text.split("residual ")[1].split(" mg")[0])
+        assert 0.0 <= residual < 1.0, text  # a linear emulated element: the residual is noise
+        assert await browser.text("tumble-next") == "all done"
+        rec = store.load(tmp_path)
+        assert rec is not None and rec.method == "tumble4" and rec.quality == quality
+        assert abs(rec.accel.bias_g[0] * 1e3 - 6.0) < 0.3 and abs(rec.accel.bias_g[1] * 1e3 + 4.0) < 0.3
     finally:
         await stop_daemon(d, task)
 
