@@ -18,9 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from tests.canopen_master import Master
 from pymodbus.client import AsyncModbusTcpClient
-from tests.zenoh_procs import free_port
 
 from gatewayd.config.load import loads_config
 from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature, pose_matrix
@@ -31,7 +29,9 @@ from gatewayd.profiles.rollover import EVENTS_FILE
 from gatewayd.profiles.solar import parse_utc
 from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.systemd import Notifier
+from tests.canopen_master import Master
 from tests.helpers import stop_daemon, wait_for
+from tests.zenoh_procs import free_port
 
 EDS = str(Path(__file__).resolve().parents[1] / "docs" / "gatewayd.eds")
 NODE = 12
