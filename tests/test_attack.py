@@ -504,3 +504,35 @@ def test_non_root_user_gets_a_per_user_state_dir(tmp_path: Path, spawn: Any,
     errors = [x for x in r.stderr.splitlines() if "ERROR" in x]
     assert len(errors) == 1, r.stderr
     assert "gateway.state_dir = '/var/lib/gatewayd-nobody-cannot/state'" in errors[0], r.stderr
+
+
+# --- trust: the calibration store is keyed to the part ----------------------------------------------
+
+
+def test_calibration_of_another_part_at_the_same_place_is_refused(tmp_path: Path, spawn: Any) -> None:
+    """The chips have no unique ID register; the factory trim INTERNAL_FREQ_FINE tells parts apart
+    (not always: parts share values). A board swapped under the same bus and address used to get the
+    old part's calibration (identity = chip, bus, address only)."""
+    def config(trim: int) -> str:
+        return emulator_config(tmp_path, chip="ism330dhcx", extra=GYRO_SAVES).replace(
+            "speed = 4.0", f"speed = 4.0\nfreq_fine = {trim}")
+
+    cfg = write(tmp_path / "g.toml", config(3))
+    p = spawn(cfg)
+    p.results(3, timeout=20)
+    saved = _wait_file(tmp_path / "calibration.json", 30)
+    assert saved["sensor"]["freq_fine"] == 3, saved["sensor"]  # the part's trim is in the record
+    assert p.stop() == 0
+    write(cfg, config(3))
+    p = spawn(cfg)  # the same part again: accepted
+    p.wait_log("calibration loaded", timeout=20)
+    assert p.stop() == 0
+    write(cfg, config(-7))  # another part at the same place
+    p = spawn(cfg)
+    line = p.wait_log("calibration refused", timeout=20)
+    assert "another part at the same place" in line and "FREQ_FINE 3" in line, line
+    got = p.results(5, timeout=10, valid=False)
+    assert all("CALIBRATION_INVALID" in d["flag_names"] for _, d in got)
+    time.sleep(1.0)  # several save intervals: the refused record is not overwritten
+    assert json.loads((tmp_path / "calibration.json").read_text())["sensor"]["freq_fine"] == 3
+    assert p.stop() == 0

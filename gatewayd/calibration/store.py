@@ -93,25 +93,74 @@ def changed_on_disk(state_dir: str | os.PathLike[str]) -> bool:
 
 @dataclass(frozen=True, slots=True)
 class SensorIdentity:
-    """Which physical sensor a calibration belongs to."""
+    """Which physical sensor a calibration belongs to: where it is (chip, bus, address) and which part.
+
+    The IIS2ICLX and ISM330DHCX have no unique-ID register (ST's iis2iclx_reg.h / ism330dhcx_reg.h
+    map WHO_AM_I, a fixed 0x6B, and no serial number or lot/wafer data). What each part does carry is
+    its factory oscillator trim, INTERNAL_FREQ_FINE (0x63, signed 8 bit): not unique (parts share
+    values), but a different trim proves a different part. ``freq_fine`` records it; ``serial`` is
+    the serial number the installer configured for the board (empty when none). Either one, when
+    both the record and the running part have it, must match (`same_part`).
+    """
 
     chip: str
     bus: str
     address: int
+    serial: str = ""
+    freq_fine: int | None = None
 
     def __str__(self) -> str:
-        return f"{self.chip} at 0x{self.address:02X} on {self.bus}"
+        part = []
+        if self.serial:
+            part.append(f"serial {self.serial}")
+        if self.freq_fine is not None:
+            part.append(f"FREQ_FINE {self.freq_fine}")
+        where = f"{self.chip} at 0x{self.address:02X} on {self.bus}"
+        return where + (f" ({', '.join(part)})" if part else "")
+
+    @property
+    def place(self) -> tuple[str, str, int]:
+        return (self.chip, self.bus, self.address)
+
+    def same_part(self, other: SensorIdentity) -> bool:
+        """Same place, and no part datum that both know differs."""
+        if self.place != other.place:
+            return False
+        if self.serial and other.serial and self.serial != other.serial:
+            return False
+        return self.freq_fine is None or other.freq_fine is None or self.freq_fine == other.freq_fine
+
+
+_PARTS: dict[tuple[str, str, int], SensorIdentity] = {}  # place -> the running part (set by the daemon)
+
+
+def set_part(identity: SensorIdentity) -> None:
+    """The part now at ``identity.place`` (the daemon after each open): `load` refuses a record for
+    another part there and `save` stamps the part data into what it writes."""
+    _PARTS[identity.place] = identity
+
+
+def with_part(identity: SensorIdentity) -> SensorIdentity:
+    """``identity`` completed with what is known of the part at its place."""
+    known = _PARTS.get(identity.place)
+    if known is None:
+        return identity
+    ff = identity.freq_fine if identity.freq_fine is not None else known.freq_fine
+    return dataclasses.replace(identity, serial=identity.serial or known.serial, freq_fine=ff)
 
 
 @dataclass(frozen=True, slots=True)
 class AccelCalibration:
-    """x_cal = M(T) (x_raw - b(T)), b(T) = b + kb (T - T0), M(T) = M / (1 + ks (T - T0)) per row."""
+    """x_cal = Rz M(T) (x_raw - b(T)), b(T) = b + kb (T - T0), M(T) = M / (1 + ks (T - T0)) per row;
+    Rz the ``frame_rotation_deg`` a 2-axis reference found (a rotation in the x-y plane, after M(T)
+    so it composes with the runtime fit and its temperature terms exactly; 0 for other methods)."""
 
     bias_g: Vec3 = _Z3
     matrix: Mat3 = _I3
     reference_temp_c: float = 25.0
     bias_tempco_g_per_c: Vec3 = _Z3
     sensitivity_tempco_per_c: Vec3 = _Z3
+    frame_rotation_deg: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,7 +194,9 @@ class CalibrationRecord:
     def from_dict(cls, d: Mapping[str, Any], where: str = STORE_FILE) -> CalibrationRecord:
         try:
             s = d["sensor"]
-            sensor = SensorIdentity(str(s["chip"]), str(s["bus"]), int(s["address"]))
+            ff = s.get("freq_fine")
+            sensor = SensorIdentity(str(s["chip"]), str(s["bus"]), int(s["address"]),
+                                    str(s.get("serial") or ""), None if ff is None else int(ff))
             a = d.get("accel") or {}
             accel = AccelCalibration(
                 bias_g=_vec(a.get("bias_g", _Z3)),
@@ -153,6 +204,7 @@ class CalibrationRecord:
                 reference_temp_c=float(a.get("reference_temp_c", 25.0)),
                 bias_tempco_g_per_c=_vec(a.get("bias_tempco_g_per_c", _Z3)),
                 sensitivity_tempco_per_c=_vec(a.get("sensitivity_tempco_per_c", _Z3)),
+                frame_rotation_deg=float(a.get("frame_rotation_deg", 0.0)),
             )
             g = d.get("gyro")
             gyro = None
@@ -243,11 +295,14 @@ def loads(text: str, where: str = STORE_FILE, expect: SensorIdentity | None = No
             "damaged); re-run the calibration or `gatewayd calibrate import` a good file"
         )
     rec = CalibrationRecord.from_dict(d, where)
-    if expect is not None and rec.sensor != expect:
-        raise StoreError(
-            f"{where}: calibration is for {rec.sensor}, but the sensor is {expect}; "
-            "re-calibrate (or `gatewayd calibrate reset`)"
-        )
+    if expect is not None:
+        expect = with_part(expect)
+        if not rec.sensor.same_part(expect):
+            other = "another part at the same place" if rec.sensor.place == expect.place else "another sensor"
+            raise StoreError(
+                f"{where}: calibration is for {rec.sensor}, but the sensor is {expect} ({other}); "
+                "re-calibrate (or `gatewayd calibrate reset`)"
+            )
     check(rec, where)
     return rec
 
@@ -260,6 +315,7 @@ def check(rec: CalibrationRecord, where: str = STORE_FILE) -> None:
                 accel_bias_g=rec.accel.bias_g,
                 accel_matrix=rec.accel.matrix,
                 gyro_bias_dps=rec.gyro.bias_dps if rec.gyro else _Z3,
+                accel_frame_rotation_deg=rec.accel.frame_rotation_deg,
             ),
             where,
         )
@@ -282,6 +338,7 @@ def save(state_dir: str | os.PathLike[str], record: CalibrationRecord) -> Path:
     docstring: `StoreConflict`, `StoreWriteError`, or the hook's save_conflict / save_failed)."""
     path = store_path(state_dir)
     key = str(path)
+    record = dataclasses.replace(record, sensor=with_part(record.sensor))  # part data into the file
     text = dumps(record)
     with _SEEN_LOCK:
         if key in _SEEN and _disk_digest(path) != _SEEN[key]:

@@ -32,6 +32,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
+from gatewayd.calibration import store
 from gatewayd.calibration.stage import CalibrationStage
 from gatewayd.commands import CommandLayer, DaemonHost, load_saved_parameters
 from gatewayd.config.load import ConfigError, load_config
@@ -336,6 +337,10 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
             raise SensorIOError(f"sensor open did not finish within {OPEN_TIMEOUT_S:g} s (bus hung?)",
                                 bus=settings.bus.kind, address=settings.address) from None
         self.driver, self.info = driver, info
+        # the part's own data, so the calibration store refuses a record made on another part
+        store.set_part(store.SensorIdentity(info.chip, info.bus, int(info.address),
+                                            str(getattr(settings, "serial", "") or ""),
+                                            getattr(driver, "freq_fine", None)))
         p = self.pipeline
         if p is not None and p.info == info and not _pipeline_changes(p.config, self.config):
             p.reset()  # same sensor after a recovery: keep the pipeline (calibration), let it settle again
