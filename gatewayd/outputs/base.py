@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import abc
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from gatewayd.outputs.snapshot import GatewayStatus, Snapshot
 
@@ -33,6 +33,10 @@ class OutputHealth:
     errors: int = 0
     dropped: int = 0  # results superseded in the mailbox before this output took them
     last_error: str = ""
+    # the protocol's own counters, collected into GatewayStatus.counters by the daemon (Modbus:
+    # {"modbus": {"requests": {"3": {"ok": n, "02": n}}}}, CAN: {"can": {"canopen": {"frames_sent":
+    # n, "errors": n}}}): plain JSON, read by the status, /metrics and `gatewayd status`
+    counters: dict[str, Any] = field(default_factory=dict)
 
 
 class Output(abc.ABC):

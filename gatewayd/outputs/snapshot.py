@@ -50,6 +50,9 @@ class Snapshot:
 
     result: TiltResult  # the newest result
     status: GatewayStatus  # computed once by the daemon for this push
+    # time.monotonic() when the daemon built this push (None from builders that do not say): the
+    # age of a result when an output takes it (the web output's sample-age histogram)
+    created_monotonic: float | None = None
 
 
 def jsonable(value: Any) -> Any:
