@@ -54,12 +54,24 @@ def make_clock(sensor: SensorSettings) -> Any:
     return sensor_open.default_clock(sensor)
 
 
+_batch_size_of: tuple[SensorSettings | None, int] = (None, 1)  # (settings, their batch size)
+
+
 def batch_size(s: SensorSettings) -> int:
-    """Samples per FIFO batch (the watermark, derived from max_latency_ms when 0); 1 if not derivable."""
+    """Samples per FIFO batch (the watermark, derived from max_latency_ms when 0); 1 if not derivable.
+
+    Asked several times per batch (poll, stale and empty timeouts): derived once per settings
+    object (they are frozen; a reload or a write makes a new one), not by the budget loop each time."""
+    global _batch_size_of
+    cached, size = _batch_size_of
+    if cached is s:
+        return size
     try:
-        return max(int(s.batch_samples), 1)
+        size = max(int(s.batch_samples), 1)
     except (ValueError, AttributeError):
-        return max(int(s.fifo_watermark), 1)
+        size = max(int(s.fifo_watermark), 1)
+    _batch_size_of = (s, size)
+    return size
 
 
 def timing(s: SensorSettings) -> tuple[float, float]:
