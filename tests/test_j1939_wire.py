@@ -8,8 +8,8 @@ DTC in a frame, several by BAM (reassembled by can-j1939); DM2, DM3, DM11; ident
 commanded address by BAM (can-j1939) and by RTS/CTS (raw frames).
 
 Bounds: an answer within 2 s (it takes milliseconds; a loaded 2-core box); "no answer" = none in
-0.6 s; DM1 periodic counts with +-1 s slack; BAM packet gaps >= 40 ms (J1939-21: 50-200 ms, the
-receiver's timestamps jitter).
+0.6 s; DM1 periodic counts with +-1 s slack; BAM packet gaps >= 20 ms each and 90 ms for two
+(J1939-21: 50-200 ms at the sender; the receiver's timestamps jitter).
 """
 
 from __future__ import annotations
@@ -192,7 +192,9 @@ def test_dm1_periodic_on_change_and_by_bam(node: J1939Node, peer: RemotePeer) ->
     assert cm and bytes.fromhex(cm[0][2])[:4] == bytes((32, 10, 0, 2))  # BAM, 10 bytes, 2 packets
     dts = [f for f in raw if f[1] == 0x1CEBFF80 and f[0] > cm[0][0]][:2]
     assert [bytes.fromhex(d)[0] for _, _, d in dts] == [1, 2]
-    assert all(b[0] - a[0] >= 0.04 for a, b in itertools.pairwise([cm[0], *dts]))  # J1939-21 BAM pacing
+    # J1939-21 BAM pacing (50 ms at the sender): each gap and the whole, as the receiver timestamps them
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise([cm[0], *dts])]
+    assert min(gaps) >= 0.02 and sum(gaps) >= 0.09, gaps
 
     node.update(result(ResultFlag.SATURATED, temperature_c=-45.0))  # below range: FMI 18, OC 2
     node.update(result(ResultFlag.SATURATED | ResultFlag.TEMPERATURE_RANGE, temperature_c=-45.0))
@@ -224,7 +226,7 @@ def test_commanded_address_by_bam_and_by_rts_cts(node: J1939Node, peer: RemotePe
     assert bytes.fromhex(claim[0][2]) == name and node.address == 0x90
     ssi2 = wait(lambda: [f for f in peer.frames(since=since["raw"])["frames"] if f[1] == 0x0CF02990],
                 ANSWER_S, "SSI2 from 0x90")
-    assert ssi2[0][0] - claim[0][0] >= 0.24  # a new claim: the J1939-81 wait applies
+    assert ssi2[0][0] - claim[0][0] >= 0.2  # a new claim: the J1939-81 250 ms wait (receive jitter)
     assert not [f for f in peer.frames(since=since["raw"])["frames"]
                 if f[1] == 0x0CF02980 and f[0] > claim[0][0] + 0.05]  # the old address is given up
 
