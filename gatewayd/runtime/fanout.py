@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import time
 from collections import deque
 from collections.abc import Callable, Iterable
 
@@ -155,7 +156,7 @@ class OutputRunner:
             return
         rate = self.effective_rate_hz()
         if rate <= LATEST_ONLY:
-            snapshot = Snapshot(ROWS.at(tb, n - 1), _resolve(status))
+            snapshot = Snapshot(ROWS.at(tb, n - 1), _resolve(status), time.monotonic())
             if len(self.mailbox):  # an urgent snapshot is waiting: keep the order, publish after it
                 self.mailbox.put(snapshot)
             else:
@@ -165,8 +166,8 @@ class OutputRunner:
             return
         idx = range(n) if rate == EVERY_RESULT else self._due(tb.t.tolist(), rate)
         if idx:
-            st = _resolve(status)
-            self.mailbox.put_many(Snapshot(ROWS.at(tb, i), st) for i in idx)
+            st, created = _resolve(status), time.monotonic()  # created: the result age at the output
+            self.mailbox.put_many(Snapshot(ROWS.at(tb, i), st, created) for i in idx)
             self.offered += len(idx)
             self.output.health().dropped = self.mailbox.dropped
 

@@ -118,8 +118,8 @@ class WebOutput(Output):
         self.history.append((now, _f(r.slope_long_deg), _f(r.slope_lat_deg), _f(r.inclination_deg),
                              bool(r.valid)))
         self.version += 1
-        created = getattr(snapshot, "created_monotonic", None)
-        if created is None:  # the command layer's start + the status' uptime: when the daemon pushed
+        created = snapshot.created_monotonic  # set by the daemon's fan-out when it built the push
+        if created is None:  # a builder that did not say: the command layer's start + the status' uptime
             started = getattr(self.gateway, "started", None)
             created = None if started is None else started + snapshot.status.uptime_s
         if created is not None:
