@@ -15,7 +15,6 @@ from typing import Any
 
 import pytest
 import zenoh
-from tests.zenoh_procs import daemon_toml, free_port, open_session, start_daemon
 
 from gatewayd.config.load import ConfigError, loads_config
 from gatewayd.estimators.result import ResultFlag, TiltResult
@@ -23,6 +22,7 @@ from gatewayd.outputs.zenoh import codec
 from gatewayd.outputs.zenoh.output import ZenohOutput
 from gatewayd.outputs.zenoh.session import session_config
 from gatewayd.outputs.zenoh.settings import ZenohSettings
+from tests.zenoh_procs import daemon_toml, free_port, open_session, start_daemon
 
 # --- the noise bound (same model as tests/test_daemon.py) ----------------------------------------
 # IIS2ICLX noise ~95 µg RMS at ODR 50 Hz (AN5551), white, so it scales with sqrt(ODR/2 / 25 Hz); the
@@ -443,3 +443,66 @@ async def test_sensor_fault_reaches_tilt_and_status_keys(tmp_path: Path) -> None
         s.close()
         d.request_stop()
         assert await asyncio.wait_for(task, 5.0) == 0
+
+
+ACL_ROUTER = Path(__file__).resolve().parents[1] / "config" / "zenoh" / "acl.json5"
+GATEWAY_CLIENT = Path(__file__).resolve().parents[1] / "config" / "zenoh" / "gateway-client.json5"
+
+
+def test_acl_router_lets_only_the_gateway_publish_under_its_prefix(tmp_path: Path) -> None:
+    """The README's Security claim, both ways: on a plain router any session publishes under the
+    gateway's key (a spoofed tilt reaches the subscriber); behind config/zenoh/acl.json5 only the
+    gateway (user gatewayd, config/zenoh/gateway-client.json5) does, a logged-in intruder's puts are
+    dropped and an anonymous session cannot connect at all."""
+    from tests.zenoh_procs import start_router
+
+    key = "gatewayd/gwA/tilt0/tilt"
+    spoof = json.dumps({"pitch_deg": 99.0, "valid": True}).encode()
+
+    def spoofed_seen(port: int, user: str | None) -> tuple[list[dict[str, Any]], int]:
+        """(what a reader got within 1.5 s, how many spoofs were sent) while an intruder puts at 20 Hz."""
+        creds = {"user": "viewer", "password": "view-secret"} if user else {}
+        reader = open_session("client", connect=(f"tcp/127.0.0.1:{port}",), **creds)
+        intruder = open_session("client", connect=(f"tcp/127.0.0.1:{port}",), **creds)
+        got: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        reader.declare_subscriber(key, lambda s: got.put(json.loads(s.payload.to_bytes())))
+        time.sleep(0.3)
+        sent = 0
+        for _ in range(30):
+            intruder.put(key, spoof)
+            sent += 1
+            time.sleep(0.05)
+        out = []
+        while not got.empty():
+            out.append(got.get())
+        intruder.close()
+        reader.close()
+        return out, sent
+
+    # 1. plain router: the spoof goes through (this is what the README warns about)
+    plain_port = free_port()
+    plain = start_router(plain_port, tmp_path / "plain.log")
+    try:
+        seen, sent = spoofed_seen(plain_port, None)
+        assert sum(d.get("pitch_deg") == 99.0 for d in seen) >= sent // 2, seen[:3]
+    finally:
+        plain.kill()
+
+    # 2. the ACL router from config/zenoh: only the gateway publishes there
+    users = tmp_path / "users.txt"
+    users.write_text("gatewayd:change-me\nviewer:view-secret\n")
+    port = free_port()
+    router = start_router(port, tmp_path / "acl.log", ACL_ROUTER, users)
+    cfg = daemon_toml(tmp_path, zenoh={"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "listen": [],
+                                      "reconnect_s": 0.2, "config_file": str(GATEWAY_CLIENT)})
+    daemon = start_daemon(cfg, tmp_path / "daemon.log")
+    try:
+        seen, sent = spoofed_seen(port, "viewer")
+        real = [d for d in seen if d.get("pitch_deg") != 99.0]
+        assert [d for d in seen if d.get("pitch_deg") == 99.0] == [] and sent == 30
+        assert len(real) >= 10 and all(abs(d["pitch_deg"] - 10.0) < 0.2 for d in real), real[:3]  # 20 Hz
+        with pytest.raises(zenoh.ZError):
+            open_session("client", connect=(f"tcp/127.0.0.1:{port}",))  # no login: refused
+    finally:
+        daemon.kill()
+        router.kill()

@@ -45,10 +45,15 @@ def loopback_config(mode: str = "peer", listen: tuple[str, ...] = (), connect: t
     return c
 
 
-def open_session(mode: str = "peer", listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> Any:
+def open_session(mode: str = "peer", listen: tuple[str, ...] = (), connect: tuple[str, ...] = (),
+                 user: str | None = None, password: str | None = None) -> Any:
     import zenoh
 
-    return zenoh.open(loopback_config(mode, listen, connect))
+    c = loopback_config(mode, listen, connect)
+    if user is not None:
+        c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(password or ""))
+    return zenoh.open(c)
 
 
 def daemon_toml(tmp: Path, *, gateway_id: str = "gwA", zenoh: Mapping[str, Any], pitch: float = 10.0,
@@ -130,8 +135,10 @@ def start_daemon(config: Path, log: Path) -> Proc:
     return p
 
 
-def start_router(port: int, log: Path) -> Proc:
-    p = Proc(["router", str(port)], log)
+def start_router(port: int, log: Path, config_file: Path | None = None, users_file: Path | None = None
+                 ) -> Proc:
+    extra = [str(config_file)] + ([str(users_file)] if users_file else []) if config_file else []
+    p = Proc(["router", str(port), *extra], log)
     p.wait_log("router up")
     return p
 
@@ -139,10 +146,25 @@ def start_router(port: int, log: Path) -> Proc:
 # --- the child side ------------------------------------------------------------------------------
 
 
-def _router(port: int) -> None:
+def _router(port: int, config_file: str | None = None, users_file: str | None = None) -> None:
+    """A router on loopback; with ``config_file`` (e.g. config/zenoh/acl.json5) loaded first, its
+    endpoints, scouting and (with ``users_file``) user dictionary replaced by loopback test values."""
     import threading
 
-    s = open_session("router", listen=(f"tcp/127.0.0.1:{port}",))
+    import zenoh
+
+    if config_file:
+        c = zenoh.Config.from_file(config_file)
+        c.insert_json5("mode", json.dumps("router"))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", "false")
+        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        c.insert_json5("connect/endpoints", "[]")
+        if users_file:
+            c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(users_file))
+        s = zenoh.open(c)
+    else:
+        s = open_session("router", listen=(f"tcp/127.0.0.1:{port}",))
     print("router up", s.info.zid(), file=sys.stderr, flush=True)
     done = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
@@ -154,7 +176,7 @@ def _router(port: int) -> None:
 def main() -> None:
     what = sys.argv[1]
     if what == "router":
-        _router(int(sys.argv[2]))
+        _router(int(sys.argv[2]), *sys.argv[3:5])
     elif what == "daemon":
         from gatewayd.cli import main as cli_main
 
