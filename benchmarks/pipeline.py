@@ -209,7 +209,7 @@ def _free_port() -> int:
 
 def _outputs(which: str, rate_hz: float) -> Any:
     """``jsonlines``: JSON lines alone (the foundation's target); ``all``: every output of the embedded
-    default (Modbus TCP, zenoh, CANopen, J1939 on a virtual channel) on free loopback ports."""
+    default but web (Modbus TCP, zenoh, CANopen, J1939 on a virtual channel) on free loopback ports."""
     from gatewayd.config.load import apply_overrides
     from gatewayd.config.schema import Config, JsonLinesSettings
     from gatewayd.outputs import REGISTRY
@@ -223,6 +223,7 @@ def _outputs(which: str, rate_hz: float) -> Any:
         "outputs.modbus.tcp.port": _free_port(),
         "outputs.zenoh.listen": [f"tcp/127.0.0.1:{_free_port()}"],
         "outputs.canopen.channel": f"bench-{os.getpid()}", "outputs.j1939.channel": f"bench-{os.getpid()}",
+        "outputs.web.enabled": False,  # binds a port; benchmarks/cost.py measures it ("all+web")
     }, source="benchmark")
     return cfg.outputs
 
