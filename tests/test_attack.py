@@ -536,3 +536,19 @@ def test_calibration_of_another_part_at_the_same_place_is_refused(tmp_path: Path
     time.sleep(1.0)  # several save intervals: the refused record is not overwritten
     assert json.loads((tmp_path / "calibration.json").read_text())["sensor"]["freq_fine"] == 3
     assert p.stop() == 0
+
+
+def test_busy_status_socket_is_taken_once_it_is_free(tmp_path: Path, spawn: Any) -> None:
+    """Two daemons on one state dir (an old one still stopping, a hand-started one beside the service):
+    the second retries the status socket and takes it when the first is gone. Old code: never."""
+    cfg = write(tmp_path / "g.toml", emulator_config(tmp_path))
+    first = spawn(cfg)
+    first.results(2, timeout=20)
+    second = spawn(cfg)
+    second.wait_log("retrying every", timeout=20)
+    assert first.stop() == 0
+    second.wait_log("(free again)", timeout=10)
+    st = subprocess.run([sys.executable, "-m", "gatewayd", "status", "--config", str(cfg)],
+                        capture_output=True, text=True, cwd=REPO, timeout=30)
+    assert st.returncode == 0, st
+    assert second.stop() == 0
