@@ -21,6 +21,7 @@ from gatewayd.budget.model import (
     compute_budget,
 )
 from gatewayd.budget.report import render_text
+from gatewayd.calibration.runtime2d import DEFAULT_ACCURACY_DEG
 
 __all__ = ["CALIBRATIONS", "FORMULAS", "ROW_KEYS", "Budget", "BudgetSettings", "Row", "add_arguments",
            "compute_budget", "main", "render_text"]
@@ -49,15 +50,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "condition)")
     parser.add_argument("--samples", type=int, default=400, metavar="N", help="Monte Carlo devices per row")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--accuracy", type=float, default=None, metavar="DEG",
+                        help="the accuracy runtime calibration is held to (default: [calibration.runtime] "
+                        f"accuracy_deg of --config, else {DEFAULT_ACCURACY_DEG:g})")
+    parser.add_argument("--config", metavar="FILE", help="take the accuracy from this config file")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
+def _accuracy(args: argparse.Namespace) -> float:
+    """--accuracy, else the config's [calibration.runtime] accuracy_deg, else its default."""
+    if args.accuracy is not None:
+        if not 0.0 < args.accuracy <= 10.0:
+            raise ValueError(f"--accuracy {args.accuracy:g}: expected a value in (0, 10] deg")
+        return float(args.accuracy)
+    if getattr(args, "config", None):
+        from gatewayd.config.load import load_config
+
+        return float(load_config(args.config).calibration.runtime.accuracy_deg)
+    return DEFAULT_ACCURACY_DEG
+
+
 def main(args: argparse.Namespace) -> int:
+    try:
+        accuracy = _accuracy(args)
+    except (ValueError, OSError) as exc:  # ConfigError is a ValueError: one line naming the file
+        print(f"gatewayd budget: {exc}", file=sys.stderr)
+        return 2
     settings = BudgetSettings(
         odr_hz=args.odr, full_scale_g=args.full_scale, average=args.average,
         temperature_range_c=tuple(args.temperature_range) if args.temperature_range else None,
         angle_deg=args.angle, formula=args.formula, calibrated=args.calibrated,
-        vibration_g_rms=args.vibration, samples=args.samples, seed=args.seed)
+        vibration_g_rms=args.vibration, samples=args.samples, seed=args.seed,
+        accuracy_deg=accuracy)
     try:
         budget = compute_budget(args.sensor, settings)
     except ValueError as exc:

@@ -25,7 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from gatewayd.calibration.runtime2d import unobservable_rotation_bound_deg, unobservable_rotation_typical_deg
+from gatewayd.calibration.runtime2d import (
+    DEFAULT_ACCURACY_DEG,
+    unobservable_rotation_bound_deg,
+    unobservable_rotation_typical_deg,
+)
 from gatewayd.emulator.errors import AccelErrors
 from gatewayd.estimators import an5551
 from gatewayd.sensors import registers as regs
@@ -76,6 +80,9 @@ class BudgetSettings:
     vibration_g_rms: float = VRE_CONDITION_G_RMS
     samples: int = 400  # Monte Carlo devices per row
     seed: int = 1
+    # the configured accuracy ([calibration.runtime] accuracy_deg): above it the runtime entry proposes
+    # a reference / zero-set / tumble, as the runtime fit itself does
+    accuracy_deg: float = DEFAULT_ACCURACY_DEG
 
 
 @dataclass(slots=True)
@@ -596,14 +603,16 @@ def compute_budget(sensor: SensorFile | str, settings: BudgetSettings | None = N
     if cross is not None and "runtime" in combined and sf.axes == 2:
         # what the 2-axis runtime fit cannot see (the frame rotation): the same numbers its fit states
         cmax = cross.maximum if cross.maximum is not None else 3.0 * cross.value
-        combined["runtime"].update(
-            unobservable_deg=_r(unobservable_rotation_typical_deg(cross.value)),
-            unobservable_bound_deg=_r(unobservable_rotation_bound_deg(cmax)),
-            unobservable=("the cross-axis row is kept after runtime calibration: a turn cannot see the "
-                          "frame rotation (y seeing x, triangular frame), atan(cross-axis) = "
-                          f"{unobservable_rotation_typical_deg(cross.value):.3g} deg at 1 sigma, at most "
-                          f"{unobservable_rotation_bound_deg(cmax):.3g} deg (max {cmax * 100:g} % + "
-                          "allowance); a zero-set at a known angle or the tumble removes it"))
+        typ, bound = unobservable_rotation_typical_deg(cross.value), unobservable_rotation_bound_deg(cmax)
+        text = ("the cross-axis row is kept after runtime calibration: a turn cannot see the frame rotation "
+                f"(y seeing x, triangular frame), atan(cross-axis) = {typ:.3g} deg at 1 sigma, at most "
+                f"{bound:.3g} deg (max {cmax * 100:g} % + allowance)")
+        needed = bound > s.accuracy_deg
+        text += (f" > the configured accuracy {s.accuracy_deg:g} deg: calibration_reference at a known angle "
+                 "(or a known 0/180 deg reversal), a zero-set or the tumble removes it" if needed else
+                 f" <= the configured accuracy {s.accuracy_deg:g} deg")
+        combined["runtime"].update(unobservable_deg=_r(typ), unobservable_bound_deg=_r(bound),
+                                   accuracy_deg=s.accuracy_deg, reference_needed=needed, unobservable=text)
     return Budget(sf, s, cond, rows, combined, warnings)
 
 

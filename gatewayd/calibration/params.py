@@ -6,6 +6,7 @@ before anything uses it): one definition of what a real sensor can need, below b
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,9 @@ MATRIX_DIAGONAL_RANGE = (0.5, 2.0)
 MATRIX_OFF_DIAGONAL_MAX = 0.5
 ACCEL_BIAS_MAX_G = 0.5
 GYRO_BIAS_MAX_DPS = 100.0
+# a reference's rotation is the frame rotation a runtime fit cannot see (<= atan(cross-axis max), ~2 deg)
+# plus a small yaw of the mounting; 10 deg is an operator who named the wrong angle
+FRAME_ROTATION_MAX_DEG = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +46,10 @@ class CalibrationSettings:
     accel_sensitivity_tempco_per_c: tuple[float, float, float] = setting(
         (0.0, 0.0, 0.0), doc="Sensitivity slope per axis.", unit="1/degC"
     )
+    accel_frame_rotation_deg: float = setting(
+        0.0, doc="Rotation in the x-y plane applied after M(T) (a 2-axis reference: the frame rotation a "
+        "runtime fit cannot see).", unit="deg"
+    )
 
 
 def validate(settings: CalibrationSettings, source: str = "calibration") -> None:
@@ -63,6 +71,12 @@ def validate(settings: CalibrationSettings, source: str = "calibration") -> None
         raise ValueError(
             f"{source}: accel_matrix = {settings.accel_matrix!r}: diagonal must lie in "
             f"[{lo}, {hi}] and off-diagonal within +-{MATRIX_OFF_DIAGONAL_MAX}"
+        )
+    rot = float(settings.accel_frame_rotation_deg)
+    if not math.isfinite(rot) or abs(rot) > FRAME_ROTATION_MAX_DEG:
+        raise ValueError(
+            f"{source}: accel_frame_rotation_deg = {rot!r}: need a finite value within "
+            f"+-{FRAME_ROTATION_MAX_DEG:g} deg"
         )
     if gb.shape != (3,) or not np.all(np.isfinite(gb)) or np.any(np.abs(gb) > GYRO_BIAS_MAX_DPS):
         raise ValueError(

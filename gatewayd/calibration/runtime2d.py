@@ -12,8 +12,9 @@ What it cannot see (issue 15): that rotation is the antisymmetric part of the cr
 ``triangular`` the y-seeing-x element stays as a constant angle error, with ``symmetric`` half the
 difference of the two elements: either way up to atan(c_max) for a cross-axis element of at most
 c_max (the device's data file, `unobservable_rotation_bound_deg`). Every fit states that bound, and
-where it exceeds `ACCURACY_DEG` the fit's reason proposes a zero-set at a known angle (which removes a
-constant angle error exactly) or a tumble. `reference_rotation_deg` is the better estimator once a
+where it exceeds the configured accuracy (``[calibration.runtime] accuracy_deg``) the fit's reason
+proposes a reference at a known angle (which removes a constant angle error exactly) or a tumble.
+`reference_rotation_deg` is the better estimator once a
 known angle is seen: the corrected reading at a known pose (or the half-difference of a known 0/180
 reversal, which also cancels any offset left) gives the rotation itself.
 
@@ -30,12 +31,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gatewayd.calibration.settings import RuntimeCalibrationSettings
 from gatewayd.sensors.datasheet import chip_file
 
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
-# The tilt accuracy runtime calibration is held to (issue 15's acceptance figure; a config setting
-# would replace it): above it the unobservable rotation's bound makes the fit propose a zero-set.
-ACCURACY_DEG = 0.05
+# the configured accuracy's default ([calibration.runtime] accuracy_deg): one number for the fit,
+# the stage and `gatewayd budget`
+DEFAULT_ACCURACY_DEG: float = RuntimeCalibrationSettings().accuracy_deg
 # The rest of a runtime fit's error besides the rotation (nonlinearity, noise, offset fit): the
 # population benchmark's worst is ~0.01 deg; the stated bound adds this much.
 RESIDUAL_ALLOWANCE_DEG = 0.03
@@ -154,6 +156,7 @@ class Runtime2D:
         temperature_span_c: float = 20.0,
         reference_temp_c: float = 25.0,
         cross_axis_max: float = math.nan,
+        accuracy_deg: float = DEFAULT_ACCURACY_DEG,
     ) -> None:
         self.sector_deg = sector_deg
         self.frame = frame
@@ -163,6 +166,7 @@ class Runtime2D:
         self.temperature_span_c = temperature_span_c
         self.reference_temp_c = reference_temp_c
         self.cross_axis_max = cross_axis_max  # the device's data file: states the unobservable bound
+        self.accuracy_deg = accuracy_deg  # above it the fit proposes a reference / zero-set / tumble
         self._bins: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
         self.last: FitResult | None = None
 
@@ -200,9 +204,10 @@ class Runtime2D:
         bound = unobservable_rotation_bound_deg(self.cross_axis_max, self.frame)
         what = (f"frame rotation (antisymmetric cross-axis) not observable by a turn: up to {bound:.2f} deg "
                 f"(cross-axis <= {self.cross_axis_max * 100:g} %)")
-        if bound > ACCURACY_DEG:
-            what += (f" > {ACCURACY_DEG:g} deg: zero-set at a known angle (or a known 0/180 reversal) "
-                     "removes it, or use the tumble")
+        if bound > self.accuracy_deg:
+            what += (f" > the configured accuracy {self.accuracy_deg:g} deg: calibration_reference at a "
+                     "known angle (or a known 0/180 deg reversal) or a zero-set removes it, or use the "
+                     "tumble")
         reason = f"{res.reason}; {what}" if res.reason else what
         return dataclasses.replace(res, reason=reason, unobservable_deg=bound)
 

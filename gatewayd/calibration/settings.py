@@ -82,6 +82,17 @@ class RuntimeCalibrationSettings:
     temperature_span_c: float = setting(
         20.0, doc="Least temperature span before a learnt tempco is used.", unit="degC", min=2.0, max=145.0
     )
+    accuracy_deg: float = setting(
+        0.05,
+        doc="Tilt accuracy the runtime calibration is held to. A 2-axis turn cannot see the frame "
+        "rotation (part of the cross-axis); where the bound it states for it (from the chip's data "
+        "file) exceeds this, the result says so and proposes `calibration_reference` (a known angle "
+        "or a known 0/180 deg reversal), a zero-set or the tumble. `gatewayd budget --accuracy` "
+        "takes the same figure.",
+        unit="deg",
+        min=0.001,
+        max=10.0,
+    )
 
 
 @dataclass(frozen=True, slots=True)

@@ -36,6 +36,7 @@ from gatewayd.calibration.mounting import is_identity, mounting_matrix
 from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers of the stage's record)
     _IDENTITY,
     ACCEL_BIAS_MAX_G,
+    FRAME_ROTATION_MAX_DEG,
     GYRO_BIAS_MAX_DPS,
     MATRIX_DIAGONAL_RANGE,
     MATRIX_OFF_DIAGONAL_MAX,
@@ -43,6 +44,12 @@ from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers
     mat33,
     validate,
     vec3,
+)
+from gatewayd.calibration.reference import (
+    RecentStill,
+    ReferenceError,
+    ReferencePose,
+    rotation_after_reference,
 )
 from gatewayd.calibration.runtime2d import FitResult, Runtime2D, cross_axis_max
 from gatewayd.calibration.seed import CalibratedBatch, GyroSeed, GyroSeeding
@@ -72,6 +79,7 @@ def settings_from_record(rec: CalibrationRecord) -> CalibrationSettings:
         accel_reference_temp_c=a.reference_temp_c,
         accel_bias_tempco_g_per_c=a.bias_tempco_g_per_c,
         accel_sensitivity_tempco_per_c=a.sensitivity_tempco_per_c,
+        accel_frame_rotation_deg=a.frame_rotation_deg,
     )
 
 
@@ -117,6 +125,9 @@ class CalibrationStage:
         self._mount = np.eye(3)
         self._mount_identity = True
         self._temp_comp = self.config.temperature_compensation
+        # 2-axis reference (`reference`): the recent raw readings and the last reference taken
+        self._recent = RecentStill(info.odr_hz) if info is not None and info.accel_axes == 2 else None
+        self._reference_pose: ReferencePose | None = None
         self._setup_mounting()
         self._setup_gyro()
         self.set_settings(settings or CalibrationSettings())
@@ -213,7 +224,11 @@ class CalibrationStage:
             self._kb = np.asarray(settings.accel_bias_tempco_g_per_c, dtype=float)
             self._ks = np.asarray(settings.accel_sensitivity_tempco_per_c, dtype=float)
             self._has_tc = bool(self._kb.any() or self._ks.any())
+            self._rot_deg = float(settings.accel_frame_rotation_deg)
+            c, sn = math.cos(math.radians(self._rot_deg)), math.sin(math.radians(self._rot_deg))
+            self._rot = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
             self._identity = (
+                self._rot_deg == 0.0 and
                 not self._bias.any()
                 and np.array_equal(self._m, np.eye(3))
                 and not self._gbias.any()
@@ -247,6 +262,7 @@ class CalibrationStage:
                     temperature_span_c=rs.temperature_span_c,
                     reference_temp_c=ref,
                     cross_axis_max=cross_axis_max(self.info.chip),
+                    accuracy_deg=rs.accuracy_deg,
                 )
             else:
                 self._runtime = Ellipsoid3D(sector_deg=rs.sector_deg, frame=rs.frame, noise_g=noise)
@@ -274,6 +290,7 @@ class CalibrationStage:
         with self._lock:
             self._runtime = None
             self.calibrating = False
+            self._reference_pose = None
             self.set_settings(CalibrationSettings())
             self.record = None
             self.last_fit = None
@@ -293,6 +310,7 @@ class CalibrationStage:
         rt = self._runtime
         self._runtime = None
         self.calibrating = False
+        self._reference_pose = None  # a reference belongs to the fit it corrected
         fit = rt.fit()
         self.last_fit = fit
         need = QUALITY_ORDER[self.config.min_apply_quality]
@@ -325,7 +343,9 @@ class CalibrationStage:
             gyro=self._gyro_record() or prev_gyro
             or (GyroCalibration() if has_gyro(self.info.chip) else None),
             notes={"points": fit.points, "coverage": fit.coverage_deg,
-                   **({"unobservable_deg": round(fit.unobservable_deg, 4), "unobservable": fit.reason}
+                   **({"unobservable_deg": round(fit.unobservable_deg, 4), "unobservable": fit.reason,
+                       "accuracy_deg": self.config.runtime.accuracy_deg,
+                       "reference_needed": fit.unobservable_deg > self.config.runtime.accuracy_deg}
                       if math.isfinite(fit.unobservable_deg) else {})},
         )
         self.apply_record(rec, save=True)
@@ -333,6 +353,63 @@ class CalibrationStage:
         if math.isfinite(fit.unobservable_deg):
             self.last_message += f" ({fit.reason})"
         return True
+
+    def reference(self, angle_deg: float, reversal: bool = False) -> dict[str, Any]:
+        """2-axis: the device stands still at the known eq. 3 angle ``angle_deg`` (machine frame): find
+        the frame rotation that makes it read so, apply and store it (`gatewayd.calibration.reference`).
+        ``reversal``: this pose is the previous reference's turned by 180 deg (angle_deg = its angle +
+        180): the two readings' half-difference gives the rotation with the offset cancelled.
+        ReferenceError says why not (not 2-axis, collecting, moving, no previous pose, implausible)."""
+        if self.info is None or self._recent is None:
+            raise ReferenceError("a reference is for a 2-axis sensor (a turn in its plane); on 3 axes use "
+                                 "the tumble or [calibration.mounting]")
+        rs = self.config.runtime
+        still = rs.noise_scale * accel_noise_sigma_g(self.info.chip, self.info.bandwidth_hz)
+        with self._lock:
+            if self.calibrating:
+                raise ReferenceError("a runtime calibration is collecting: calibration_stop first")
+            if self.invalid_reason:
+                raise ReferenceError(f"the stored calibration is refused ({self.invalid_reason}): "
+                                     "reset first")
+            reading, temp = self._recent.mean(still)
+            pose = ReferencePose(float(angle_deg), reading, temp, self._rot_deg)
+            bias, m = self._at_temperature(temp)
+            first, second = pose, None
+            if reversal:
+                prev = self._reference_pose
+                if prev is None:
+                    raise ReferenceError("reversal: take the reference at the first angle first "
+                                         "(calibration_reference without reversal)")
+                gap = (angle_deg - prev.angle_deg - 180.0 + 180.0) % 360.0 - 180.0
+                if abs(gap) > 1e-6:
+                    raise ReferenceError(f"reversal: angle_deg = {angle_deg:g} must be the previous "
+                                         f"reference's {prev.angle_deg:g} + 180 deg")
+                first, second = prev, pose
+            rot = rotation_after_reference(self._mount, m, bias, first.rotation_before_deg, first, second)
+            if abs(rot) > FRAME_ROTATION_MAX_DEG:
+                raise ReferenceError(f"the reading is {rot - first.rotation_before_deg:+.2f} deg from angle "
+                                     f"{first.angle_deg:g}: more than a frame rotation (<= "
+                                     f"{FRAME_ROTATION_MAX_DEG:g} deg); is the device at the angle given?")
+            base = self.record or CalibrationRecord(identity_of(self.info), "reference", "OK")
+            note = {"angle_deg": float(angle_deg), "reversal": bool(reversal), "rotation_deg": round(rot, 6),
+                    "temperature_c": None if not math.isfinite(temp) else round(temp, 2)}
+            rec = dataclasses.replace(base, accel=dataclasses.replace(base.accel, frame_rotation_deg=rot),
+                                      notes={**base.notes, "reference": note}, created="")
+            self.apply_record(rec, save=True)
+            self._reference_pose = pose
+            self.last_message = (f"reference at {angle_deg:g} deg{' (reversal)' if reversal else ''}: frame "
+                                 f"rotation {rot:+.4f} deg applied")
+        log.info("%s", self.last_message)
+        return {**self.status(), "rotation_deg": rot, "reference": note}
+
+    def _at_temperature(self, temp: float) -> tuple[np.ndarray, np.ndarray]:
+        """b(T) and M(T) as `_correct` applies them."""
+        bias, m = self._bias, self._m
+        if self._has_tc and self._temp_comp and math.isfinite(temp):
+            dt = temp - self._t0
+            bias = bias + self._kb * dt
+            m = m / (1.0 + self._ks * dt)[:, None]
+        return bias, m
 
     # --- the stream ---------------------------------------------------------------------------------
 
@@ -406,6 +483,8 @@ class CalibrationStage:
         with self._lock:
             if self._runtime is not None:
                 self._feed_runtime(batch)
+            if self._recent is not None:
+                self._recent.feed(np.asarray(batch.accel_g), batch.temperature_c)
             if self.tumble is not None:
                 self.tumble.feed(batch)
             gbias, seed = (None, None) if self._gyro is None else self._gyro.feed(batch, self._mount)
@@ -418,13 +497,8 @@ class CalibrationStage:
 
     def _correct(self, batch: SampleBatch, gbias: np.ndarray | None) -> SampleBatch:
         a = np.asarray(batch.accel_g, dtype=float)
-        bias, m = self._bias, self._m
-        temp = batch.temperature_c
-        if self._has_tc and self._temp_comp and math.isfinite(temp):
-            dt = temp - self._t0
-            bias = bias + self._kb * dt
-            m = m / (1.0 + self._ks * dt)[:, None]
-        mt = (self._mount @ m).T
+        bias, m = self._at_temperature(batch.temperature_c)
+        mt = (self._mount @ self._rot @ m).T
         if batch.accel_axes == 2:
             out = np.full_like(a, math.nan)
             out[:, :2] = (a[:, :2] - bias[:2]) @ mt[:2, :2]

@@ -195,6 +195,20 @@ async def calibration_reset(gateway: CommandLayer, args: Mapping[str, Any]) -> M
         raise CommandError(CommandErrorKind.FAILED, f"calibration store not removed: {exc}") from None
 
 
+async def calibration_reference(gateway: CommandLayer, args: Mapping[str, Any]) -> Mapping[str, Any]:
+    """2-axis: the device stands still at the known angle: the frame rotation a runtime turn cannot see
+    is measured, applied and stored (`CalibrationStage.reference`, `gatewayd.calibration.reference`)."""
+    from gatewayd.calibration.reference import ReferenceError
+
+    stage = _stage(gateway)
+    try:
+        return await asyncio.to_thread(stage.reference, float(args["angle_deg"]), bool(args["reversal"]))
+    except ReferenceError as exc:
+        raise CommandError(CommandErrorKind.DENIED, str(exc)) from None
+    except OSError as exc:
+        raise CommandError(CommandErrorKind.FAILED, f"reference not saved: {exc}") from None
+
+
 SPECS = (
     CommandSpec(
         "zero_set",
@@ -250,6 +264,17 @@ SPECS = (
         tumble_step,
     ),
     CommandSpec("tumble_cancel", "Abandon the guided tumble (nothing is applied).", (), tumble_cancel),
+    CommandSpec(
+        "calibration_reference",
+        "2-axis: the device is still at the known eq. 3 angle angle_deg (atan2(X, Y), machine frame): remove "
+        "the frame rotation a runtime turn cannot see (stored in the calibration record). reversal: this "
+        "pose is the previous reference's turned by 180 deg (offset cancelled).",
+        (
+            Arg("angle_deg", float, "the known angle", unit="deg", min=-360.0, max=360.0),
+            Arg("reversal", bool, "this pose is the previous reference + 180 deg", default=False),
+        ),
+        calibration_reference,
+    ),
 )
 
 for _spec in SPECS:
