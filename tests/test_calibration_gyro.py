@@ -69,10 +69,11 @@ def test_a_stored_bias_starts_in_the_ekf_in_the_machine_frame(tmp_path: Path) ->
     first = run(pipe, r, 0.5)
     want = MOUNT_90Z @ BIAS
     np.testing.assert_allclose(pipe.estimator.gyro_bias_dps, want, atol=1e-9)  # exactly the seed
-    assert pipe.calibration.gyro_seed is None  # taken
     # 20 s at rest: the seeded EKF keeps the bias (its own estimate moves by noise only: 32 mdps per
     # sample over 1000 samples, 1 mdps) and the results report it. 0.01 dps: the at-rest bound.
     res = run(pipe, r, 20.0)
+    # the seed is handed over once (CalibratedBatch.gyro_seed of the first batch), never again
+    assert pipe.calibration.gyro_seed is None
     np.testing.assert_allclose(pipe.estimator.gyro_bias_dps, want, atol=0.01)
     np.testing.assert_allclose(res[-1].gyro_bias_dps[-1], want, atol=0.01)
     assert np.isfinite(first[-1].pitch_deg).all()
