@@ -15,6 +15,7 @@ Bounds: an answer within 2 s (it takes milliseconds; a loaded 2-core box); "no a
 from __future__ import annotations
 
 import itertools
+import logging
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -128,7 +129,9 @@ def no_ack(peer: RemotePeer, pgn: int, dest: int) -> list[bytes]:
 
 
 @pytest.mark.parametrize("node", [{"ssi2_period_ms": 0}], indirect=True)  # only answers carry SSI2
-def test_every_request_is_answered_or_nacked(node: J1939Node, peer: RemotePeer) -> None:
+def test_every_request_is_answered_or_nacked(node: J1939Node, peer: RemotePeer,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="gatewayd.j1939")
     db = cantools.database.load_file(str(DBC))
     for dest in (SA, 255):
         assert answer(peer, 61481, dest) == b"\xff" * 8  # no result yet: every SPN "not available"
@@ -160,6 +163,8 @@ def test_every_request_is_answered_or_nacked(node: J1939Node, peer: RemotePeer) 
     # each request was answered by the node (DM1 also goes out once a second by itself)
     assert all(node.answered.get(p) == 2 for p in (61459, PGN_DM1, PGN_DM2, 65242, 65259)), node.answered
     assert node.answered[61481] == 4 and node.answered[60928] >= 2
+    # 4 clears from anyone on the bus, one log line (at most one per 10 s: no log flood)
+    assert len([r for r in caplog.records if "diagnostic information cleared" in r.getMessage()]) == 1
 
 
 def test_dm1_periodic_on_change_and_by_bam(node: J1939Node, peer: RemotePeer) -> None:

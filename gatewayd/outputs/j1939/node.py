@@ -48,6 +48,7 @@ CLAIM_WAIT_S = 0.25  # J1939-81: after a *new* claim, wait before other traffic 
 DM1_PERIOD_S = 1.0  # J1939-73: DM1 once a second, with or without active DTCs
 DM1_CHANGE_GAP_S = 1.0  # an on-change DM1 at most once a second (the periodic one carries later changes)
 ACK, NACK = 0, 1  # Acknowledgment PGN control byte
+CLEAR_LOG_S = 10.0  # DM3/DM11 clears: at most one log line per this many seconds
 NOT_AVAILABLE = b"\xff" * 8
 # requests answered with the parameter group (the rest: NACK when destination-specific)
 SUPPORTED = (PGN_ADDRESS_CLAIMED, PGN_SSI2, PGN_SSI, PGN_DM1, PGN_DM2, PGN_DM3, PGN_DM11,
@@ -88,6 +89,8 @@ class J1939Node:
         self.sent = {"SSI2": 0, "SSI": 0, "DM1": 0}
         self.answered: dict[int, int] = {}  # requested PGN -> answers
         self.nacks = 0
+        self._clears = 0
+        self._clear_logged_at = -math.inf
         self._listener = _Listener(self)
         self.shared.add_listener(self._listener)
         self._claim(new=True)
@@ -244,8 +247,7 @@ class J1939Node:
                 self.diag.clear_previous()
             else:
                 self.diag.clear_active()
-            log.info("J1939: DM%d from source %d: diagnostic information cleared", 3 if pgn == PGN_DM3
-                     else 11, requester)
+            self._log_clear(3 if pgn == PGN_DM3 else 11, requester)
             if specific:
                 self._ack(ACK, requester, pgn)
         elif pgn == PGN_SOFTWARE_ID:
@@ -253,6 +255,16 @@ class J1939Node:
         elif pgn == PGN_COMPONENT_ID:
             self._send_pg(pgn, dm.component_identification(self.identity, self.gateway_id))
         self.answered[pgn] = self.answered.get(pgn, 0) + 1
+
+    def _log_clear(self, dm_number: int, requester: int) -> None:
+        """One INFO line per CLEAR_LOG_S at most: anyone on the bus may request DM3/DM11 (issue 21:
+        unauthenticated input must not flood the log)."""
+        self._clears += 1
+        now = time.monotonic()
+        if now - self._clear_logged_at >= CLEAR_LOG_S:
+            log.info("J1939: DM%d from source %d: diagnostic information cleared (%d clear requests "
+                     "since the last line)", dm_number, requester, self._clears)
+            self._clear_logged_at, self._clears = now, 0
 
     # sending ---------------------------------------------------------------------------------------
     def _run(self) -> None:
