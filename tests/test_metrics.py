@@ -7,10 +7,12 @@ the emulated chip (gatewayd.emulator.faults), so the fault counter moves the way
 from __future__ import annotations
 
 import asyncio
+import uuid
 from pathlib import Path
 
 import aiohttp
 from prometheus_client.parser import text_string_to_metric_families
+from pymodbus.client import AsyncModbusTcpClient
 
 from tests.helpers import KeepBus, free_port, stop_daemon, wait_for
 from tests.support.web import PITCH, ROLL, base, config_text, start
@@ -69,4 +71,47 @@ async def test_metrics_parse_follow_the_pose_and_move(tmp_path: Path) -> None:
             assert m3["gatewayd_recoveries_total"][()] >= 1
             assert m3["gatewayd_fault_episodes_total"][()] >= 1
     finally:
+        await stop_daemon(d, task)
+
+
+async def test_modbus_requests_by_function_and_exception_and_can_frames(tmp_path: Path) -> None:
+    """Requests a real pymodbus client makes move gatewayd_modbus_requests_total by function and
+    exception code (exactly: only this test talks to the server); the CANopen node's heartbeats move
+    gatewayd_can_frames_sent_total{output="canopen"}."""
+    mb_port = free_port()
+    channel = f"metrics-{uuid.uuid4().hex[:8]}"
+    d, task, web = await start(config_text(tmp_path, free_port(), writes=False, modbus_port=mb_port,
+                                           canopen_channel=channel))
+    client = AsyncModbusTcpClient("127.0.0.1", port=mb_port, timeout=1, retries=0)
+    try:
+        for _ in range(50):
+            if await client.connect():
+                break
+            await asyncio.sleep(0.1)
+        async with aiohttp.ClientSession() as http:
+            m1 = await scrape(http, base(web))
+            req1 = m1.get("gatewayd_modbus_requests_total", {})
+            for _ in range(5):
+                rr = await client.read_input_registers(0, count=4, device_id=1)
+                assert not rr.isError(), rr
+            rr = await client.read_input_registers(60000, count=1, device_id=1)
+            assert rr.isError() and rr.exception_code == 2, rr  # ILLEGAL DATA ADDRESS
+            rr = await client.read_coils(0, count=1, device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr  # no coils: ILLEGAL FUNCTION
+            await asyncio.sleep(1.2)  # pushes carry the newest counters; heartbeats go on (100 ms)
+            m2 = await scrape(http, base(web))
+        req2 = m2["gatewayd_modbus_requests_total"]
+
+        def moved(fc: str, exc: str) -> float:
+            key = (("exception", exc), ("function", fc))
+            return req2.get(key, 0.0) - req1.get(key, 0.0)
+
+        assert moved("4", "none") == 5 and moved("4", "02") == 1 and moved("1", "01") == 1, req2
+        frames = m2["gatewayd_can_frames_sent_total"][(("output", "canopen"),)]
+        before = m1.get("gatewayd_can_frames_sent_total", {}).get((("output", "canopen"),), 0.0)
+        # 1.2 s of a 100 ms heartbeat: ~12 frames; at least 3 on a loaded machine
+        assert frames - before >= 3, (before, frames)
+        assert m2["gatewayd_can_errors_total"][(("output", "canopen"),)] == 0
+    finally:
+        client.close()
         await stop_daemon(d, task)

@@ -11,7 +11,9 @@ publish (zenoh status key, Modbus/CANopen objects where their maps carry them).
 Counters (``counters`` in the JSON): samples, dropped_samples (lost in the chip before reaching the
 daemon), faults and faults_by_kind (every kind in `gatewayd.runtime.faults.FAULT_KINDS`, zeros included),
 recoveries, active_data_faults, output_errors / output_dropped / output_published by output,
-loop_latency_ms {last, max, mean}, open_attempts, reloads, reloads_refused.
+loop_latency_ms {last, max, mean}, open_attempts, reloads, reloads_refused; and the outputs' own
+counters (`OutputHealth.counters`): modbus {requests: {"<fc>": {"ok": n, "<exception code>": n}}},
+can {canopen|j1939: {frames_sent, errors}}.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -40,6 +42,7 @@ if TYPE_CHECKING:
     from gatewayd.calibration.stage import CalibrationStage
     from gatewayd.commands.layer import CommandLayer
     from gatewayd.config.schema import Config
+    from gatewayd.outputs.base import OutputHealth
     from gatewayd.runtime.fanout import OutputRunner
     from gatewayd.runtime.systemd import Notifier
 
@@ -49,6 +52,24 @@ daemon_log = logging.getLogger("gatewayd.daemon")
 SOCKET_NAME = "status.sock"
 CLIENT_TIMEOUT_S = 3.0
 STATUS_RETRY_S = 2.0  # wall s between attempts to take a busy status socket
+
+
+def protocol_counters(healths: Iterable[OutputHealth]) -> dict[str, Any]:
+    """The outputs' own counters (`OutputHealth.counters`: ``modbus.requests``, ``can.<output>``)
+    merged one level deep and copied, so a status is a snapshot, not a view of live counters."""
+    out: dict[str, Any] = {}
+    for h in healths:
+        for key, value in h.counters.items():
+            if isinstance(value, dict) and isinstance(out.get(key), dict):
+                out[key].update(_copied(value))
+            else:
+                out[key] = _copied(value)
+    return out
+
+
+def _copied(value: Any) -> Any:
+    """Nested dicts copied (the counters are dicts of dicts of numbers; cheaper than deepcopy)."""
+    return {k: _copied(v) for k, v in value.items()} if isinstance(value, dict) else value
 
 
 def socket_path(state_dir: str | os.PathLike[str]) -> Path:
@@ -142,6 +163,7 @@ class StatusReports:
                                 "mean": st.loop_latency_sum_ms / st.batches if st.batches else 0.0},
             "open_attempts": st.open_attempts, "reloads": st.reloads, "reloads_refused": st.reloads_refused,
             "storage_fault": self.storage_fault,
+            **protocol_counters(healths.values()),
         }
 
     async def _start_status_server(self) -> None:

@@ -46,9 +46,13 @@ class FixtureBus:
 
 
 def config_text(tmp: Path, web_port: int, *, writes: bool = True, modbus_port: int | None = None,
-                extra: str = "", odr: float = 104.0, scenario: str = "fixed") -> str:
+                extra: str = "", odr: float = 104.0, scenario: str = "fixed",
+                canopen_channel: str | None = None) -> str:
+    """``canopen_channel``: a CANopen node on that python-can ``virtual`` channel (heartbeat 100 ms)."""
     modbus = (f"[outputs.modbus.tcp]\nhost = \"127.0.0.1\"\nport = {modbus_port}\n" if modbus_port
               else "[outputs.modbus]\nenabled = false\n")
+    canopen = (f"enabled = true\ninterface = \"virtual\"\nchannel = \"{canopen_channel}\"\n"
+               "heartbeat_ms = 100\n" if canopen_channel else "enabled = false\n")
     return f"""
 [gateway]
 id = "webtest"
@@ -75,8 +79,7 @@ enabled = false
 [outputs.zenoh]
 enabled = false
 [outputs.canopen]
-enabled = false
-[outputs.j1939]
+{canopen}[outputs.j1939]
 enabled = false
 {modbus}
 [outputs.web]

@@ -17,7 +17,7 @@ import logging
 import threading
 
 from gatewayd.outputs import can_bus
-from gatewayd.outputs.base import Output, Snapshot
+from gatewayd.outputs.base import Output, OutputHealth, Snapshot
 from gatewayd.outputs.canopen.comm import LIVE_PARK_S
 from gatewayd.outputs.canopen.device import IDLE_RATE_HZ, CanOpenDevice
 from gatewayd.outputs.canopen.settings import CanOpenSettings
@@ -73,6 +73,11 @@ class CanOpenOutput(Output):
         self.settings = settings
         self.shared: can_bus.SharedBus | None = None
         self.device: CanOpenDevice | None = None
+        # frames the node sent and send errors (its SendStats: TPDOs, heartbeat, EMCY), in
+        # GatewayStatus.counters["can"]["canopen"] and /metrics; a replaced device's totals carry on
+        self._can = {"frames_sent": 0, "errors": 0}
+        self._health.counters = {"can": {"canopen": self._can}}
+        self._counted: tuple[CanOpenDevice | None, int, int] = (None, 0, 0)  # device, sent, errors carried
 
     async def start(self) -> None:
         s = self.settings
@@ -96,6 +101,18 @@ class CanOpenOutput(Output):
             raise
         self._health.ok = True
         log.info("CANopen node %d on %s (EDS: docs/gatewayd.eds)", s.node_id, self.shared.describe())
+
+    def health(self) -> OutputHealth:
+        dev, sent, errors = self._counted
+        if self.device is not dev:  # a new device: what the old one counted carries on
+            if dev is not None:
+                sent, errors = sent + dev.stats.sent, errors + dev.stats.errors
+            dev = self.device
+            self._counted = (dev, sent, errors)
+        if dev is not None:
+            sent, errors = sent + dev.stats.sent, errors + dev.stats.errors
+        self._can["frames_sent"], self._can["errors"] = sent, errors
+        return self._health
 
     def needed_rate_hz(self) -> float:
         """What the node sends now (its TPDOs while OPERATIONAL, else heartbeat only): see

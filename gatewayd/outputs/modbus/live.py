@@ -29,7 +29,7 @@ from gatewayd.estimators.result import TiltResult
 from gatewayd.outputs.base import Snapshot
 from gatewayd.outputs.modbus import map as M
 from gatewayd.outputs.modbus.guard import LogLimiter
-from gatewayd.outputs.modbus.pdu import Exc
+from gatewayd.outputs.modbus.pdu import Exc, RequestCounts
 from gatewayd.outputs.modbus.settings import ModbusSettings
 
 if TYPE_CHECKING:
@@ -85,6 +85,7 @@ class LiveRegisters:
         self.reads = 0
         self.writes = 0
         self.encodings = 0  # input images encoded (at most one per snapshot, whatever the request rate)
+        self.requests = RequestCounts()  # every request of TCP and RTU, by function and exception code
 
     # --- the data side -----------------------------------------------------------------------------
 

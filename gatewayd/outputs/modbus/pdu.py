@@ -50,6 +50,22 @@ def exception(fc: int, code: int) -> bytes:
     return bytes(((fc | 0x80) & 0xFF, int(code)))
 
 
+class RequestCounts:
+    """Requests answered, by function code and exception code (`handle` counts every one, TCP and RTU
+    alike): ``by_function`` is ``{"3": {"ok": n, "02": n}}``, kept up to date in place, so the output's
+    health counters hold it once and ``gatewayd_modbus_requests_total{function, exception}`` reads it.
+    Exception codes in two hex digits as the spec writes them ("0B"); ``ok`` = a normal response (or
+    an RTU broadcast executed)."""
+
+    def __init__(self) -> None:
+        self.by_function: dict[str, dict[str, int]] = {}
+
+    def count(self, fc: int, reply: bytes) -> None:
+        code = f"{reply[1]:02X}" if len(reply) >= 2 and reply[0] & 0x80 else "ok"
+        by_code = self.by_function.setdefault(str(fc), {})
+        by_code[code] = by_code.get(code, 0) + 1
+
+
 def identity_objects(config: Any, version: str) -> dict[int, bytes]:
     """FC 43 objects 0-6 (basic 0-2, regular 3-6)."""
     chip = config.sensor.chip if config is not None else "unknown"
@@ -89,12 +105,15 @@ def device_identification(pdu: bytes, objects: dict[int, bytes]) -> bytes:
 
 
 async def handle(pdu: bytes, regs: LiveRegisters, session: Session, objects: dict[int, bytes]) -> bytes:
-    """The response PDU to one request PDU (never raises for any input: a bug is exception 04, logged)."""
+    """The response PDU to one request PDU (never raises for any input: a bug is exception 04, logged).
+    Every request is counted in ``regs.requests`` by function and exception code."""
     try:
-        return await _handle(pdu, regs, session, objects)
+        reply = await _handle(pdu, regs, session, objects)
     except Exception:
         log.exception("%s: request %s failed", session.name, pdu[:16].hex())
-        return exception(pdu[0] if pdu else 0, Exc.DEVICE_FAILURE)
+        reply = exception(pdu[0] if pdu else 0, Exc.DEVICE_FAILURE)
+    regs.requests.count(pdu[0] if pdu else 0, reply)
+    return reply
 
 
 async def _handle(pdu: bytes, regs: LiveRegisters, session: Session, objects: dict[int, bytes]) -> bytes:
@@ -146,5 +165,5 @@ async def _handle(pdu: bytes, regs: LiveRegisters, session: Session, objects: di
     return exception(fc, Exc.ILLEGAL_FUNCTION)
 
 
-__all__ = ["MAX_READ", "MAX_RW_WRITE", "MAX_WRITE", "WRITE_FCS", "Exc", "device_identification", "exception",
-           "handle", "identity_objects"]
+__all__ = ["MAX_READ", "MAX_RW_WRITE", "MAX_WRITE", "WRITE_FCS", "Exc", "RequestCounts",
+           "device_identification", "exception", "handle", "identity_objects"]

@@ -36,6 +36,8 @@ class ModbusOutput(Output):
         self.settings = settings
         self.limiter = LogLimiter(log)
         self.registers = LiveRegisters(settings, lambda: self.gateway, self.limiter)
+        # the request counters, live (GatewayStatus.counters["modbus"], /metrics)
+        self._health.counters = {"modbus": {"requests": self.registers.requests.by_function}}
         self.tcp: ModbusTcpServer | None = None
         self.rtu: ModbusRtuServer | None = None
         self._objects: tuple[object, dict[int, bytes]] | None = None

@@ -7,8 +7,9 @@ Only what the web output itself observes lives in prometheus_client objects: the
 age histogram and the page's own counters. Names follow the Prometheus conventions: a ``gatewayd_``
 prefix, base units in the name (``_seconds``, ``_degrees``, ``_celsius``), ``_total`` on counters.
 
-Modbus request and CAN frame counters are exported when the status counters carry them (keys
-``modbus`` and ``can``, shapes in docs/web.md); the outputs do not expose them yet.
+Modbus request and CAN frame counters come from the outputs' own counters (`OutputHealth.counters`,
+collected into the status counters as ``modbus.requests`` and ``can.<output>``): present while
+those outputs run.
 """
 
 from __future__ import annotations
@@ -170,11 +171,11 @@ def _protocol_counters(c: Mapping[str, Any]) -> Iterator[Metric]:
 
 
 def _pairs(requests: Mapping[str, Any]) -> Iterator[tuple[tuple[str, str], Any]]:
-    """``{"3": {"none": 10, "02": 1}}`` -> (("3", "none"), 10), (("3", "02"), 1)."""
+    """``{"3": {"ok": 10, "02": 1}}`` -> (("3", "none"), 10), (("3", "02"), 1)."""
     for fc, by_exc in requests.items():
         if isinstance(by_exc, Mapping):
             for exc, n in by_exc.items():
-                yield (str(fc), str(exc)), n
+                yield (str(fc), "none" if exc == "ok" else str(exc)), n
         else:
             yield (str(fc), "none"), by_exc
 
