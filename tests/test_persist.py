@@ -74,8 +74,9 @@ def test_kill_9_during_calibration_save_always_leaves_a_loadable_file(tmp_path: 
 
 def test_the_same_kills_break_a_plain_write(tmp_path: Path) -> None:
     # control: without the atomic rename the same procedure does catch broken files, so the test
-    # above is able to fail (40 kills are plenty: a 200 kB write is interrupted most of the time)
-    _, failures = kill_during_saves(tmp_path, 40, plain=True, seed=8)
+    # above is able to fail (80 kills: a 200 kB write is interrupted most of the time on an idle box;
+    # on a loaded one many children are killed before they open the file, so 40 gave 4 breaks once)
+    _, failures = kill_during_saves(tmp_path, 80, plain=True, seed=8)
     assert len(failures) >= 5, failures
 
 
@@ -85,3 +86,27 @@ def test_atomic_write_replaces_whole_files(tmp_path: Path) -> None:
     atomic_write_text(target, "a = 2\n", mode=0o600)
     assert target.read_text() == "a = 2\n" and (target.stat().st_mode & 0o777) == 0o600
     assert [p.name for p in tmp_path.iterdir()] == ["parameters.toml"]  # no temp file left on success
+
+
+def test_orphans_of_killed_writes_are_removed_and_nothing_else(tmp_path: Path) -> None:
+    from gatewayd.persist import remove_orphans
+
+    old = time.time() - 60
+    orphan = tmp_path / ".calibration.json.a1b2c3d4.tmp"  # atomic_write_bytes' own naming
+    orphan.write_text("{")
+    os.utime(orphan, (old, old))
+    young = tmp_path / ".parameters.toml.zz9yy8xx.tmp"  # a writer may be at work: left alone
+    young.write_text("")
+    foreign = tmp_path / "backup.tmp"
+    foreign.write_text("x")
+    os.utime(foreign, (old, old))
+    (tmp_path / ".dir.abcdefgh.tmp").mkdir()  # not a regular file
+    assert remove_orphans(tmp_path) == [orphan]
+    assert young.exists() and foreign.exists() and (tmp_path / ".dir.abcdefgh.tmp").is_dir()
+
+
+def test_per_user_state_dir_follows_xdg() -> None:
+    from gatewayd.persist import user_state_dir
+
+    assert user_state_dir({"XDG_STATE_HOME": "/x/state", "HOME": "/h"}) == Path("/x/state/gatewayd")
+    assert user_state_dir({"HOME": "/h"}) == Path("/h/.local/state/gatewayd")
