@@ -6,11 +6,14 @@ IIS2ICLX devices ``ErrorModel.typical("iis2iclx", seed)`` for N seeds (default 1
 Table 2 / §4 term drawn per device from gatewayd/data/sensors/iis2iclx.toml. Each procedure runs through
 the register-level emulator and the real driver (tests/calibration_population.py): the 4-point
 tumble at 25 degC, AN5551's 2-point temperature run at -40 and 105 degC in one pose and in two poses,
-the 2-axis runtime fit over a stepped turn (and with a zero-set at 0 deg). The error of each device is
-measured independently of the estimate: its model's reading at every 5 deg of a full turn at -40, 25
-and 105 degC through the stage's correction, worst |eq. 3 error|. Terms: the tumble and temperature
-rows again with one term removed from every device, to show its share. Prints the table, writes
-benchmarks/results/calibration.json and docs/calibration-error.png (the distributions).
+the 2-axis runtime fit over a stepped turn (and with a zero-set at 0 deg); and the same seeds as
+ISM330DHCX devices (``ErrorModel.typical("ism330dhcx", seed)``) through the 6-position tumble. The error
+of each device is measured independently of the estimate: its model's reading at every 5 deg of a full
+turn at -40, 25 and 105 degC through the stage's correction, worst |eq. 3 error| (ISM330DHCX: the worst
+angle between the corrected reading and the true up over 500 random orientations at 25 degC). Terms:
+the tumble and temperature rows again with one term removed from every device, to show its share.
+Prints the table, writes benchmarks/results/calibration.json and docs/calibration-error.png (the
+distributions).
 """
 
 from __future__ import annotations
@@ -37,8 +40,11 @@ from gatewayd.calibration.runtime2d import (  # noqa: E402
 from gatewayd.emulator.errors import SPECS  # noqa: E402
 from tests import calibration_population as pop  # noqa: E402
 
+ISM = "ism330dhcx"
 BOUNDS = {  # issue 15: at the 95th percentile, or on every device (runtime: the stated bound)
     "tumble, 25 degC": ("p95", 0.02),
+    "ISM330DHCX 6-position tumble, 25 degC": ("p95", 0.02),
+    "runtime 2-axis + calibration_reference at 0 deg, 25 degC": ("worst", 0.05),
     "tumble + 2-pose temp. fit, -40..105 degC": ("p95", 0.05),
 }
 
@@ -91,6 +97,13 @@ def main() -> int:
         put("runtime 2-axis (stepped turn), 25 degC", pop.worst_error_deg(m, st, [25.0]))
         put("runtime 2-axis + zero-set at 0 deg, 25 degC",
             pop.worst_error_deg(m, st, [25.0], zero_at_deg=0.0))
+        pop.reference_at(st, m, seed, 0.0)
+        put("runtime 2-axis + calibration_reference at 0 deg, 25 degC", pop.worst_error_deg(m, st, [25.0]))
+        # the 6-axis part: the 6-position tumble through its driver, worst over random orientations
+        ism = pop.device(seed, chip=ISM)
+        put("ISM330DHCX uncalibrated, 25 degC", pop.worst_tilt_error_3d_deg(ism, None))
+        put("ISM330DHCX 6-position tumble, 25 degC", pop.worst_tilt_error_3d_deg(
+            ism, pop.stage_for(pop.tumble_calibration(ism, "driver", seed), ISM)))
     rows = []
     for name, vals in cols.items():
         s = pop.Stats.of(vals)
@@ -100,7 +113,8 @@ def main() -> int:
         met = None if bound is None else bool(getattr(s, kind) <= bound)
         rows.append({"case": name, "median_deg": s.median, "p95_deg": s.p95, "worst_deg": s.worst,
                      "devices": s.n, "bound_deg": bound, "bound_on": kind, "met": met})
-    print(f"IIS2ICLX, {args.devices} devices drawn from the data file (seeds {seeds.start}.."
+    print(f"IIS2ICLX (and ISM330DHCX rows), {args.devices} devices drawn from the data file (seeds "
+          f"{seeds.start}.."
           f"{seeds.stop - 1}), driver on the register-level emulator; worst |error| over a full turn "
           "(x -40/25/105 degC)")
     print(f"{'procedure / term':<50} {'median':>8} {'95th':>8} {'worst':>8} {'bound':>14}")
@@ -114,7 +128,8 @@ def main() -> int:
     out = ROOT / "benchmarks" / "results" / "calibration.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
-        "chip": pop.CHIP, "devices": args.devices, "seeds": [seeds.start, seeds.stop - 1],
+        "chip": pop.CHIP, "chips": [pop.CHIP, ISM], "devices": args.devices,
+        "seeds": [seeds.start, seeds.stop - 1],
         "rows": rows, "runtime_unobservable_typical_deg": runtime_typical,
         "runtime_unobservable_bound_deg": runtime_bound, "one_pose_worse_devices": worse,
         "wall_s": time.perf_counter() - t_start}, indent=2) + "\n")

@@ -35,6 +35,7 @@ from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.scenarios import FixedPose, PoseTrajectory
 from gatewayd.geometry import plane_matrix
 from gatewayd.sensors.base import SampleBatch
+from gatewayd.sensors.datasheet import accel_axes
 from tests.calibration_rig import concat, rig, tumble
 
 CHIP = "iis2iclx"
@@ -49,13 +50,26 @@ POINT_DWELL_S = 4.0
 POSE_ROT = {"0": (0.0, 90.0), "90": (90.0, 0.0)}  # FixedPose(pitch, roll): Y up / X up
 
 
-def device(seed: int, **overrides: object) -> ErrorModel:
-    return ErrorModel.typical(CHIP, seed, **overrides)
+def device(seed: int, chip: str = CHIP, **overrides: object) -> ErrorModel:
+    return ErrorModel.typical(chip, seed, **overrides)
 
 
-def stage_for(accel: AccelCalibration) -> CalibrationStage:
-    rec = CalibrationRecord(SensorIdentity(CHIP, "emulator", 0x6A), "test", "GOOD", accel=accel)
+def stage_for(accel: AccelCalibration, chip: str = CHIP) -> CalibrationStage:
+    rec = CalibrationRecord(SensorIdentity(chip, "emulator", 0x6A), "test", "GOOD", accel=accel)
     return CalibrationStage(settings_from_record(rec))
+
+
+def worst_tilt_error_3d_deg(model: ErrorModel, stage: CalibrationStage | None, n: int = 500,
+                            temperature_c: float = 25.0) -> float:
+    """3-axis: worst angle between the corrected reading and the true up (the pose) over ``n`` random
+    orientations (a fixed draw, the same for every device), at ``temperature_c``."""
+    u = np.random.default_rng(0x3D).normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    a = model.accel.apply(u, np.full(n, temperature_c))
+    b = SampleBatch(t=np.arange(n) / ODR_HZ, accel_g=a, temperature_c=float(temperature_c), accel_axes=3)
+    out = stage.update(b).accel_g if stage is not None else a
+    cos = np.sum(out * u, axis=1) / np.linalg.norm(out, axis=1)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max())
 
 
 def worst_error_deg(model: ErrorModel, stage: CalibrationStage | None, temps: Sequence[float] = TEMPS_C,
@@ -83,18 +97,20 @@ def worst_error_deg(model: ErrorModel, stage: CalibrationStage | None, temps: Se
 # --- the procedures ------------------------------------------------------------------------------
 
 def tumble_calibration(model: ErrorModel, path: str, seed: int) -> AccelCalibration:
-    """4-point tumble at 25 degC: bias and matrix."""
+    """Multi-position tumble at 25 degC (4 positions on the IIS2ICLX, 6 on the ISM330DHCX): bias and
+    matrix."""
     n = round(TUMBLE_DWELL_S * ODR_HZ)
-    noise = accel_noise_sigma_g(CHIP, BANDWIDTH_HZ) / math.sqrt(n)
+    axes = accel_axes(model.chip)
+    noise = accel_noise_sigma_g(model.chip, BANDWIDTH_HZ) / math.sqrt(n)
     if path == "driver":
         tb, r = tumble(model, dwell_s=TUMBLE_DWELL_S, seed=seed)
         r.close()
     else:
         rng = np.random.default_rng([seed, 0x7B])
-        tb = Tumble(2, noise_g=noise)
-        for name, u in positions(2).items():
+        tb = Tumble(axes, noise_g=noise)
+        for name, u in positions(axes).items():
             mean = model.accel.apply(np.array([u]), np.array([25.0]))[0]
-            mean[:2] += rng.normal(0.0, noise, 2)
+            mean[:axes] += rng.normal(0.0, noise, axes)
             tb.record(name, mean, samples=n, temperature_c=25.0)
     fit, _ = tb.fit()
     return AccelCalibration(bias_g=tuple(fit.bias_g), matrix=tuple(map(tuple, fit.matrix)))
@@ -157,6 +173,17 @@ def runtime_calibration(model: ErrorModel, seed: int, frame: str = "triangular")
     r.close()
     stage.stop_runtime()
     return stage
+
+
+def reference_at(stage: CalibrationStage, model: ErrorModel, seed: int, angle_deg: float = 0.0) -> float:
+    """`CalibrationStage.reference` after 2 s still at the plane angle ``angle_deg``, through the driver;
+    the frame rotation it applied."""
+    r = rig(PoseTrajectory.from_keyframes([0.0, 1.0], plane_matrix(np.array([angle_deg, angle_deg]))), model,
+            seed=seed + 1)
+    for b in r.read(2.0):
+        stage.update(b)
+    r.close()
+    return float(stage.reference(angle_deg)["rotation_deg"])
 
 
 @dataclass(frozen=True, slots=True)

@@ -114,3 +114,23 @@ def test_budget_states_the_same_runtime_number() -> None:
     assert rt["unobservable_bound_deg"] == pytest.approx(unobservable_rotation_bound_deg(
         cross_axis_max(pop.CHIP)), rel=1e-4)
     assert b.row("cross_axis").tilt_deg == pytest.approx(typical, rel=0.01)  # the row runtime keeps
+
+
+def test_ism330dhcx_6_position_tumble_over_drawn_devices() -> None:
+    # the 6-axis part: 6 positions fit offset, sensitivity and the full cross-axis matrix; what stays
+    # is nonlinearity (0.1 % FS class) and the means' noise. Worst over 500 random orientations per
+    # device, 200 devices on the model's own means, 3 through the driver (which must agree).
+    chip = "ism330dhcx"
+    errs, unc = [], []
+    for seed in SEEDS:
+        m = pop.device(seed, chip=chip)
+        fit = pop.tumble_calibration(m, "direct", seed)
+        errs.append(pop.worst_tilt_error_3d_deg(m, pop.stage_for(fit, chip)))
+        unc.append(pop.worst_tilt_error_3d_deg(m, None))
+    s = pop.Stats.of(errs)
+    assert s.p95 <= 0.02, s
+    assert pop.Stats.of(unc).median > 0.5  # the devices carry their errors: the tumble is needed
+    for seed in (2000, 2001, 2002):
+        m = pop.device(seed, chip=chip)
+        drv = pop.worst_tilt_error_3d_deg(m, pop.stage_for(pop.tumble_calibration(m, "driver", seed), chip))
+        assert drv == pytest.approx(errs[seed - SEEDS.start], abs=0.005)
