@@ -114,11 +114,9 @@ def run_vqf_up(tr: Trial) -> np.ndarray:
 
 
 def code_key() -> str:
-    """Hash of the filter's source: a cached RMSE is reused only for the same code."""
-    h = hashlib.sha1()
-    for p in ("gatewayd/estimators/dynamic.py", "gatewayd/estimators/dynamic_settings.py"):
-        h.update((ROOT / p).read_bytes())
-    return h.hexdigest()[:12]
+    """Hash of the filter's source: a cached RMSE is reused only for the same code (the settings are in
+    the key in full, so a changed default in dynamic_settings.py does not invalidate anything)."""
+    return hashlib.sha1((ROOT / "gatewayd/estimators/dynamic.py").read_bytes()).hexdigest()[:12]
 
 
 def settings_key(s: DynamicTiltSettings) -> str:

@@ -47,13 +47,18 @@ def run_trial(prefix: str, batch: int = 128):
     return tr, f, err, flags
 
 
-# Bounds: measured value (docs/fusion.md) plus ~20 %; VQF 6D on the same trial for scale. They catch a
-# regression to instantaneous-accelerometer behaviour (fast translation: 10-30 deg for such filters) or
-# a lost bias estimate (VQF without bias estimation: ~+0.3-0.6 deg on these trials).
+# Bounds: the defaults' RMSE (docs/fusion.md; the defaults were chosen by leave-one-group-out
+# cross-validation, benchmarks/fusion_cv.py, and these trials' cross-validated RMSE is the same) plus
+# ~20 %, with VQF 6D on the same trial for scale. They catch a regression to instantaneous-accelerometer
+# behaviour (fast translation: 10-30 deg for such filters), a lost bias estimate (VQF without bias
+# estimation: ~+0.3-0.6 deg), a lost gyro-delay compensation (fast rotation 09: 0.87 without it) and a
+# blend stuck on the fast low-pass (attached magnet 32: 0.7-1.1 deg).
 @pytest.mark.parametrize(("prefix", "bound", "why"), [
-    ("15_", 0.60, "fast translation, 5.5 g sustained: measured 0.50, VQF 0.47"),
-    ("24_", 0.75, "tapping shocks up to 16 g: measured 0.62, VQF 0.61"),
-    ("08_", 1.65, "fast rotation with breaks, 1360 dps: measured 1.41, VQF 1.76"),
+    ("15_", 0.52, "fast translation, 5.5 g sustained: measured 0.43, VQF 0.47"),
+    ("24_", 0.56, "tapping shocks up to 16 g: measured 0.46, VQF 0.61"),
+    ("08_", 1.40, "fast rotation with breaks, 1360 dps: measured 1.16, VQF 1.76"),
+    ("09_", 0.56, "fast rotation with breaks, 1218 dps: measured 0.46, VQF 0.87"),
+    ("32_", 0.66, "attached magnet (hand-held translation + rotation): measured 0.55, VQF 0.56"),
 ])
 def test_broad_trial_rmse(prefix: str, bound: float, why: str) -> None:
     tr, f, err, flags = run_trial(prefix)

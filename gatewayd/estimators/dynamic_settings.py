@@ -36,7 +36,7 @@ class DynamicTiltSettings:
         6.0, unit="1", min=0.5, max=20.0,
         doc="Exponent of the blend around the crossover (larger = closer to a hard switch).")
     blend_gyro_error: float = setting(
-        0.002, unit="1", min=0.0, max=0.5,
+        0.0015, unit="1", min=0.0, max=0.5,
         doc="Relative gyro error (scale + cross-axis) behind the physical fast/slow blend: each low-pass "
             "gets the variance (e w tau)^2 + (v / (g tau))^2 (frame lag from gyro errors at rate w, leaked "
             "velocity change at horizontal speed v) and they are blended by inverse variance. "
