@@ -37,14 +37,16 @@ class DynamicTiltSettings:
         doc="Exponent of the blend around the crossover (larger = closer to a hard switch).")
     blend_gyro_error: float = setting(
         0.0015, unit="1", min=0.0, max=0.5,
-        doc="Relative gyro error (scale + cross-axis) behind the physical fast/slow blend: each low-pass "
-            "gets the variance (e w tau)^2 + (v / (g tau))^2 (frame lag from gyro errors at rate w, leaked "
-            "velocity change at horizontal speed v) and they are blended by inverse variance. "
-            "0 = the older rate / (|a| - 1 g) crossover (blend_ratio, blend_sharpness).")
+        doc="Relative gyro error (scale + cross-axis) behind the physical fast/slow blend: a low-pass of "
+            "time tau errs by e w tau (frame drift from gyro errors at rate w) and by v / (g tau) (leaked "
+            "velocity change at horizontal speed v); the blend sits at the tau minimising both. Chosen by "
+            "cross-validation on BROAD (docs/fusion.md). 0 = the older rate / (|a| - 1 g) crossover "
+            "(blend_ratio, blend_sharpness).")
     blend_drift_measured: bool = setting(
         True,
-        doc="Add the frame drift rate measured from the fast/slow low-pass difference to the blend's "
-            "gyro-error model (adapts to the actual gyro instead of blend_gyro_error alone).")
+        doc="Add the frame drift rate measured from the fast/slow low-pass difference (the slow one lags "
+            "a drifting frame by its tau, the fast one by its own) to the blend's gyro-error model, so the "
+            "blend adapts to the actual gyro instead of blend_gyro_error alone.")
     blend_tau_s: float = setting(
         5.0, unit="s", min=0.1, max=120.0,
         doc="Averaging time of the rotation-rate and |a| - 1 g powers that drive the blend.")
@@ -108,7 +110,8 @@ class DynamicTiltSettings:
         0.002, unit="s", min=0.0, max=0.05,
         doc="How much the gyro's rate lags the sample timestamps (digital filter group delay relative to "
             "the accelerometer and the timestamps); compensated by extrapolating the rate over it. An "
-            "uncompensated lag d leaves an attitude error of rate x d (1.75 deg at 1000 dps and 1.75 ms).")
+            "uncompensated lag d leaves an attitude error of rate x d (2 deg at 1000 dps and 2 ms). The "
+            "default 2 ms is BROAD's (cross-validated, docs/fusion.md), not an ISM330DHCX figure.")
     gyro_bias_walk_dps: float = setting(
         0.003, unit="dps/sqrt(s)", min=0.0, max=10.0,
         doc="Gyro bias random walk (temperature drift); how fast the bias estimate may move in motion.")
