@@ -235,7 +235,7 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
 
     def _publish_urgent(self, result: TiltResult) -> None:
         self.last_result = result
-        snapshot = Snapshot(result, self.push_status())
+        snapshot = Snapshot(result, self.push_status(), time.monotonic())
         for r in self.runners:
             r.offer(snapshot)
 
