@@ -91,7 +91,7 @@ def test_settling_samples_dropped_by_count_and_marker() -> None:
     assert np.all(np.abs(first.accel_g[:, 0]) < 0.25)  # no 0x7FFD marker (=2 g) got through
     # the first kept sample is grid sample 22 after the start
     k0 = math.floor((chip.timestamp_reset_at - chip._t0) * chip._xl.f) + 1
-    t_true = chip.sample_instant(k0 + 22) - chip.timestamp_reset_at
+    t_true = chip.sample_instant(k0 + 22)  # sample times are on the driver clock (the emulator's time)
     assert first.t[0] == pytest.approx(t_true, abs=2 * 25e-6)  # two timestamp ticks
     # residual of the first-order step from 0 after 23 samples: 0.2 g * exp(-2 pi 23/20) = 0.15 mg
     assert first.accel_g[0, 0] == pytest.approx(0.2, abs=0.2 * np.exp(-2 * np.pi * 23 / 20) + LSB)
@@ -119,7 +119,7 @@ def test_timestamps_use_the_freq_fine_trim() -> None:
     t = np.concatenate([b.t for b in batches])
     # actual ODR 52 * (1 - 0.03) = 50.44 Hz; times within 2 ticks of the chip's own grid
     assert np.allclose(np.diff(t), 1 / 50.44, atol=2 * 25.78e-6)
-    k = (t + chip.timestamp_reset_at - chip._t0) * chip._xl.f
+    k = (t - chip._t0) * chip._xl.f  # t is on the emulator's clock
     assert np.all(np.abs(k - np.rint(k)) * (1 / 50.44) < 2 * 25.78e-6)
 
 

@@ -114,7 +114,7 @@ def test_freq_fine_extremes_time_every_sample_on_the_chip_grid(chip: str, byte: 
     odr = 104.0 * (1 + 0.0015 * freq_fine)
     assert np.allclose(np.diff(t), 1 / odr, atol=2 * info.timestamp_tick_s)
     # every time on the chip's own sample grid (truth from the model), within 2 timestamp ticks
-    k = (t + model.timestamp_reset_at - model._t0) * model._xl.f
+    k = (t - model._t0) * model._xl.f  # t is on the emulator's clock
     assert np.all(np.abs(k - np.rint(k)) / model._xl.f < 2 * info.timestamp_tick_s)
     # the span of 3 s of samples in sensor time, against wall time on the chip's grid: 1 tick
     assert (t[-1] - t[0]) == pytest.approx((len(t) - 1) / odr, abs=2 * info.timestamp_tick_s)

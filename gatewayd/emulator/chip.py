@@ -191,7 +191,7 @@ class Lsm6dsxChip:
         self._defaults[R.REG["INTERNAL_FREQ_FINE"]] = freq_fine & 0xFF
         self._trim = 1.0 + R.ODR_TRIM_PER_LSB * freq_fine
         self.tick_s = R.timestamp_tick_s(freq_fine)
-        self._t0 = clock.now()
+        self._t0 = self._read_now = clock.now()
         # what tests inspect
         self.writes: list[tuple[int, int]] = []  # user-bank writes (address, value), in order
         self.reserved_writes: list[tuple[int, int]] = []
@@ -271,7 +271,7 @@ class Lsm6dsxChip:
     # ------------------------------------------------------------------ bus side
     def read(self, register: int, length: int) -> bytes:
         """One read transfer: register address then ``length`` bytes (IF_INC auto-increment)."""
-        now = self.clock.now()
+        now = self._read_now = self.clock.now()  # one instant per transfer: TIMESTAMP0..3 read together
         self._begin(now)
         if self._regs[0x01] & 0xC0:
             return self._read_page(register, length)
@@ -336,7 +336,7 @@ class Lsm6dsxChip:
         if addr == 0x3B:
             return self._read_fifo_status2()
         if 0x40 <= addr <= 0x43:
-            return (self._ts_value(self.clock.now()) >> (8 * (addr - 0x40))) & 0xFF
+            return (self._ts_value(self._read_now) >> (8 * (addr - 0x40))) & 0xFF
         if 0x78 <= addr <= 0x7E:
             if self._fifo_count == 0:
                 return 0x00

@@ -58,7 +58,9 @@ class SampleBatch:
     code downstream never mistakes a missing axis for 0 g. ``gyro_dps`` is (N, 3) or None.
     """
 
-    t: np.ndarray  # (N,) seconds of sensor time (FIFO timestamps, unwrapped), monotonic
+    # (N,) seconds of sensor time: the FIFO timestamps (unwrapped) from the driver clock's time at the
+    # counter's reset, so on that clock's scale (emulator time; time.monotonic() on hardware); monotonic
+    t: np.ndarray
     accel_g: np.ndarray  # (N, 3)
     gyro_dps: np.ndarray | None = None  # (N, 3)
     temperature_c: float = math.nan  # latest temperature reading in or before this batch

@@ -10,7 +10,9 @@ Timing: the FIFO carries a timestamp word every `TS_DECIMATION_CODE` batch event
 time slot of the tick it dates (same TAG_CNT). Samples are equally spaced in chip time, so each
 sample's time is the latest timestamp word before it plus whole sample periods (the period measured
 from consecutive timestamp words, starting from the nominal ODR), in the trimmed tick of
-INTERNAL_FREQ_FINE, unwrapped across the 32-bit wrap. A timestamp jump bigger than the samples in
+INTERNAL_FREQ_FINE, unwrapped across the 32-bit wrap, from the clock time at which the counter read 0
+(`Lsm6dsxDriver._time_origin`): sample times are on the driver's clock (the emulator's time,
+time.monotonic() on hardware). A timestamp jump bigger than the samples in
 between gives `dropped` and TIMESTAMP_GAP (with FIFO_OVERRUN when the chip reported an overrun).
 Settling discards go to `discarded`, never to `dropped` (they are no loss).
 """
@@ -50,6 +52,7 @@ SW_RESET_POLL_S = 0.001  # poll step for SW_RESET and BOOT
 BLOCK_READ_WORDS = 4  # 28 bytes per read_i2c_block_data (SMBus limit 32)
 RDWR_MAX_BYTES = 8190 // R.FIFO_WORD_BYTES * R.FIFO_WORD_BYTES  # Linux I2C_RDWR message limit
 TEMP_RANGE_C = (-40.0, 105.0)
+TIME_SYNC_READS = 3  # timestamp read-backs at open; the one with the tightest clock bracket dates the origin
 STUCK_RUN_SAMPLES = 32  # identical raw words in a row; 32 is ~impossible with >= 1 LSB RMS noise
 _NOT_FOUND_ERRNOS = {errno.EREMOTEIO, errno.ENXIO, errno.EIO, errno.ENODEV}
 _TWO32 = 1 << 32
@@ -125,6 +128,7 @@ class Lsm6dsxDriver(SensorDriver):
             gyro_sensitivity_dps_per_lsb=self._gyro_sens, lpf2_divisor=div)
         self.freq_fine = 0
         self.tick_s = R.TIMESTAMP_TICK_S
+        self.time_origin_s = 0.0  # clock time of timestamp 0 (set at open): sample t = origin + counter
         self._reset_stream()
 
     # ------------------------------------------------------------------ configuration bytes
@@ -280,11 +284,31 @@ class Lsm6dsxDriver(SensorDriver):
         # the reset (a counter that runs backwards would read as a 32-bit wrap).
         self._write(R.REG["TIMESTAMP2"], R.TIMESTAMP_RESET_VALUE)
         self._write_block(odr_regs[0], [written[r] for r in odr_regs])
+        self.time_origin_s = self._time_origin()
         self._expected = {ctrl9: self._ctrl9, **written}
         self.verify_configuration()
         self.info = dataclasses.replace(self.info, timestamp_tick_s=self.tick_s)
         self._reset_stream()
         return self.info
+
+    def _time_origin(self) -> float:
+        """Clock time at which the timestamp counter read 0, so sample times are on the clock's scale.
+
+        As K st_lsm6dsx_reset_hw_ts (``ts_ref = iio_get_time_ns()`` right after the reset, sample time
+        = ts_ref + counter x gain): without it a result's time counts from the reset, which lies the
+        whole open (power-up, SW_RESET, BOOT, bus set-up) after the emulator's time 0 and at an unknown
+        time on hardware, so a sample's age could not be told. The counter is read back
+        TIME_SYNC_READS times, each read bracketed by the clock; the tightest bracket wins (a host
+        preempted during one read does not move the origin), +0.5 tick for the counter's floor.
+        """
+        best = (math.inf, 0.0)
+        for _ in range(TIME_SYNC_READS):
+            before = self.clock.now()
+            raw = self._read_block(R.REG["TIMESTAMP0"], 4)
+            after = self.clock.now()
+            ticks = int.from_bytes(raw, "little") + 0.5
+            best = min(best, (after - before, 0.5 * (before + after) - ticks * self.tick_s))
+        return best[1]
 
     def _reset_and_boot(self) -> None:
         """SW_RESET (poll until it clears), then BOOT: reload the trimming parameters, wait, poll.
@@ -548,9 +572,9 @@ class Lsm6dsxDriver(SensorDriver):
             accel[:, 2] = np.nan
         gyro = gy_k.astype(float) * self._gyro_sens if gy_k is not None else None
         return SampleBatch(
-            t=T[keep] * self.tick_s, accel_g=accel, gyro_dps=gyro, temperature_c=self._temperature,
-            flags=flags, accel_axes=self.ACCEL_AXES, dropped=dropped_gap + incomplete,
-            discarded=n_settle, extra=extra)
+            t=self.time_origin_s + T[keep] * self.tick_s, accel_g=accel, gyro_dps=gyro,
+            temperature_c=self._temperature, flags=flags, accel_axes=self.ACCEL_AXES,
+            dropped=dropped_gap + incomplete, discarded=n_settle, extra=extra)
 
     def _stuck(self, xl: np.ndarray) -> bool:
         """Identical raw accel words for STUCK_RUN_SAMPLES samples in a row (across batches)."""
