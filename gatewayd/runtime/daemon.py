@@ -50,6 +50,7 @@ from gatewayd.runtime.sensor import (
     VERIFY_INTERVAL_S,
     BusOpener,
     DriverMaker,
+    batch_size,
     empty_timeout,
     open_blocking,
     step,
@@ -221,7 +222,7 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
         for name, output, rate in specs:
             output.bind(self.commands, last)
             runner = OutputRunner(name, output, rate)
-            runner.configure(self.config.sensor.odr_hz, self.config.sensor.fifo_watermark)
+            runner.configure(self.config.sensor.odr_hz, batch_size(self.config.sensor))
             runner.run()
             self.runners.append(runner)
 
@@ -347,7 +348,7 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
         else:
             self.pipeline = Pipeline(self.config, info, profiles=self.profiles)
         for r in self.runners:
-            r.configure(info.odr_hz, settings.fifo_watermark)
+            r.configure(info.odr_hz, batch_size(settings))  # the batch taken (0 = derived)
         log.info("sensor open: %s at 0x%02X on %s, %g Hz, +-%g g", info.chip, info.address, info.bus,
                  info.odr_hz, info.accel_full_scale_g)
 
