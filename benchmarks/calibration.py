@@ -19,6 +19,7 @@ distributions).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -44,7 +45,8 @@ ISM = "ism330dhcx"
 BOUNDS = {  # issue 15: at the 95th percentile, or on every device (runtime: the stated bound)
     "tumble, 25 degC": ("p95", 0.02),
     "ISM330DHCX 6-position tumble, 25 degC": ("p95", 0.02),
-    "runtime 2-axis + calibration_reference at 0 deg, 25 degC": ("worst", 0.05),
+    "runtime 2-axis + calibration_reference 0 deg, 25 degC": ("worst", 0.05),
+    "runtime, turns -40/25/105 degC, zero-set, learnt drift": ("p95", 0.05),
     "tumble + 2-pose temp. fit, -40..105 degC": ("p95", 0.05),
 }
 
@@ -98,7 +100,18 @@ def main() -> int:
         put("runtime 2-axis + zero-set at 0 deg, 25 degC",
             pop.worst_error_deg(m, st, [25.0], zero_at_deg=0.0))
         pop.reference_at(st, m, seed, 0.0)
-        put("runtime 2-axis + calibration_reference at 0 deg, 25 degC", pop.worst_error_deg(m, st, [25.0]))
+        put("runtime 2-axis + calibration_reference 0 deg, 25 degC", pop.worst_error_deg(m, st, [25.0]))
+        # runtime with learnt drift: a turn at each of -40, 25, 105 degC in the stage's stream
+        stt = pop.runtime_calibration(m, seed, temps=pop.TEMPS_C)
+        assert stt.record is not None
+        learnt = pop.worst_error_deg(m, stt, zero_at_deg=0.0)
+        dropped = pop.worst_error_deg(m, pop.stage_for(dataclasses.replace(
+            stt.record.accel, bias_tempco_g_per_c=(0.0,) * 3, sensitivity_tempco_per_c=(0.0,) * 3)),
+            zero_at_deg=0.0)
+        put("runtime, turns -40/25/105 degC, zero-set, drift dropped", dropped)
+        put("runtime, turns -40/25/105 degC, zero-set, learnt drift", learnt)
+        if learnt > dropped + 2e-4:
+            worse.append(seed)
         # the 6-axis part: the 6-position tumble through its driver, worst over random orientations
         ism = pop.device(seed, chip=ISM)
         put("ISM330DHCX uncalibrated, 25 degC", pop.worst_tilt_error_3d_deg(ism, None))
@@ -117,14 +130,15 @@ def main() -> int:
           f"{seeds.start}.."
           f"{seeds.stop - 1}), driver on the register-level emulator; worst |error| over a full turn "
           "(x -40/25/105 degC)")
-    print(f"{'procedure / term':<50} {'median':>8} {'95th':>8} {'worst':>8} {'bound':>14}")
+    print(f"{'procedure / term':<56} {'median':>8} {'95th':>8} {'worst':>8} {'bound':>14}")
     for r in rows:
         b = "" if r["bound_deg"] is None else f"{r['bound_on']} <= {r['bound_deg']:.3f}" + (
             "" if r["met"] else " FAIL")
-        print(f"{r['case']:<50} {r['median_deg']:>8.4f} {r['p95_deg']:>8.4f} {r['worst_deg']:>8.4f} {b:>14}")
+        print(f"{r['case']:<56} {r['median_deg']:>8.4f} {r['p95_deg']:>8.4f} {r['worst_deg']:>8.4f} {b:>14}")
     print(f"runtime 2-axis: frame rotation not observable, {runtime_typical:.3f} deg at 1 sigma of the "
           f"cross-axis, stated bound {runtime_bound:.3f} deg (atan(max) + allowance); temperature "
-          f"compensation worse than uncompensated on {len(worse)} of {args.devices} devices")
+          f"compensation (temperature fit or learnt runtime drift) worse than uncompensated on {len(worse)} "
+          f"of {args.devices} devices")
     out = ROOT / "benchmarks" / "results" / "calibration.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gatewayd.calibration.params import mat33, vec3
+from gatewayd.calibration.runtime2d import FitResult, Runtime2D, cross_axis_max
 from gatewayd.calibration.settings import CalibrationConfig, RuntimeCalibrationSettings
 from gatewayd.calibration.stage import CalibrationStage, settings_from_record
 from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, SensorIdentity
@@ -151,12 +153,14 @@ def with_tempcos(base: AccelCalibration, fit: TemperatureFit) -> AccelCalibratio
 STEP_DEG, MOVE_S, DWELL_S = 15.0, 0.5, 1.5
 
 
-def runtime_calibration(model: ErrorModel, seed: int, frame: str = "triangular") -> CalibrationStage:
+def runtime_calibration(model: ErrorModel, seed: int, frame: str = "triangular",
+                        temps: Sequence[float] = (25.0,)) -> CalibrationStage:
     """The stage's 2-axis runtime fit over a stepped turn (24 stops of 15 deg, 1.5 s still each: a boom
-    or tracker moving in steps), through the driver; the stage holds the applied result."""
+    or tracker moving in steps) at each of ``temps`` in turn (more than one: the stage learns the drift
+    against temperature), through the driver; the stage holds the applied result."""
     r0 = rig(FixedPose(), model)
     cfg = CalibrationConfig(runtime=RuntimeCalibrationSettings(frame=frame, min_collection_s=1e4,
-                                                               learn_temperature=False))
+                                                               learn_temperature=len(temps) > 1))
     stage = CalibrationStage(info=r0.info, config=cfg)
     r0.close()
     stage.start_runtime()
@@ -166,13 +170,42 @@ def runtime_calibration(model: ErrorModel, seed: int, frame: str = "triangular")
         t0 = i * (MOVE_S + DWELL_S)
         times += [t0 + MOVE_S, t0 + MOVE_S + DWELL_S]
         rots += [ang, ang]
-    scn = PoseTrajectory.from_keyframes(times, plane_matrix(np.asarray(rots)))
-    r = rig(scn, model, seed=seed)
-    for b in r.read(times[-1] + 0.5):
-        stage.update(b)
-    r.close()
+    for k, temp in enumerate(temps):
+        scn = PoseTrajectory.from_keyframes(times, plane_matrix(np.asarray(rots))).with_temperature(temp)
+        r = rig(scn, model, seed=seed + 7919 * k, temperature_batch_hz=12.5)
+        for b in r.read(times[-1] + 0.5):
+            stage.update(b)
+        r.close()
     stage.stop_runtime()
     return stage
+
+
+def runtime_fit_direct(model: ErrorModel, seed: int, turns: Sequence[tuple[float, Sequence[float]]],
+                       windows: int = 3) -> FitResult:
+    """`Runtime2D` (as the stage builds it, learning temperature) fed the device model's own window
+    means: ``turns`` = (temperature, stop angles) per turn, ``windows`` still 0.5 s windows per stop."""
+    rng = np.random.default_rng([seed, 0x7D])
+    n = round(0.5 * ODR_HZ)
+    noise = accel_noise_sigma_g(CHIP, BANDWIDTH_HZ) / math.sqrt(n)
+    rt = Runtime2D(noise_g=noise, cross_axis_max=cross_axis_max(CHIP), learn_temperature=True)
+    for temp, stops in turns:
+        th = np.radians(np.asarray(stops, float))
+        f = np.stack([np.sin(th), np.cos(th), np.zeros_like(th)], axis=1)
+        a = model.accel.apply(f, np.full(th.size, temp))
+        for j in range(th.size):
+            for _ in range(windows):
+                rt.add(a[j, :2] + rng.normal(0.0, noise, 2), temp)
+    return rt.fit()
+
+
+def accel_of(fit: FitResult, tempcos: bool = True) -> AccelCalibration:
+    """The record's accel part of a runtime fit, with or without its learnt temperature terms."""
+    zero = (0.0, 0.0, 0.0)
+    return AccelCalibration(
+        bias_g=vec3(fit.bias_g), matrix=mat33(fit.matrix),
+        reference_temp_c=fit.temperature_c if math.isfinite(fit.temperature_c) else 25.0,
+        bias_tempco_g_per_c=vec3(fit.bias_tempco_g_per_c) if tempcos else zero,
+        sensitivity_tempco_per_c=vec3(fit.sensitivity_tempco_per_c) if tempcos else zero)
 
 
 def reference_at(stage: CalibrationStage, model: ErrorModel, seed: int, angle_deg: float = 0.0) -> float:

@@ -134,3 +134,56 @@ def test_ism330dhcx_6_position_tumble_over_drawn_devices() -> None:
         m = pop.device(seed, chip=chip)
         drv = pop.worst_tilt_error_3d_deg(m, pop.stage_for(pop.tumble_calibration(m, "driver", seed), chip))
         assert drv == pytest.approx(errs[seed - SEEDS.start], abs=0.005)
+
+
+FULL_TURN = np.arange(0.0, 360.0, 15.0)
+HALF_TURN = np.arange(0.0, 181.0, 15.0)  # x >= 0 only: its sensitivity drift cannot be seen
+
+
+@pytest.mark.parametrize("turn", ["full", "half"])
+def test_runtime_learnt_tempcos_make_no_device_worse(turn: str) -> None:
+    """Runtime turns at -40, 25 and 105 degC on 100 drawn devices (sensitivity tempco 0.01 %/degC 1 sigma):
+    the learnt drift never makes the error over turn x temperature worse than the same fit without
+    it (2e-4 deg: the window means' noise through the fit). A full turn at each temperature learns
+    offset and sensitivity drift (and with a zero-set at a known angle meets 0.05 deg at the 95th
+    percentile over -40..105 degC); half turns see x at one sign only, so its sensitivity drift is left
+    out and said so, and where that leaves the points off one ellipse the result is refused."""
+    stops = FULL_TURN if turn == "full" else HALF_TURN
+    comp, unc, zeroed, refused = [], [], [], 0
+    for seed in range(6000, 6100):
+        m = pop.device(seed)
+        fit = pop.runtime_fit_direct(m, seed, [(t, stops) for t in (-40.0, 25.0, 105.0)])
+        if turn == "half":  # x drift left out and said so, or no bin's half turn was enough to fit
+            assert fit.sensitivity_tempco_per_c[0] == 0.0
+            assert ("x sensitivity drift not learnt" in fit.reason or "turn of their own" in fit.reason
+                    or not any(fit.bias_tempco_g_per_c)), fit.reason
+        if not fit.usable:
+            assert fit.quality == "POOR" and "not lie on one ellipse" in fit.reason, fit.reason
+            refused += 1
+            continue
+        with_tc, without = pop.stage_for(pop.accel_of(fit)), pop.stage_for(pop.accel_of(fit, tempcos=False))
+        for zero in (None, 0.0):
+            c = pop.worst_error_deg(m, with_tc, zero_at_deg=zero)
+            u = pop.worst_error_deg(m, without, zero_at_deg=zero)
+            assert c <= u + 2e-4, (seed, zero, c, u)
+        comp.append(pop.worst_error_deg(m, with_tc))
+        unc.append(pop.worst_error_deg(m, without))
+        zeroed.append(pop.worst_error_deg(m, with_tc, zero_at_deg=0.0))
+    if turn == "full":
+        assert refused == 0 and len(comp) == 100
+        assert pop.Stats.of(zeroed).p95 <= 0.05, pop.Stats.of(zeroed)
+        assert pop.Stats.of(unc).median - pop.Stats.of(comp).median > 0.1  # the drift is learnt
+    else:
+        assert refused > 0  # a device with x sensitivity drift is refused, not half-compensated
+
+
+def test_runtime_learnt_tempcos_through_the_driver_agree() -> None:
+    # the stage on the real driver (3 turns at -40/25/105 degC in its stream) against the direct fit
+    for seed in (6000, 6001):
+        m = pop.device(seed)
+        st = pop.runtime_calibration(m, seed, temps=(-40.0, 25.0, 105.0))
+        assert st.record is not None and any(st.record.accel.sensitivity_tempco_per_c)
+        fit = pop.runtime_fit_direct(m, seed, [(t, FULL_TURN) for t in (-40.0, 25.0, 105.0)])
+        direct = pop.stage_for(pop.accel_of(fit))
+        assert pop.worst_error_deg(m, st, zero_at_deg=0.0) == pytest.approx(
+            pop.worst_error_deg(m, direct, zero_at_deg=0.0), abs=0.005)

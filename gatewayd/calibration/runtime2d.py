@@ -192,11 +192,12 @@ class Runtime2D:
 
     def fit(self) -> FitResult:
         data = self._arrays()
-        self.last = res = self._fit(data)
-        if res.usable and self.learn_temperature:
-            self.last = res = self._with_temperature(data, res)
+        res = self._fit(data)
+        if self.learn_temperature:
+            res = self._with_temperature(data, res) or res
         if res.usable and math.isfinite(self.cross_axis_max):
-            self.last = res = self._state_unobservable(res)
+            res = self._state_unobservable(res)
+        self.last = res
         return res
 
     def _state_unobservable(self, res: FitResult) -> FitResult:
@@ -265,48 +266,80 @@ class Runtime2D:
             return "OK", f"residual {resid_mg:.3f} mg: {good_resid:.3f} mg for GOOD"
         return "OK", f"{cov:.0f} deg seen: 300 deg for GOOD"
 
-    def _with_temperature(self, data: np.ndarray, base: FitResult) -> FitResult:
-        """Per temperature bin fits, then a linear fit of offset and scale against temperature."""
+    def _with_temperature(self, data: np.ndarray, base: FitResult) -> FitResult | None:
+        """Fit what the points show against temperature (issue 15: no compensation may make a device
+        worse), or None when there is nothing to learn (one temperature bin, or too narrow a span).
+
+        Per temperature bin with a usable turn of its own (>= 180 deg): its ellipse gives that bin's
+        offset and scale. Offset drift: a line through every usable bin's offset. Sensitivity drift:
+        per axis only from the bins whose turn saw that axis at both signs (+-0.5 g and beyond), at
+        least two bins temperature_span_c apart; otherwise it is left out and the reason says so.
+        Then every point is brought to the reference temperature with the learnt drift and one
+        ellipse is fitted through all of them: its residual grades the result. Where the points do not
+        lie on one ellipse and the bins cannot say why, the result is POOR with what the turn needs.
+        """
         temps = data[:, 2]
-        if not np.isfinite(temps).all():
-            return base
+        if data.shape[0] == 0 or not np.isfinite(temps).all():
+            return None
         bins = np.floor(temps / self.temperature_bin_c).astype(int)
-        rows = []
+        if len(set(bins.tolist())) < 2:
+            return None
+        rows = []  # (mean temperature, offset (2,), scale (2,), points, both signs seen per axis)
         for b in sorted(set(bins.tolist())):
             sel = bins == b
             r = self._fit(data[sel])
             if r.usable:
-                rows.append((r.temperature_c, r.bias_g[:2], np.diag(r.matrix)[:2], int(sel.sum())))
-        if len(rows) < 2 or rows[-1][0] - rows[0][0] < self.temperature_span_c:
-            return base
+                pts = data[sel, :2]
+                both = tuple(bool((pts[:, i] > 0.5).any() and (pts[:, i] < -0.5).any()) for i in range(2))
+                rows.append((r.temperature_c, r.bias_g[:2], np.diag(r.matrix)[:2], int(sel.sum()), both))
+        t_lo, t_hi = float(temps.min()), float(temps.max())
+        span = rows[-1][0] - rows[0][0] if rows else 0.0
+        if len(rows) < 2 or span < self.temperature_span_c:
+            if base.usable:
+                return None  # one ellipse holds every point: the drift is below the noise
+            if base.quality == "UNKNOWN":
+                return None
+            return dataclasses.replace(base, quality="POOR", reason=(
+                f"{base.reason}; the points span {t_lo:.0f}..{t_hi:.0f} degC and do not lie on one "
+                f"ellipse (offset/sensitivity drift), but only {len(rows)} temperature bin(s) have a turn "
+                f"of their own: turn >= 180 deg in each of 2 bins >= {self.temperature_span_c:g} degC apart "
+                "(both signs of each axis for the sensitivity drift)"))
         from gatewayd.calibration.temperature import linear_fit
 
-        t = np.array([r[0] for r in rows])
-        w = np.array([r[3] for r in rows], dtype=float)
         t0 = self.reference_temp_c
-        b_fit = [linear_fit(t - t0, np.array([r[1][i] for r in rows]), w) for i in range(2)]
-        # M(T) = M / (1 + ks (T - T0)): the inverse scale grows with the sensitivity
-        s_fit = [linear_fit(t - t0, 1.0 / np.array([r[2][i] for r in rows]), w) for i in range(2)]
-        bias = np.array([b_fit[0][0], b_fit[1][0], 0.0])
-        kb = np.array([b_fit[0][1], b_fit[1][1], 0.0])
-        ks = np.array([s_fit[0][1] / s_fit[0][0], s_fit[1][1] / s_fit[1][0], 0.0])
-        # the matrix at T0: the all-points shape, rescaled to T0 per row
-        m = base.matrix.copy()
-        tm = base.temperature_c
-        for i in range(2):
-            m[i, :] *= 1.0 + ks[i] * (tm - t0)
-        return FitResult(
-            bias,
-            m,
-            base.quality,
-            base.residual_mg,
-            base.points,
-            base.coverage_deg,
-            base.reason,
-            temperature_c=t0,
-            bias_tempco_g_per_c=kb,
-            sensitivity_tempco_per_c=ks,
-        )
+        kb, ks = np.zeros(3), np.zeros(3)
+        notes = [f"offset drift from {len(rows)} temperature bins ({rows[0][0]:.0f}..{rows[-1][0]:.0f} degC)"]
+        for i, axis in enumerate("xy"):
+            t = np.array([r[0] for r in rows]) - t0
+            w = np.array([r[3] for r in rows], dtype=float)
+            kb[i] = linear_fit(t, np.array([r[1][i] for r in rows]), w)[1]
+            seen = [r for r in rows if r[4][i]]
+            if len(seen) >= 2 and seen[-1][0] - seen[0][0] >= self.temperature_span_c:
+                ts = np.array([r[0] for r in seen]) - t0
+                inv = linear_fit(ts, 1.0 / np.array([r[2][i] for r in seen]),
+                                 np.array([r[3] for r in seen], dtype=float))
+                ks[i] = inv[1] / inv[0]  # M(T) = M / (1 + ks (T - T0)): the inverse scale's slope
+            else:
+                notes.append(f"{axis} sensitivity drift not learnt: the turn saw both signs of {axis} in "
+                             f"{len(seen)} bin(s), needs 2 bins >= {self.temperature_span_c:g} degC apart")
+        learnt = [axis for i, axis in enumerate("xy") if ks[i] != 0.0]
+        if learnt:
+            notes.append(f"{', '.join(learnt)} sensitivity drift learnt")
+        dt = (temps - t0)[:, None]
+        at_t0 = data.copy()
+        at_t0[:, :2] = (data[:, :2] - kb[:2] * dt) / (1.0 + ks[:2] * dt)
+        at_t0[:, 2] = t0
+        res = self._fit(at_t0)
+        if base.usable and not res.residual_mg < base.residual_mg:
+            return None  # the drift model does not bring the points closer: do not apply it
+        if res.usable:
+            reason = "; ".join(([res.reason] if res.reason else []) + notes)
+        else:  # refused: say what the turn did not show, before the symptom
+            symptom = f"the points do not lie on one ellipse after the learnt drift ({res.reason})"
+            reason = "; ".join([symptom, *notes])
+        return dataclasses.replace(res, reason=reason, temperature_c=t0, bias_tempco_g_per_c=kb,
+                                   sensitivity_tempco_per_c=ks, points=base.points,
+                                   coverage_deg=base.coverage_deg)
 
     def clear(self) -> None:
         self._bins.clear()
