@@ -77,7 +77,7 @@ async def test_metrics_parse_follow_the_pose_and_move(tmp_path: Path) -> None:
 async def test_modbus_requests_by_function_and_exception_and_can_frames(tmp_path: Path) -> None:
     """Requests a real pymodbus client makes move gatewayd_modbus_requests_total by function and
     exception code (exactly: only this test talks to the server); the CANopen node's heartbeats move
-    gatewayd_can_frames_sent_total{output="canopen"}."""
+    gatewayd_can_frames_sent_total{output="canopen"}, the J1939 node's SSI2 frames {output="j1939"}."""
     mb_port = free_port()
     channel = f"metrics-{uuid.uuid4().hex[:8]}"
     d, task, web = await start(config_text(tmp_path, free_port(), writes=False, modbus_port=mb_port,
@@ -112,6 +112,10 @@ async def test_modbus_requests_by_function_and_exception_and_can_frames(tmp_path
         # 1.2 s of a 100 ms heartbeat: ~12 frames; at least 3 on a loaded machine
         assert frames - before >= 3, (before, frames)
         assert m2["gatewayd_can_errors_total"][(("output", "canopen"),)] == 0
+        # J1939 on the same bus: SSI2 every 10 ms, i.e. ~120 frames in 1.2 s; at least 20 under load
+        j_frames = m2["gatewayd_can_frames_sent_total"][(("output", "j1939"),)]
+        j_before = m1.get("gatewayd_can_frames_sent_total", {}).get((("output", "j1939"),), 0.0)
+        assert j_frames - j_before >= 20, (j_before, j_frames)
     finally:
         client.close()
         await stop_daemon(d, task)

@@ -48,11 +48,14 @@ class FixtureBus:
 def config_text(tmp: Path, web_port: int, *, writes: bool = True, modbus_port: int | None = None,
                 extra: str = "", odr: float = 104.0, scenario: str = "fixed",
                 canopen_channel: str | None = None) -> str:
-    """``canopen_channel``: a CANopen node on that python-can ``virtual`` channel (heartbeat 100 ms)."""
+    """``canopen_channel``: a CANopen node (heartbeat 100 ms) and a J1939 node (SSI2 every 10 ms) sharing
+    that python-can ``virtual`` channel."""
     modbus = (f"[outputs.modbus.tcp]\nhost = \"127.0.0.1\"\nport = {modbus_port}\n" if modbus_port
               else "[outputs.modbus]\nenabled = false\n")
     canopen = (f"enabled = true\ninterface = \"virtual\"\nchannel = \"{canopen_channel}\"\n"
                "heartbeat_ms = 100\n" if canopen_channel else "enabled = false\n")
+    j1939 = (f"enabled = true\ninterface = \"virtual\"\nchannel = \"{canopen_channel}\"\n"
+             if canopen_channel else "enabled = false\n")
     return f"""
 [gateway]
 id = "webtest"
@@ -80,8 +83,7 @@ enabled = false
 enabled = false
 [outputs.canopen]
 {canopen}[outputs.j1939]
-enabled = false
-{modbus}
+{j1939}{modbus}
 [outputs.web]
 port = {web_port}
 writes = {"true" if writes else "false"}

@@ -17,7 +17,7 @@ import time
 from collections import deque
 
 from gatewayd.estimators.result import TiltResult
-from gatewayd.outputs.base import Output, Snapshot
+from gatewayd.outputs.base import Output, OutputHealth, Snapshot
 from gatewayd.outputs.j1939 import dm, transport
 from gatewayd.outputs.j1939.messages import (
     ADDRESS_GLOBAL,
@@ -356,6 +356,22 @@ class J1939Output(Output):
         self.settings = settings
         self.shared: object | None = None
         self.node: J1939Node | None = None
+        self._can = {"frames_sent": 0, "errors": 0}  # the status's counters.can.j1939 (metrics)
+        self._health.counters = {"can": {"j1939": self._can}}
+        self._counted: tuple[J1939Node | None, int, int] = (None, 0, 0)
+
+    def health(self) -> OutputHealth:
+        """Frames sent and send errors of this output, carried over when a rebuild replaces the node."""
+        node, sent, errors = self._counted
+        if self.node is not node:
+            if node is not None:
+                sent, errors = sent + node.stats.sent, errors + node.stats.errors
+            node = self.node
+            self._counted = (node, sent, errors)
+        if node is not None:
+            sent, errors = sent + node.stats.sent, errors + node.stats.errors
+        self._can["frames_sent"], self._can["errors"] = sent, errors
+        return self._health
 
     async def start(self) -> None:
         from gatewayd.outputs import can_bus
