@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from gatewayd.outputs import can_bus
+from gatewayd.outputs import can_bus, packaged
 from gatewayd.outputs.base import Output, OutputHealth, Snapshot
 from gatewayd.outputs.canopen.comm import LIVE_PARK_S
 from gatewayd.outputs.canopen.device import IDLE_RATE_HZ, CanOpenDevice
@@ -100,7 +100,7 @@ class CanOpenOutput(Output):
             self.shared = None
             raise
         self._health.ok = True
-        log.info("CANopen node %d on %s (EDS: docs/gatewayd.eds)", s.node_id, self.shared.describe())
+        log.info("CANopen node %d on %s (EDS: %s)", s.node_id, self.shared.describe(), packaged.EDS_PATH)
 
     def health(self) -> OutputHealth:
         dev, sent, errors = self._counted
