@@ -181,13 +181,14 @@ def runtime_calibration(model: ErrorModel, seed: int, frame: str = "triangular",
 
 
 def runtime_fit_direct(model: ErrorModel, seed: int, turns: Sequence[tuple[float, Sequence[float]]],
-                       windows: int = 3) -> FitResult:
+                       windows: int = 3, accuracy_deg: float = 0.05) -> FitResult:
     """`Runtime2D` (as the stage builds it, learning temperature) fed the device model's own window
     means: ``turns`` = (temperature, stop angles) per turn, ``windows`` still 0.5 s windows per stop."""
     rng = np.random.default_rng([seed, 0x7D])
     n = round(0.5 * ODR_HZ)
     noise = accel_noise_sigma_g(CHIP, BANDWIDTH_HZ) / math.sqrt(n)
-    rt = Runtime2D(noise_g=noise, cross_axis_max=cross_axis_max(CHIP), learn_temperature=True)
+    rt = Runtime2D(noise_g=noise, cross_axis_max=cross_axis_max(CHIP), learn_temperature=True,
+                   accuracy_deg=accuracy_deg)
     for temp, stops in turns:
         th = np.radians(np.asarray(stops, float))
         f = np.stack([np.sin(th), np.cos(th), np.zeros_like(th)], axis=1)

@@ -23,7 +23,7 @@ EMULATED = SensorIdentity("iis2iclx", "emulator", 0x6A)
 
 
 def test_the_contract_names_and_arguments() -> None:
-    import gatewayd.calibration.commands  # noqa: F401  (registers)
+    import gatewayd.commands  # noqa: F401  (registers)
 
     assert {"zero_set", "preset", "calibration_start", "calibration_stop", "calibration_reset"} <= set(
         COMMANDS

@@ -187,3 +187,19 @@ def test_runtime_learnt_tempcos_through_the_driver_agree() -> None:
         direct = pop.stage_for(pop.accel_of(fit))
         assert pop.worst_error_deg(m, st, zero_at_deg=0.0) == pytest.approx(
             pop.worst_error_deg(m, direct, zero_at_deg=0.0), abs=0.005)
+
+
+def test_the_configured_accuracy_decides_the_proposal_in_the_fit_and_the_budget() -> None:
+    # one number, [calibration.runtime] accuracy_deg: the fit and `gatewayd budget` propose the
+    # reference exactly when the stated bound (1.75 deg) exceeds it
+    bound = unobservable_rotation_bound_deg(cross_axis_max(pop.CHIP))
+    full = np.arange(0.0, 360.0, 15.0)
+    m = pop.device(2000)
+    for accuracy, needed in ((0.05, True), (2.0, False)):
+        fit = pop.runtime_fit_direct(m, 2000, [(25.0, full)], accuracy_deg=accuracy)
+        assert fit.usable and fit.unobservable_deg == pytest.approx(bound)
+        assert ("calibration_reference" in fit.reason) is needed, fit.reason
+        rt = compute_budget("iis2iclx", BudgetSettings(calibrated="runtime", samples=50,
+                                                        accuracy_deg=accuracy)).combined["runtime"]
+        assert rt["reference_needed"] is needed and rt["accuracy_deg"] == accuracy
+        assert ("calibration_reference" in rt["unobservable"]) is needed

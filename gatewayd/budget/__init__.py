@@ -50,31 +50,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "condition)")
     parser.add_argument("--samples", type=int, default=400, metavar="N", help="Monte Carlo devices per row")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--accuracy", type=float, default=None, metavar="DEG",
-                        help="the accuracy runtime calibration is held to (default: [calibration.runtime] "
-                        f"accuracy_deg of --config, else {DEFAULT_ACCURACY_DEG:g})")
-    parser.add_argument("--config", metavar="FILE", help="take the accuracy from this config file")
+    parser.add_argument("--accuracy", type=float, default=DEFAULT_ACCURACY_DEG, metavar="DEG",
+                        help="the accuracy runtime calibration is held to: give your config's "
+                        "[calibration.runtime] accuracy_deg (default: the setting's default, "
+                        f"{DEFAULT_ACCURACY_DEG:g})")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
-def _accuracy(args: argparse.Namespace) -> float:
-    """--accuracy, else the config's [calibration.runtime] accuracy_deg, else its default."""
-    if args.accuracy is not None:
-        if not 0.0 < args.accuracy <= 10.0:
-            raise ValueError(f"--accuracy {args.accuracy:g}: expected a value in (0, 10] deg")
-        return float(args.accuracy)
-    if getattr(args, "config", None):
-        from gatewayd.config.load import load_config
-
-        return float(load_config(args.config).calibration.runtime.accuracy_deg)
-    return DEFAULT_ACCURACY_DEG
-
-
 def main(args: argparse.Namespace) -> int:
-    try:
-        accuracy = _accuracy(args)
-    except (ValueError, OSError) as exc:  # ConfigError is a ValueError: one line naming the file
-        print(f"gatewayd budget: {exc}", file=sys.stderr)
+    accuracy = float(args.accuracy)
+    if not 0.001 <= accuracy <= 10.0:  # the range of [calibration.runtime] accuracy_deg
+        print(f"gatewayd budget: --accuracy {accuracy:g}: expected 0.001 to 10 deg", file=sys.stderr)
         return 2
     settings = BudgetSettings(
         odr_hz=args.odr, full_scale_g=args.full_scale, average=args.average,
