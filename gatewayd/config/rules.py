@@ -60,6 +60,18 @@ def _replay_file_rule(c: Any) -> str | None:
     return None
 
 
+def _zenoh_file_rule(c: Any) -> str | None:
+    z = c.outputs.zenoh
+    if not z.enabled or not z.config_file:
+        return None
+    p = Path(z.config_file)
+    if not p.is_file():
+        return "an existing zenoh JSON5 file (" + ("is a directory" if p.is_dir() else "no such file") + ")"
+    if not os.access(p, os.R_OK):
+        return "a readable zenoh JSON5 file (permission denied)"
+    return None
+
+
 def _probe_rules() -> list[Rule]:
     """What check-config can probe without side effects: the factory resolves (imported, not
     called), the replay file is there (stat). So a file check-config accepts does not crash at start
@@ -69,6 +81,8 @@ def _probe_rules() -> list[Rule]:
              "(checked, not called).", _factory_rule),
         Rule("sensor.emulator.replay_file", ("sensor.bus.kind", "sensor.emulator.scenario"),
              "An existing, readable file when scenario = \"replay\".", _replay_file_rule),
+        Rule("outputs.zenoh.config_file", ("outputs.zenoh.enabled",), "An existing, readable file when set "
+             "(stat'ed, parsed by zenoh when the session opens).", _zenoh_file_rule),
     ]
 
 
