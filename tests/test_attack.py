@@ -552,3 +552,30 @@ def test_busy_status_socket_is_taken_once_it_is_free(tmp_path: Path, spawn: Any)
                         capture_output=True, text=True, cwd=REPO, timeout=30)
     assert st.returncode == 0, st
     assert second.stop() == 0
+
+
+def test_sighup_rereads_the_calibration_store(tmp_path: Path, spawn: Any) -> None:
+    """`calibrate import` while the daemon runs, then SIGHUP (as the CLI's docs say). Old code: "no
+    change", the import ignored until a restart (and later overwritten)."""
+    from gatewayd.calibration import store
+
+    cfg = write(tmp_path / "g.toml", emulator_config(tmp_path))
+    p = spawn(cfg)
+    p.results(3, timeout=20)
+    before = subprocess.run([sys.executable, "-m", "gatewayd", "status", "--json", "--config", str(cfg)],
+                            capture_output=True, text=True, cwd=REPO, timeout=30)
+    assert json.loads(before.stdout)["calibration"]["state"] == "uncalibrated", before.stdout
+    imported = store.CalibrationRecord(store.SensorIdentity("iis2iclx", "emulator", 0x6A), method="import",
+                                       quality="GOOD", accel=store.AccelCalibration(bias_g=(0.01, 0.0, 0.0)))
+    source = write(tmp_path / "import.json", store.dumps(imported))
+    r = subprocess.run([sys.executable, "-m", "gatewayd", "calibrate", "--config", str(cfg), "import",
+                        str(source)], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 0, r
+    p.hup()
+    line = p.wait_log("reloaded", timeout=10)
+    assert "calibration store re-read" in line, line
+    after = subprocess.run([sys.executable, "-m", "gatewayd", "status", "--json", "--config", str(cfg)],
+                           capture_output=True, text=True, cwd=REPO, timeout=30)
+    cal = json.loads(after.stdout)["calibration"]
+    assert cal["state"] == "calibrated", cal
+    assert p.stop() == 0
