@@ -52,6 +52,7 @@ from gatewayd.runtime.sensor import (
     DriverMaker,
     batch_size,
     empty_timeout,
+    grid_wait,
     open_blocking,
     step,
     timing,
@@ -421,7 +422,7 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
                 raise Stale(f"no sample for {now - self._last_sample_wall:.3f} s (empty FIFO for "
                             f"{timeout:.3f} s, derived from the ODR; at most sensor.read_timeout_s = "
                             f"{self.config.sensor.read_timeout_s:g})")
-            await self._sleep(poll - (time.monotonic() - t0))
+            await self._sleep(grid_wait(self.config.sensor, driver, batch, poll - (time.monotonic() - t0)))
 
     # --- commands (DaemonHost) ---------------------------------------------------------------------
 

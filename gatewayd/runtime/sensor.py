@@ -28,6 +28,7 @@ from gatewayd.sensors.settings import SensorSettings
 
 VERIFY_INTERVAL_S = 1.0  # wall s between full verify_configuration() calls (CTRL1_XL/CTRL2_G: every batch)
 MIN_POLL_S = 0.002  # wall s: a sped-up emulator at 833 Hz would otherwise wake the loop every 1-2 ms
+GRID_MARGIN_S = 0.0005  # sensor s after a sample's grid instant before reading it (the chip has written it)
 MIN_TIMEOUT_S = 0.1  # wall s floor of the stale watchdog's timeout: scheduling jitter is not a dead sensor
 # The fault-detection claim (docs): a NACK, reset, configuration change or silent chip is seen within
 # 50 ms of sensor time at every ODR. The read round runs at least every FAULT_POLL_S (a slow ODR with
@@ -80,6 +81,20 @@ def timing(s: SensorSettings) -> tuple[float, float]:
     poll = max(min(batch_size(s) / s.odr_hz, FAULT_POLL_S) / scale, MIN_POLL_S)
     timeout = max(s.read_timeout_s / scale, MIN_TIMEOUT_S, 3 * poll)
     return poll, timeout
+
+
+def grid_wait(s: SensorSettings, driver: SensorDriver, batch: SampleBatch, poll: float) -> float:
+    """Wall seconds until the next read, on the sample grid: just after the next batch's last sample
+    is due (the newest sample's time + batch x period + GRID_MARGIN_S). Sample times are on the
+    driver's clock, so this is exact; a free-running poll would read each batch up to one poll period
+    after it completed. At most ``poll`` (fault detection), at least MIN_POLL_S; ``poll`` when the
+    batch is empty or the driver does not date samples on its clock (no ``sample_period_s``)."""
+    clock, period = getattr(driver, "clock", None), getattr(driver, "sample_period_s", None)
+    if clock is None or not period or not len(batch):
+        return poll
+    due = float(batch.t[-1]) + batch_size(s) * period + GRID_MARGIN_S
+    wait = (due - clock.now()) / time_scale(s)
+    return min(max(wait, MIN_POLL_S), poll) if wait == wait else poll
 
 
 def empty_timeout(s: SensorSettings) -> float:

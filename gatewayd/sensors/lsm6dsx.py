@@ -381,6 +381,13 @@ class Lsm6dsxDriver(SensorDriver):
         self._same_run = 0
         self._last_raw: np.ndarray | None = None
 
+    @property
+    def sample_period_s(self) -> float:
+        """Seconds of the driver clock between samples: measured from the timestamp words (the trimmed
+        nominal ODR until 8 periods are seen). With sample times on the clock, the next sample is due
+        at the newest one's time plus this (the daemon reads on that grid)."""
+        return self._period * self.tick_s
+
     def fifo_status(self) -> tuple[int, int]:
         """(DIFF_FIFO, FIFO_STATUS2) from one 2-byte burst."""
         s = self._read_block(R.REG["FIFO_STATUS1"], 2)
