@@ -50,3 +50,14 @@ def test_flood_filter_on_a_library_logger(caplog: pytest.LogCaptureFixture) -> N
         lib.removeFilter(filt)
     msgs = [r.getMessage() for r in caplog.records if r.name == "fake_pymodbus"]
     assert msgs == ["Unknown protocol id 0", "another message"]
+
+
+def test_handler_filter_aggregates_libraries_and_leaves_gatewayd_alone() -> None:
+    filt = FloodFilter(window_s=60.0, foreign_only=True)
+
+    def record(name: str, msg: str) -> logging.LogRecord:
+        return logging.LogRecord(name, logging.ERROR, __file__, 1, msg, (), None)
+
+    lib = [filt.filter(record("pymodbus.logging", "Unknown protocol id")) for _ in range(100)]
+    ours = [filt.filter(record("gatewayd.daemon", "status: %s")) for _ in range(100)]
+    assert sum(lib) == 1 and all(ours)

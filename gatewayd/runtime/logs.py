@@ -24,10 +24,14 @@ class _JournalFormatter(logging.Formatter):
 
 
 def setup_logging(level: str) -> None:
-    """One line per event to stderr: journald priorities under systemd, timestamps in a terminal."""
+    """One line per event to stderr: journald priorities under systemd, timestamps in a terminal.
+    Repeated lines of the libraries (pymodbus logs an ERROR per malformed frame a peer sends) are
+    aggregated per 10 s (`FloodFilter` on the handler, for loggers outside ``gatewayd``; our own
+    floods use `LogAggregator` where they happen)."""
     root = logging.getLogger()
     if not root.handlers:
         handler = logging.StreamHandler(sys.stderr)
+        handler.addFilter(FloodFilter(foreign_only=True))
         if os.environ.get("JOURNAL_STREAM"):
             handler.setFormatter(_JournalFormatter("%(name)s: %(message)s"))
         else:
@@ -107,11 +111,14 @@ class FloodFilter(logging.Filter):
     ERROR per malformed MBAP header): identical message templates are aggregated by `LogAggregator`.
     Install with ``logging.getLogger("pymodbus").addFilter(FloodFilter())``."""
 
-    def __init__(self, window_s: float = 10.0) -> None:
+    def __init__(self, window_s: float = 10.0, foreign_only: bool = False) -> None:
         super().__init__()
         self._seen = LogAggregator(logging.getLogger("gatewayd.flood"), window_s)
+        self.foreign_only = foreign_only  # on a handler: leave gatewayd's own records alone
 
     def filter(self, record: logging.LogRecord) -> bool:
+        if self.foreign_only and (record.name == "gatewayd" or record.name.startswith("gatewayd.")):
+            return True
         key = (record.name, record.levelno, str(record.msg))
         with self._seen._lock:
             summaries = self._seen._expired(time.monotonic())
