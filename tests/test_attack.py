@@ -368,6 +368,11 @@ def test_failed_calibration_save_is_a_storage_fault_not_a_sensor_fault(tmp_path:
     got = p.results(20, timeout=10, valid=False)
     assert all(d["valid"] for _, d in got), [d["flag_names"] for _, d in got]  # results stay valid
     assert "sensor fault" not in p.text()
+    st = subprocess.run([sys.executable, "-m", "gatewayd", "status", "--json", "--config", str(cfg)],
+                        capture_output=True, text=True, cwd=REPO, timeout=30)
+    counters = json.loads(st.stdout)["counters"]
+    assert counters["storage_fault"] and "File too large" in counters["storage_fault"], counters
+    assert counters["faults_by_kind"]["storage"] == 1 and counters["faults_by_kind"]["i2c_nack"] == 0
     subprocess.run(["prlimit", f"--pid={p.proc.pid}", "--fsize=unlimited"], check=True, timeout=10)
     p.wait_log("storage fault cleared", timeout=30)  # retried with backoff (1, 2, 4... s)
     assert _wait_file(tmp_path / "calibration.json", 5)["gyro"] is not None
