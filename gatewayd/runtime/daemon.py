@@ -2,18 +2,22 @@
 
 One asyncio loop runs:
 
-- the **sensor task**: paced by the FIFO watermark (sleep watermark/ODR, then read what is there),
-  it runs ``verify_configuration`` (once a second), ``read_batch`` and the pipeline in one call on a
-  dedicated worker thread (blocking I2C never stalls the loop, one thread keeps the driver
-  single-threaded) and offers the results to the outputs;
+- the **sensor task**: paced by the FIFO watermark (at least every 20 ms, for fault detection),
+  it runs ``verify_configuration`` (once a second), ``read_batch``, a read-back of CTRL1_XL/CTRL2_G
+  and the pipeline in one call on a dedicated worker thread (blocking I2C never stalls the loop, one
+  thread keeps the driver single-threaded) and offers the results to the outputs. Whatever the bus
+  raises (short data, a bridge's own exception, a factory that returns no bus) is a sensor fault
+  with recovery; a reload whose new sensor does not open goes back to the previous one;
 - one **output task** per output, fed through its own latest-value `Mailbox`: a slow output drops
   intermediate results (counted in its health), a raising one is counted and logged, and neither
   blocks the sensor task or the other outputs;
 - supervision: sensor and data faults are episodes (`gatewayd.runtime.faults`); a **stale
   watchdog** task flags the outputs STALE when the read itself stalls (the sensor task cannot, it
   is waiting for the bus); the status, STATUS= line and watchdog are in `gatewayd.runtime.status`.
-  Signals (TERM/INT stop, HUP reloads); sd_notify READY/STATUS/WATCHDOG/RELOADING/STOPPING; a
-  local status socket for `gatewayd status`.
+  Signals (TERM/INT stop, HUP reloads the config, parsed on a thread, and the calibration store);
+  sd_notify READY (once the outputs are up) /STATUS/WATCHDOG (the loops run, whatever the sensor
+  does)/RELOADING (always answered by READY)/STOPPING; a local status socket for `gatewayd status`
+  (retried while busy); storage faults and the state directory in `gatewayd.runtime.storage`.
 
 Time: sensor-side durations (ODR, watermark, read timeout) are seconds of sensor time; with the
 emulator at ``speed`` s they pass s times faster on the wall clock, so the daemon divides them by
