@@ -17,7 +17,7 @@ import time
 from collections import deque
 
 from gatewayd.estimators.result import TiltResult
-from gatewayd.outputs.base import Output, OutputHealth, Snapshot
+from gatewayd.outputs.base import LATEST_ONLY, Output, OutputHealth, Snapshot
 from gatewayd.outputs.j1939 import dm, transport
 from gatewayd.outputs.j1939.messages import (
     ADDRESS_GLOBAL,
@@ -388,6 +388,20 @@ class J1939Output(Output):
         if self.last_snapshot is not None:  # a rebuild keeps sending the newest result at once
             self.node.update(self.last_snapshot.result)
         self._health.ok = True
+
+    def needed_rate_hz(self) -> float:
+        """The fastest periodic message's rate (1000 / the smallest positive of ssi2_period_ms and
+        ssi_period_ms): the node's thread sends the newest result at its own period, so more results
+        than that are overwritten unsent. With neither sent periodically the node only answers requests
+        (PGN 59904) from the newest result: latest only. Fault changes (DM1) come as urgent snapshots."""
+        periods = [p for p in (self.settings.ssi2_period_ms, self.settings.ssi_period_ms) if p > 0]
+        return 1000.0 / min(periods) if periods else LATEST_ONLY
+
+    def hold_latest(self, snapshot: Snapshot) -> None:
+        """Latest only (no periodic SSI2/SSI): the newest result for requests, no task woken."""
+        self.last_snapshot = snapshot
+        if self.node is not None:
+            self.node.update(snapshot.result)
 
     async def publish(self, snapshot: Snapshot) -> None:
         self.last_snapshot = snapshot

@@ -15,7 +15,7 @@ import asyncio
 import logging
 
 from gatewayd import __version__
-from gatewayd.outputs.base import Output, Snapshot
+from gatewayd.outputs.base import LATEST_ONLY, Output, Snapshot
 from gatewayd.outputs.modbus.guard import LogLimiter
 from gatewayd.outputs.modbus.live import LiveRegisters, Session
 from gatewayd.outputs.modbus.pdu import identity_objects
@@ -86,7 +86,19 @@ class ModbusOutput(Output):
         if error is not None:
             h.last_error = error
 
+    def needed_rate_hz(self) -> float:
+        """Latest only: Modbus sends nothing by itself, it answers requests from the newest snapshot
+        (the fan-out hands it one per FIFO batch through `hold_latest`, no task is woken)."""
+        return LATEST_ONLY
+
+    def hold_latest(self, snapshot: Snapshot) -> None:
+        """The newest snapshot, in the sensor task: no encoding here (`LiveRegisters` encodes a
+        snapshot's registers once, on the first request that reads them)."""
+        self.last_snapshot = snapshot
+        self.registers.publish(snapshot)
+
     async def publish(self, snapshot: Snapshot) -> None:
+        """Fault and stale snapshots (and anything queued before one) still come this way."""
         self.last_snapshot = snapshot
         self.registers.publish(snapshot)
 
