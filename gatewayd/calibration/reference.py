@@ -14,18 +14,21 @@ runtime calibration starts from 0 again and asks for a new reference), and it is
 temperature terms, so the learnt tempcos stay exact. It is measured in the machine frame (through
 the mounting), so it also takes out a small yaw misalignment of the mounting.
 
-`RecentStill` keeps the last second of raw readings the stage saw; `ReferencePose` is a taken
-reference, kept for the reversal that may follow.
+`RecentStill` keeps the last second of raw readings the stage saw; `take_reference` finds the
+rotation; `ReferencePose` is a taken reference, kept for the reversal that may follow.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from gatewayd.calibration.params import FRAME_ROTATION_MAX_DEG
 from gatewayd.calibration.runtime2d import reference_rotation_deg
 
 RECENT_S = 1.0  # raw readings averaged for a reference: 52 samples -> ~13 µg, 0.0008 deg of noise
@@ -98,3 +101,34 @@ def rotation_after_reference(mount: np.ndarray, matrix: np.ndarray, bias_g: np.n
     rev = None if reversed_pose is None else reversed_pose.reading_g
     err = reference_rotation_deg(np.asarray(bias_g, float)[:2], m, pose.reading_g, pose.angle_deg, rev)
     return (rotation_deg + err + 180.0) % 360.0 - 180.0
+
+
+def take_reference(recent: RecentStill, still_std_g: float, previous: ReferencePose | None, angle_deg: float,
+                   reversal: bool, at_temperature: Callable[[float], tuple[np.ndarray, np.ndarray]],
+                   mount: np.ndarray, rotation_deg: float) -> tuple[float, ReferencePose, dict[str, Any]]:
+    """(new frame rotation, the pose taken, the record's note) for a reference at ``angle_deg`` now.
+
+    ``at_temperature(T)``: the correction's b(T), M(T); ``rotation_deg``: the frame rotation in use;
+    ``previous``: the last reference taken (the first pose of a reversal). ReferenceError: too few
+    or moving samples, a reversal without its first pose or at the wrong angle, or a rotation larger
+    than a frame rotation can be (the wrong angle given)."""
+    reading, temp = recent.mean(still_std_g)
+    pose = ReferencePose(float(angle_deg), reading, temp, rotation_deg)
+    first, second = pose, None
+    if reversal:
+        if previous is None:
+            raise ReferenceError("reversal: take the reference at the first angle first "
+                                 "(calibration_reference without reversal)")
+        if abs((angle_deg - previous.angle_deg) % 360.0 - 180.0) > 1e-6:
+            raise ReferenceError(f"reversal: angle_deg = {angle_deg:g} must be the previous reference's "
+                                 f"{previous.angle_deg:g} + 180 deg")
+        first, second = previous, pose
+    bias, m = at_temperature(temp)
+    rot = rotation_after_reference(mount, m, bias, first.rotation_before_deg, first, second)
+    if abs(rot) > FRAME_ROTATION_MAX_DEG:
+        raise ReferenceError(f"the reading is {rot - first.rotation_before_deg:+.2f} deg from angle "
+                             f"{first.angle_deg:g}: more than a frame rotation (<= "
+                             f"{FRAME_ROTATION_MAX_DEG:g} deg); is the device at the angle given?")
+    note = {"angle_deg": float(angle_deg), "reversal": bool(reversal), "rotation_deg": round(rot, 6),
+            "temperature_c": None if not math.isfinite(temp) else round(temp, 2)}
+    return rot, pose, note

@@ -15,6 +15,7 @@ stage writes to the store.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -52,6 +53,12 @@ class CalibratedBatch(SampleBatch):
     """
 
     gyro_seed: GyroSeed | None = None
+
+    @classmethod
+    def of(cls, batch: SampleBatch, seed: GyroSeed | None) -> CalibratedBatch:
+        """``batch``'s fields with ``seed``."""
+        fields = {f.name: getattr(batch, f.name) for f in dataclasses.fields(SampleBatch)}
+        return cls(**fields, gyro_seed=seed)
 
 
 class GyroSeeding:

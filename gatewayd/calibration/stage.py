@@ -36,7 +36,6 @@ from gatewayd.calibration.mounting import is_identity, mounting_matrix
 from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers of the stage's record)
     _IDENTITY,
     ACCEL_BIAS_MAX_G,
-    FRAME_ROTATION_MAX_DEG,
     GYRO_BIAS_MAX_DPS,
     MATRIX_DIAGONAL_RANGE,
     MATRIX_OFF_DIAGONAL_MAX,
@@ -45,16 +44,17 @@ from gatewayd.calibration.params import (  # noqa: F401  (re-exported: importers
     validate,
     vec3,
 )
-from gatewayd.calibration.reference import (
-    RecentStill,
-    ReferenceError,
-    ReferencePose,
-    rotation_after_reference,
+from gatewayd.calibration.records import (
+    identity_of,
+    runtime_record,
+    settings_from_record,
+    with_reference,
 )
+from gatewayd.calibration.reference import RecentStill, ReferenceError, ReferencePose, take_reference
 from gatewayd.calibration.runtime2d import FitResult, Runtime2D, cross_axis_max
 from gatewayd.calibration.seed import CalibratedBatch, GyroSeed, GyroSeeding
 from gatewayd.calibration.settings import CalibrationConfig
-from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, GyroCalibration, SensorIdentity
+from gatewayd.calibration.store import CalibrationRecord, GyroCalibration
 from gatewayd.calibration.windows import Windower, accel_noise_sigma_g
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.sensors.base import SampleBatch, SensorInfo
@@ -67,25 +67,6 @@ log = logging.getLogger("gatewayd.calibration")
 
 QUALITY_ORDER = {"UNKNOWN": 0, "POOR": 1, "OK": 2, "GOOD": 3}
 _REFUSALS: dict[str, str] = {}  # store path -> the refusal already logged (log it once)
-
-
-def settings_from_record(rec: CalibrationRecord) -> CalibrationSettings:
-    a = rec.accel
-    return CalibrationSettings(
-        accel_bias_g=a.bias_g,
-        accel_matrix=a.matrix,
-        # the stored gyro bias is the at-rest estimator's prior and the dynamic estimator's seed,
-        # not a fixed subtraction (the EKF owns the bias state: see the module docstring)
-        accel_reference_temp_c=a.reference_temp_c,
-        accel_bias_tempco_g_per_c=a.bias_tempco_g_per_c,
-        accel_sensitivity_tempco_per_c=a.sensitivity_tempco_per_c,
-        accel_frame_rotation_deg=a.frame_rotation_deg,
-    )
-
-
-def identity_of(info: SensorInfo) -> SensorIdentity:
-
-    return SensorIdentity(info.chip, info.bus, int(info.address))
 
 
 class CalibrationStage:
@@ -326,28 +307,10 @@ class CalibrationStage:
             log.warning("%s", self.last_message)
             return False
         assert self.info is not None
-        t0 = fit.temperature_c if math.isfinite(fit.temperature_c) else 25.0
-        prev_gyro = self.record.gyro if self.record is not None else None
-        rec = CalibrationRecord(
-            sensor=identity_of(self.info),
-            method="runtime2d" if self.info.accel_axes == 2 else "ellipsoid",
-            quality=fit.quality,
-            residual_mg=fit.residual_mg,
-            accel=AccelCalibration(
-                bias_g=vec3(fit.bias_g),
-                matrix=mat33(fit.matrix),
-                reference_temp_c=t0,
-                bias_tempco_g_per_c=vec3(fit.bias_tempco_g_per_c),
-                sensitivity_tempco_per_c=vec3(fit.sensitivity_tempco_per_c),
-            ),
-            gyro=self._gyro_record() or prev_gyro
-            or (GyroCalibration() if has_gyro(self.info.chip) else None),
-            notes={"points": fit.points, "coverage": fit.coverage_deg,
-                   **({"unobservable_deg": round(fit.unobservable_deg, 4), "unobservable": fit.reason,
-                       "accuracy_deg": self.config.runtime.accuracy_deg,
-                       "reference_needed": fit.unobservable_deg > self.config.runtime.accuracy_deg}
-                      if math.isfinite(fit.unobservable_deg) else {})},
-        )
+        gyro = self._gyro_record() or (self.record.gyro if self.record is not None else None)
+        rec = runtime_record(fit, identity_of(self.info), self.info.accel_axes,
+                             gyro or (GyroCalibration() if has_gyro(self.info.chip) else None),
+                             self.config.runtime.accuracy_deg)
         self.apply_record(rec, save=True)
         self.last_message = f"runtime calibration {why}: quality {fit.quality}, applied"
         if math.isfinite(fit.unobservable_deg):
@@ -355,11 +318,8 @@ class CalibrationStage:
         return True
 
     def reference(self, angle_deg: float, reversal: bool = False) -> dict[str, Any]:
-        """2-axis: the device stands still at the known eq. 3 angle ``angle_deg`` (machine frame): find
-        the frame rotation that makes it read so, apply and store it (`gatewayd.calibration.reference`).
-        ``reversal``: this pose is the previous reference's turned by 180 deg (angle_deg = its angle +
-        180): the two readings' half-difference gives the rotation with the offset cancelled.
-        ReferenceError says why not (not 2-axis, collecting, moving, no previous pose, implausible)."""
+        """2-axis, still at the known eq. 3 angle: find, apply and store the frame rotation (``reversal``:
+        this pose is the previous reference's + 180 deg); `gatewayd.calibration.reference`."""
         if self.info is None or self._recent is None:
             raise ReferenceError("a reference is for a 2-axis sensor (a turn in its plane); on 3 axes use "
                                  "the tumble or [calibration.mounting]")
@@ -371,31 +331,10 @@ class CalibrationStage:
             if self.invalid_reason:
                 raise ReferenceError(f"the stored calibration is refused ({self.invalid_reason}): "
                                      "reset first")
-            reading, temp = self._recent.mean(still)
-            pose = ReferencePose(float(angle_deg), reading, temp, self._rot_deg)
-            bias, m = self._at_temperature(temp)
-            first, second = pose, None
-            if reversal:
-                prev = self._reference_pose
-                if prev is None:
-                    raise ReferenceError("reversal: take the reference at the first angle first "
-                                         "(calibration_reference without reversal)")
-                gap = (angle_deg - prev.angle_deg - 180.0 + 180.0) % 360.0 - 180.0
-                if abs(gap) > 1e-6:
-                    raise ReferenceError(f"reversal: angle_deg = {angle_deg:g} must be the previous "
-                                         f"reference's {prev.angle_deg:g} + 180 deg")
-                first, second = prev, pose
-            rot = rotation_after_reference(self._mount, m, bias, first.rotation_before_deg, first, second)
-            if abs(rot) > FRAME_ROTATION_MAX_DEG:
-                raise ReferenceError(f"the reading is {rot - first.rotation_before_deg:+.2f} deg from angle "
-                                     f"{first.angle_deg:g}: more than a frame rotation (<= "
-                                     f"{FRAME_ROTATION_MAX_DEG:g} deg); is the device at the angle given?")
+            rot, pose, note = take_reference(self._recent, still, self._reference_pose, angle_deg, reversal,
+                                             self._at_temperature, self._mount, self._rot_deg)
             base = self.record or CalibrationRecord(identity_of(self.info), "reference", "OK")
-            note = {"angle_deg": float(angle_deg), "reversal": bool(reversal), "rotation_deg": round(rot, 6),
-                    "temperature_c": None if not math.isfinite(temp) else round(temp, 2)}
-            rec = dataclasses.replace(base, accel=dataclasses.replace(base.accel, frame_rotation_deg=rot),
-                                      notes={**base.notes, "reference": note}, created="")
-            self.apply_record(rec, save=True)
+            self.apply_record(with_reference(base, rot, note), save=True)
             self._reference_pose = pose
             self.last_message = (f"reference at {angle_deg:g} deg{' (reversal)' if reversal else ''}: frame "
                                  f"rotation {rot:+.4f} deg applied")
@@ -479,7 +418,7 @@ class CalibrationStage:
         """
         self.gyro_seed = None
         if len(batch) == 0:
-            return _calibrated(batch, None)
+            return CalibratedBatch.of(batch, None)
         with self._lock:
             if self._runtime is not None:
                 self._feed_runtime(batch)
@@ -492,8 +431,8 @@ class CalibrationStage:
                 self._maybe_save_gyro(float(batch.t[-1]))
             self.gyro_seed = seed
             if self._identity and self._mount_identity and gbias is None:
-                return _calibrated(batch, seed)
-            return _calibrated(self._correct(batch, gbias), seed)
+                return CalibratedBatch.of(batch, seed)
+            return CalibratedBatch.of(self._correct(batch, gbias), seed)
 
     def _correct(self, batch: SampleBatch, gbias: np.ndarray | None) -> SampleBatch:
         a = np.asarray(batch.accel_g, dtype=float)
@@ -513,15 +452,12 @@ class CalibrationStage:
 
     def _feed_runtime(self, batch: SampleBatch) -> None:
         assert self.info is not None
-
         rs = self.config.runtime
         if self._runtime_t0 is None:
             self._runtime_t0 = float(batch.t[0])
         self._runtime_t = float(batch.t[-1]) - self._runtime_t0
-        thr = (
-            rs.noise_scale * accel_noise_sigma_g(self.info.chip, self.info.bandwidth_hz)
-            + rs.motion_tolerance_g
-        )
+        sigma = accel_noise_sigma_g(self.info.chip, self.info.bandwidth_hz)
+        thr = rs.noise_scale * sigma + rs.motion_tolerance_g
         new = False
         for w in self._windower.feed(batch.t, np.asarray(batch.accel_g, float), None, batch.temperature_c):
             std = w.accel_std[: self.info.accel_axes]
@@ -553,7 +489,6 @@ class CalibrationStage:
         return None if self._gyro is None else self._gyro.record()
 
     def _save_gyro(self) -> None:
-
         gr = self._gyro_record()
         if gr is None or self.state_dir is None or self.info is None:
             return
@@ -563,8 +498,3 @@ class CalibrationStage:
             store.save(self.state_dir, self.record)
         except OSError as exc:
             log.warning("cannot save the learnt gyro bias to %s: %s", self.state_dir, exc)
-
-
-def _calibrated(batch: SampleBatch, seed: GyroSeed | None) -> CalibratedBatch:
-    fields = {f.name: getattr(batch, f.name) for f in dataclasses.fields(SampleBatch)}
-    return CalibratedBatch(**fields, gyro_seed=seed)
