@@ -76,16 +76,15 @@ def run_scenario(name: str, scenario: PoseScenario, duration_s: float, *, seed: 
             b = drv.read_batch()
             if len(b):
                 batches.append(b)
-        ts_base_t, ts_base, tick = chip._ts_base_t, chip._ts_base, chip.tick_s  # chip-model ground truth
-        t_first, f_xl = chip.sample_instant(0), chip._xl.f
+        t_first, f_xl = chip.sample_instant(0), chip._xl.f  # chip-model ground truth
     finally:
         drv.close()
     t = np.concatenate([b.t for b in batches])
     acc = np.concatenate([b.accel_g for b in batches])
     gyr = np.concatenate([b.gyro_dps for b in batches])
-    # FIFO tick time -> the chip model's clock: ticks count from the timestamp base instant; then snap
-    # to the sample grid (the tick floor is < 1 tick, far below half a sample period)
-    t_clock = ts_base_t + t - ts_base * tick
-    t_true = t_first + np.round((t_clock - t_first) * f_xl) / f_xl
+    # the driver's sample times are on the chip model's clock already (it anchors the timestamp counter's
+    # zero to the clock, as the kernel's ts_ref does); snap to the sample grid (the tick floor is < 1 tick,
+    # far below half a sample period)
+    t_true = t_first + np.round((t - t_first) * f_xl) / f_xl
     up = source.truth(t_true).up
     return EmulatedRun(name, info, batches, t, acc, gyr, up)
