@@ -29,26 +29,24 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import os
 import signal
 import time
-from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
 from gatewayd.calibration import store
 from gatewayd.calibration.stage import CalibrationStage
 from gatewayd.commands import CommandLayer, DaemonHost, load_saved_parameters
-from gatewayd.config.load import ConfigError, load_config
 from gatewayd.config.schema import Config
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
-from gatewayd.outputs import REGISTRY, build_outputs
+from gatewayd.outputs import build_outputs
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.pipeline import Pipeline
 from gatewayd.profiles.stage import ProfileStage
 from gatewayd.runtime.fanout import ROWS, STOP_TIMEOUT_S, OutputRunner, StatusOnce
 from gatewayd.runtime.faults import CONFIRM_SAMPLES, FaultEpisodes, Stale, Stuck, fault_kind
-from gatewayd.runtime.logs import set_log_level, setup_logging
+from gatewayd.runtime.logs import setup_logging
+from gatewayd.runtime.reload import Reloads, pipeline_changes
 from gatewayd.runtime.sensor import (
     OPEN_TIMEOUT_S,
     VERIFY_INTERVAL_S,
@@ -62,7 +60,7 @@ from gatewayd.runtime.sensor import (
     timing,
 )
 from gatewayd.runtime.status import DaemonStats, StatusReports
-from gatewayd.runtime.storage import StateDirError, StorageFaults, resolve_state_dir
+from gatewayd.runtime.storage import StateDirError, StorageFaults, check_state_dir, resolve_state_dir
 from gatewayd.runtime.systemd import Notifier
 from gatewayd.runtime.worker import Worker, settle
 from gatewayd.sensors import open as sensor_open
@@ -70,7 +68,7 @@ from gatewayd.sensors.base import BatchFlag, SensorDriver, SensorError, SensorIn
 
 log = logging.getLogger("gatewayd.daemon")
 
-class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
+class Daemon(FaultEpisodes, StatusReports, StorageFaults, Reloads, DaemonHost):
     """Wires sensor -> pipeline -> outputs and supervises them (see the module docstring).
 
     ``open_bus``/``make_driver`` default to `gatewayd.sensors.open`; tests pass their own to keep
@@ -318,15 +316,6 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
                 # not instantly: a chip that just reset or browned out needs a moment
                 await self._back_off()
 
-    def _keep_previous_sensor(self, exc: BaseException) -> None:
-        """A reload's new [sensor] does not open: back to the one that ran (opened at the next turn)."""
-        prev, self._previous_sensor = self._previous_sensor, None
-        self.stats.reloads_refused += 1
-        log.error("reload refused for [sensor]: the new sensor does not open (%s); the previous sensor "
-                  "(%s on %s) stays", exc, prev.chip, prev.bus.kind)
-        self.config = replace(self.config, sensor=prev)
-        self.commands.base = replace(self.commands.base, sensor=prev)
-
     async def _back_off(self) -> None:
         self._retry_in = self._backoff
         await self._sleep(self._backoff)
@@ -348,7 +337,7 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
                                             str(getattr(settings, "serial", "") or ""),
                                             getattr(driver, "freq_fine", None)))
         p = self.pipeline
-        if p is not None and p.info == info and not _pipeline_changes(p.config, self.config):
+        if p is not None and p.info == info and not pipeline_changes(p.config, self.config):
             p.reset()  # same sensor after a recovery: keep the pipeline (calibration), let it settle again
         else:
             self.pipeline = Pipeline(self.config, info, profiles=self.profiles)
@@ -438,106 +427,6 @@ class Daemon(FaultEpisodes, StatusReports, StorageFaults, DaemonHost):
 
     def profile_stage(self) -> ProfileStage:
         return self.profiles
-
-    # --- reload ------------------------------------------------------------------------------------
-
-    async def reload(self) -> bool:
-        """SIGHUP: re-read the config file; refuse an invalid one, apply a valid one. True if applied."""
-        async with self._reload_lock:
-            if self.config_path is None:
-                log.info("SIGHUP: running on the embedded default configuration (no file): nothing to reload")
-                return False
-            self.notifier.reloading()
-            try:
-                return await self._reload_file(self.config_path)
-            except Exception as exc:  # never a crash, never RELOADING=1 without READY=1
-                self.stats.reloads_refused += 1
-                log.error("reload refused, the running configuration stays: %s: %s", type(exc).__name__, exc)
-                return False
-            finally:
-                self._reload_done()
-
-    async def _reload_file(self, path: Path) -> bool:
-        try:
-            # parsed on a thread: a big or deeply nested file must not stall the loop (Modbus, CAN)
-            loaded = await asyncio.to_thread(load_config, path)
-            loaded = resolve_state_dir(loaded, announce=False)
-        except (ConfigError, StateDirError) as exc:
-            self.stats.reloads_refused += 1
-            problems = "; ".join(str(p) for p in getattr(exc, "problems", ())) or str(exc)
-            log.error("reload refused, the running configuration stays: %s", problems)
-            return False
-        new = self.commands.rebase(loaded)
-        changed = self.apply(new)
-        self.stats.reloads += 1
-        reloaded_store = await self._reload_calibration_store()
-        log.info("reloaded %s: %s%s", path, ", ".join(changed) + " changed" if changed else "no change",
-                 "; calibration store re-read" if reloaded_store else "")
-        return True
-
-    def _reload_done(self) -> None:
-        """READY=1 ends every reload for systemd (RELOADING=1 without it leaves the unit 'reloading')."""
-        self.notifier.ready(self._status_text())
-
-    def apply(self, new: Config) -> list[str]:
-        """Switch to ``new``, rebuilding only what its changed sections need; returns their names."""
-        old = self.config
-        changed = [f.name for f in fields(Config) if getattr(old, f.name) != getattr(new, f.name)]
-        self.config = new
-        if "gateway" in changed:
-            set_log_level(new.gateway.log_level)
-            if new.gateway.state_dir != old.gateway.state_dir:
-                check_state_dir(new.gateway.state_dir)
-        if "profiles" in changed or "slope" in changed:
-            self.profiles.reconfigure(new.profiles, new.slope)
-        if "sensor" in changed:
-            if self._previous_sensor is None and self.driver is not None:
-                self._previous_sensor = old.sensor  # kept if the new one does not open
-            self._restart_sensor = True  # the sensor task closes and re-opens, with a new pipeline
-            self._wake_up()
-        elif _pipeline_changes(old, new) and self.pipeline is not None:
-            # keeps a runtime calibration in progress and the learnt gyro bias across slope writes
-            self.pipeline.reconfigure(new)
-        if "outputs" in changed and self._fixed_outputs is None:
-            self._spawn(self._rebuild_outputs(old, new), "outputs-rebuild")
-        return changed
-
-    async def _rebuild_outputs(self, old: Config, new: Config) -> None:
-        """Restart the outputs whose table changed; the others keep running untouched."""
-        changed = {n for n in REGISTRY if getattr(old.outputs, n, None) != getattr(new.outputs, n, None)}
-        for r in [r for r in self.runners if r.name in changed]:
-            await r.stop()
-        self.runners = [r for r in self.runners if r.name not in changed]
-        self._start_outputs(build_outputs(new.outputs, only=changed))
-
-# --- helpers ---------------------------------------------------------------------------------------
-
-
-# profiles: the daemon's own stage, reconfigured in place (alarm states and latches kept)
-_NOT_PIPELINE = frozenset({"gateway", "outputs", "daemon", "profiles"})
-
-
-def _pipeline_changes(old: Config, new: Config) -> list[str]:
-    """Changed sections the pipeline depends on (all but identity, outputs and supervision)."""
-    return [f.name for f in fields(Config)
-            if f.name not in _NOT_PIPELINE and getattr(old, f.name) != getattr(new, f.name)]
-
-
-def check_state_dir(path: str) -> bool:
-    """Create the state directory if it is missing (systemd's StateDirectory= does it for the unit; a
-    hand-started daemon does it here); log and carry on without saved state if that is not possible."""
-    p = Path(path)
-    if not p.exists():
-        with contextlib.suppress(OSError):
-            p.mkdir(mode=0o750, parents=True)
-            log.info("state directory %s (gateway.state_dir) created", path)
-    if p.is_dir() and os.access(p, os.W_OK | os.X_OK):
-        return True
-    why = "does not exist" if not p.exists() else \
-        ("is not a directory" if not p.is_dir() else "is not writable")
-    log.warning("state directory %s (gateway.state_dir) %s: continuing without saved state", path, why)
-    return False
-
 
 def run_daemon(config: Config, config_path: Path | None) -> int:
     """`gatewayd run`: run the daemon until SIGTERM/SIGINT; returns the exit code."""

@@ -18,7 +18,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 from dataclasses import replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from gatewayd.calibration import store
@@ -38,6 +40,22 @@ log = logging.getLogger("gatewayd.daemon")
 DEFAULT_STATE_DIR = GatewaySettings().state_dir
 RETRY_FIRST_S = 1.0  # wall s before the first retry of a failed save, doubling
 RETRY_MAX_S = 60.0
+
+
+def check_state_dir(path: str) -> bool:
+    """Create the state directory if it is missing (systemd's StateDirectory= does it for the unit; a
+    hand-started daemon does it here); log and carry on without saved state if that is not possible."""
+    p = Path(path)
+    if not p.exists():
+        with contextlib.suppress(OSError):
+            p.mkdir(mode=0o750, parents=True)
+            log.info("state directory %s (gateway.state_dir) created", path)
+    if p.is_dir() and os.access(p, os.W_OK | os.X_OK):
+        return True
+    why = "does not exist" if not p.exists() else \
+        ("is not a directory" if not p.is_dir() else "is not writable")
+    log.warning("state directory %s (gateway.state_dir) %s: continuing without saved state", path, why)
+    return False
 
 
 class StateDirError(Exception):
