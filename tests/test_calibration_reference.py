@@ -176,3 +176,51 @@ async def test_runtime_then_reference_through_the_daemon_on_drawn_devices(tmp_pa
     rev = np.array([r["reversal"] for r in rows])
     assert np.all(ref <= 0.05), ref
     assert np.all(rev <= 0.05), rev
+
+
+def test_reference_refusals_and_the_stored_rotation(tmp_path: Path) -> None:
+    """The stage says why a reference cannot be taken, and the store keeps (and checks) the rotation."""
+    from gatewayd.calibration.reference import ReferenceError
+    from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, StoreError
+    from gatewayd.emulator.scenarios import FixedPose, PoseTrajectory
+    from gatewayd.geometry import plane_matrix
+    from tests.calibration_rig import rig
+
+    m = pop.device(4100)
+    r = rig(PoseTrajectory.from_keyframes([0.0, 1.0], plane_matrix(np.array([0.0, 0.0]))), m, seed=5)
+    stage = CalibrationStage(info=r.info, state_dir=str(tmp_path))
+    with pytest.raises(ReferenceError, match="samples of the last"):
+        stage.reference(0.0)  # nothing seen yet
+    for b in r.read(2.0):
+        stage.update(b)
+    with pytest.raises(ReferenceError, match="more than a frame rotation"):
+        stage.reference(30.0)  # the device is at 0 deg: the wrong angle given
+    with pytest.raises(ReferenceError, match="take the reference at the first angle first"):
+        stage.reference(180.0, reversal=True)
+    res = stage.reference(0.0)  # uncalibrated: the rotation is the raw reading's angle error
+    raw = np.mean(np.concatenate([b.accel_g[:, :2] for b in r.read(1.0)]), axis=0)
+    assert res["rotation_deg"] == pytest.approx(math.degrees(math.atan2(raw[0], raw[1])), abs=0.01)
+    rec = store.load(tmp_path)
+    assert rec is not None and rec.method == "reference"
+    assert rec.accel.frame_rotation_deg == pytest.approx(res["rotation_deg"])
+    # after it the reading at 0 deg is 0 (the stored rotation applied after M(T))
+    out = np.concatenate([stage.update(b).accel_g[:, :2] for b in r.read(1.0)])
+    assert math.degrees(math.atan2(*out.mean(axis=0))) == pytest.approx(0.0, abs=0.005)
+    r.close()
+    # moving: refused with the spread it saw
+    r2 = rig(PoseTrajectory.from_keyframes([0.0, 4.0], plane_matrix(np.array([0.0, 20.0]))), m, seed=6)
+    moving = CalibrationStage(info=r2.info)
+    for b in r2.read(2.0):
+        moving.update(b)
+    with pytest.raises(ReferenceError, match="not still"):
+        moving.reference(0.0)
+    r2.close()
+    # a 3-axis part has no sensing plane
+    r3 = rig(FixedPose(), pop.device(4100, chip="ism330dhcx"))
+    with pytest.raises(ReferenceError, match="2-axis"):
+        CalibrationStage(info=r3.info).reference(0.0)
+    r3.close()
+    # a stored rotation beyond any frame rotation is refused like any implausible record
+    bad = CalibrationRecord(rec.sensor, "reference", "OK", accel=AccelCalibration(frame_rotation_deg=25.0))
+    with pytest.raises(StoreError, match="accel_frame_rotation_deg"):
+        store.check(bad)
