@@ -74,9 +74,6 @@ def test_fresh_data_costs_at_most_6x_watermark_16(runs: dict[str, dict[str, Any]
     assert ratio <= 6.0, (ratio, json_l["daemon_cpu_pct"], json16["daemon_cpu_pct"])
 
 
-@pytest.mark.xfail(strict=True, reason="the [outputs.canopen] TPDO rule (outputs/canopen/settings.py "
-                   "tpdo_settings_problem) imports outputs/canopen/od.py, which imports canopen, even for "
-                   "a disabled table; fix there (owner of the CANopen settings), then drop this mark")
 def test_validating_a_json_only_config_imports_no_can_stack(tmp_path: Path) -> None:
     cfg = tmp_path / "gatewayd.toml"
     cfg.write_text("[sensor]\nchip = \"iis2iclx\"\nodr_hz = 833\n" + "".join(

@@ -125,8 +125,75 @@ class CanOpenSettings:
 
 
 # --- cross-key rules (collected by gatewayd.config.rules) ----------------------------------------
-# The PDO-mappable objects and their sizes are the object dictionary's table (od.py), read here so the
-# one check of a mapping entry serves the config file and the SDO writes of 1A00h+n alike.
+# The PDO-mappable objects and their sizes come from the object dictionary's table (od.py). Checking a
+# config must not import the CAN stack (od.py builds on the canopen library), so the rule reads
+# `PDO_BITS`, that table's mappable entries and bit lengths, copied here; tests/test_canopen_pdo_bits.py
+# checks the copy equals `derive_pdo_bits()` (od.py's own answer) and prints the new literal if not. A
+# mapping entry the copy does not know is handed to od.py's `mappable` for its exact message, so the
+# config file and the SDO writes of 1A00h+n get the one check and the one wording.
+
+PDO_BITS: dict[tuple[int, int], int] = {  # (index, sub) -> bits, the mappable entries of od.OBJECTS
+    (0x1001, 0): 8,  # Error register
+    (0x2100, 1): 16,  # Temperature
+    (0x2100, 2): 32,  # Euler pitch
+    (0x2100, 3): 32,  # Euler roll
+    (0x2100, 4): 8,  # Valid
+    (0x2100, 5): 16,  # Error estimate
+    (0x2100, 6): 32,  # Result flags
+    (0x2100, 7): 32,  # Sample count
+    (0x2100, 8): 8,  # Status
+    (0x2200, 3): 8,  # Quality
+    (0x2200, 4): 8,  # Valid
+    (0x2300, 3): 8,  # Alarm status
+    (0x2400, 1): 16,  # Warn bits
+    (0x2400, 2): 16,  # Trip bits
+    (0x2400, 3): 8,  # Alarm level
+    (0x2400, 4): 8,  # Level reached
+    (0x2400, 5): 32,  # Leveling error long
+    (0x2400, 6): 32,  # Leveling error lat
+    (0x2400, 7): 16,  # Stability margin
+    (0x2400, 8): 16,  # Roll rate
+    (0x2400, 9): 32,  # Lateral load angle
+    (0x2400, 10): 16,  # Rollover events
+    (0x2400, 11): 32,  # Tracker rotation
+    (0x2400, 12): 32,  # Tracker target
+    (0x2400, 13): 32,  # Tracking error
+    (0x2400, 14): 8,  # Tracker mode
+    (0x2500, 1): 32,  # Dropped samples
+    (0x2500, 2): 32,  # Output errors
+    (0x2500, 3): 16,  # Recoveries
+    (0x2500, 4): 16,  # Loop latency max
+    (0x2500, 5): 16,  # Loop latency mean
+    (0x2500, 6): 32,  # Faults
+    (0x2500, 7): 32,  # Samples
+    (0x6010, 0): 16,  # Slope long16
+    (0x6020, 0): 16,  # Slope lateral16
+    (0x6110, 0): 32,  # Slope long32
+    (0x6120, 0): 32,  # Slope lateral32
+}
+
+
+def derive_pdo_bits() -> dict[tuple[int, int], int]:
+    """`PDO_BITS` as the object dictionary says it (imports od.py, hence canopen: tests, not config)."""
+    from gatewayd.outputs.canopen.od import OBJECTS, TYPE_BITS
+
+    return {(o.index, e.sub): TYPE_BITS[e.type] for o in OBJECTS for e in o.entries if e.pdo}
+
+
+def _mapping_bits(text: str) -> int:
+    """Bits of one mapping entry (``"6010"``, ``"2100.8"``); ValueError naming what is wrong."""
+    idx_s, _, sub_s = text.partition(".")
+    try:
+        bits = PDO_BITS.get((int(idx_s, 16), int(sub_s or "0", 16)))
+    except ValueError:
+        bits = None
+    if bits is not None:
+        return bits
+    from gatewayd.outputs.canopen.od import mappable, parse_mapping  # wrong anyway: od.py's message
+
+    index, sub = parse_mapping(text)
+    mappable(index, sub)
+    raise ValueError(f"object {index:04X}h.{sub} is mappable in od.py but not in PDO_BITS (re-derive it)")
 
 
 def restricted_can_id(can_id: int) -> bool:
@@ -150,8 +217,6 @@ def parse_consumer(text: str) -> tuple[int, int]:
 
 def tpdo_settings_problem(s: TpdoSettings) -> str | None:
     """What is wrong with a [outputs.canopen.tpdoN] table, None if fine."""
-    from gatewayd.outputs.canopen.od import TYPE_BITS, mappable, parse_mapping
-
     if s.cob_id and restricted_can_id(s.cob_id):
         return f"cob_id 0x{s.cob_id:X} is a CiA 301 restricted CAN-ID (NMT, SYNC range, SDO, heartbeat, LSS)"
     total = 0
@@ -159,8 +224,7 @@ def tpdo_settings_problem(s: TpdoSettings) -> str | None:
         return f"at most 8 mapped objects (got {len(s.mapping)})"
     for text in s.mapping:
         try:
-            index, sub = parse_mapping(text)
-            total += TYPE_BITS[mappable(index, sub).type]
+            total += _mapping_bits(text)
         except ValueError as exc:
             return str(exc)
     if total > 64:
