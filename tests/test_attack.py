@@ -584,3 +584,20 @@ def test_sighup_rereads_the_calibration_store(tmp_path: Path, spawn: Any) -> Non
     cal = json.loads(after.stdout)["calibration"]
     assert cal["state"] == "calibrated", cal
     assert p.stop() == 0
+
+
+def test_sighup_storm_on_a_bad_file_logs_one_refusal(tmp_path: Path, spawn: Any) -> None:
+    """30 SIGHUPs on the same refused file: one ERROR line (the repeats are summed up later), the
+    daemon answers and keeps its data flowing. Old code: one ERROR per signal."""
+    cfg = write(tmp_path / "g.toml", emulator_config(tmp_path))
+    p = spawn(cfg)
+    p.results(3, timeout=20)
+    write(cfg, "[sensor]\nodr_hz = 7\n")
+    for _ in range(30):
+        p.hup()
+        time.sleep(0.02)
+    time.sleep(1.0)
+    p.drain()
+    p.results(5, timeout=10)
+    assert sum("reload refused" in x for x in p.log) == 1, [x for x in p.log if "refused" in x]
+    assert p.alive() and p.stop() == 0

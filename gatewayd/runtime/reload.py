@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from gatewayd.config.load import ConfigError, load_config
 from gatewayd.config.schema import Config
 from gatewayd.outputs import REGISTRY, build_outputs
-from gatewayd.runtime.logs import set_log_level
+from gatewayd.runtime.logs import LogAggregator, set_log_level
 from gatewayd.runtime.storage import StateDirError, check_state_dir, resolve_state_dir
 
 if TYPE_CHECKING:
@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from gatewayd.runtime.systemd import Notifier
 
 log = logging.getLogger("gatewayd.daemon")
+_REFUSALS = LogAggregator(log, window_s=10.0)
 
 # profiles: the daemon's own stage, reconfigured in place (alarm states and latches kept)
 _NOT_PIPELINE = frozenset({"gateway", "outputs", "daemon", "profiles"})
@@ -87,7 +88,9 @@ class Reloads:
         except (ConfigError, StateDirError) as exc:
             self.stats.reloads_refused += 1
             problems = "; ".join(str(p) for p in getattr(exc, "problems", ())) or str(exc)
-            log.error("reload refused, the running configuration stays: %s", problems)
+            # a SIGHUP storm on the same bad file: the first refusal logged, the repeats summed up
+            _REFUSALS.log(logging.ERROR, problems, "reload refused, the running configuration stays: %s",
+                          problems)
             return False
         new = self.commands.rebase(loaded)
         changed = self.apply(new)
