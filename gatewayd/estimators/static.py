@@ -154,7 +154,14 @@ class StaticTilt:
         return out, count
 
     def update(self, batch: SampleBatch) -> TiltBatch:
-        """Angles for every sample of ``batch`` (one row per sample)."""
+        """Angles for every sample of ``batch`` (one row per sample).
+
+        The daemon's batches are small (1-64 rows), so the cost is the number of numpy calls, not the
+        arithmetic: the AN5551 formulas of `an5551` are evaluated here on one block for the whole batch
+        (every asin argument clipped and taken in one call, every angle turned into degrees in one
+        call), with the same operations in the same order per element as the one-formula functions,
+        so the results are bit-identical to them (tests/test_static_fused.py keeps that reference).
+        """
         count0 = self._count
         nrows = len(batch)
         axes = self.info.accel_axes
@@ -164,9 +171,10 @@ class StaticTilt:
         if a.shape != (nrows, 3):
             raise ValueError(f"sensor {self.info.chip} on {self.info.bus}: accel_g has shape {a.shape}, "
                              f"expected ({nrows}, 3)")
-        if axes == 2:
+        filtered = self._n > 1 or self._alpha < 1.0
+        if axes == 2 and filtered:
             a = a.copy()
-            a[:, 2] = 0.0  # the NaN z column must not enter the filters
+            a[:, 2] = 0.0  # the NaN z column must not enter the filters (unfiltered: z is never read)
         if self._n > 1:
             f, fill = self._average(a)
         else:
@@ -177,35 +185,81 @@ class StaticTilt:
             self._lp = f[-1].copy()
         self._count = count0 + nrows
 
-        up, norm = an5551.up_vector(f, axes)
+        up, norm = _up_vector_2axis(f) if axes == 2 else an5551.up_vector(f, axes)
+        flags = self._flags(batch, a, norm, fill, nrows)
+        last = int(flags[-1])
+        if last != self._last_flags:
+            self._last_flags = ResultFlag(last)
+        self._last_norm = float(norm[-1])
+        return self._angles(batch, up, norm, fill, flags, count0)
+
+    def _angles(self, batch: SampleBatch, up: np.ndarray, norm: np.ndarray, fill: np.ndarray | None,
+                flags: np.ndarray, count0: int) -> TiltBatch:
+        """Every angle of `TiltBatch` from the unit up vector, in one (11, n) block of radians.
+
+        Rows 0-4 (then 5-6 on 2 axes) are asin arguments, clipped and taken in one call: X three times
+        (eq. 3, 4 and 8 all read asin(X); computing it thrice is cheaper than two copies), Y (eq. 5),
+        Vxy (eq. 6-7), and on 2 axes the two ends of `an5551.asin_error_deg`. Row 7 is acos(Y) (eq. 3),
+        rows 8-10 the atan2 forms (roll eq. 8, inclination, eq. 3). Row 5 ends as the error estimate.
+        """
+        axes = self.info.accel_axes
+        n = up.shape[0]
         ux, uy, uz = up[:, 0], up[:, 1], up[:, 2]
         vxy = np.hypot(ux, uy)
-        if axes == 3:
-            phi, self._phi_sign = an5551.phi_3axis_held_deg(uz, vxy, self._phi_band, self._phi_sign)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                err = np.degrees(self._sigma_f / norm)
+        r = np.empty((11, n))
+        r[0:3] = ux
+        r[3] = uy
+        r[4] = vxy
+        sigma_f = self._sigma_f
+        if axes == 2:
+            # asin_error_deg(norm, sigma): asin(min(|s|, 1)) - asin(clip(min(|s|, 1) - sigma))
+            np.minimum(np.abs(norm), 1.0, out=r[5])
+            np.subtract(r[5], sigma_f, out=r[6])
+            clip = r[0:7]
         else:
-            phi = an5551.tilt_asin_deg(vxy)  # eq. 6-7: asin(sqrt(X^2 + Y^2))
+            r[6] = 0.0  # unused on 3 axes (the block is turned into degrees whole)
+            clip = r[0:5]
+        np.maximum(clip, -1.0, out=clip)  # an5551._clip1, in place
+        np.minimum(clip, 1.0, out=clip)
+        np.arccos(r[3], out=r[7])
+        np.arcsin(clip, out=clip)
+        np.arctan2(uy, uz, out=r[8])
+        np.arctan2(vxy, uz, out=r[9])
+        np.arctan2(ux, uy, out=r[10])
+        if axes == 2:
+            np.subtract(r[5], r[6], out=r[5])
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                np.divide(sigma_f, norm, out=r[5])
+        pitch, theta, tilt_asin, psi, phi, err, _, acos_y, roll, incl, atan_xy = np.degrees(r, out=r)
+        if axes == 3:
+            if uz.min() > self._phi_band:  # upright beyond the band (NaN-safe: min propagates NaN)
+                self._phi_sign = 1.0
+            else:  # the held sign of Z (an5551.phi_3axis_held_deg)
+                sign = np.where(uz > self._phi_band, 1.0, np.where(uz < -self._phi_band, -1.0, 0.0))
+                if not sign.all():
+                    idx = np.where(sign != 0.0, np.arange(sign.size), -1)
+                    held = np.maximum.accumulate(idx)
+                    sign = np.where(held >= 0, sign[np.maximum(held, 0)], self._phi_sign)
+                self._phi_sign = float(sign[-1])
+                phi = sign * phi
+        else:
             # radial error of asin(Vxy), at least the tangential one (sigma) near level
-            err = np.maximum(an5551.asin_error_deg(norm, self._sigma_f), math.degrees(self._sigma_f))
-        flags = self._flags(batch, a, norm, fill, nrows)
+            err = np.maximum(err, math.degrees(sigma_f))
         if fill is not None and fill[0] < self._n:
             err = err * np.sqrt(self._n / fill)  # fewer samples averaged while settling
-        self._last_flags = ResultFlag(int(flags[-1]))
-        self._last_norm = float(norm[-1])
-        asin_x = an5551.pitch_deg(ux)  # eq. 3, 4 and 8 share asin(X): computed once, copied
         return TiltBatch(
             t=np.asarray(batch.t, dtype=float),
             up=up,
-            pitch_deg=asin_x,
-            roll_deg=an5551.roll_deg(uy, uz),
-            inclination_deg=an5551.inclination_deg(uz, vxy),
-            theta_deg=asin_x.copy(),
-            psi_deg=an5551.psi_deg(uy),
+            pitch_deg=pitch,
+            roll_deg=roll,
+            inclination_deg=incl,
+            theta_deg=theta,
+            psi_deg=psi,
             phi_deg=phi,
-            tilt_asin_deg=asin_x.copy(),
-            tilt_acos_deg=an5551.tilt_acos_deg(uy),
-            tilt_atan_deg=an5551.tilt_atan_deg(ux, uy),
+            tilt_asin_deg=tilt_asin,
+            tilt_acos_deg=acos_y,
+            tilt_atan_deg=atan_xy,
             error_deg=err,
             flags=flags,
             temperature_c=float(batch.temperature_c),
@@ -262,6 +316,24 @@ class StaticTilt:
         fs = self.info.accel_full_scale_g - self.info.accel_sensitivity_g_per_lsb * 1.5
         cols = a[:, : self.info.accel_axes]
         return np.any(np.abs(cols) >= fs, axis=1)
+
+
+def _up_vector_2axis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`an5551.up_vector(a, 2)` with the same operations, fewer calls when no row is over 1 g."""
+    x, y = a[:, 0], a[:, 1]
+    v2 = x * x + y * y
+    up = np.empty((a.shape[0], 3))
+    if (v2 > 1.0).any():
+        scale = np.where(v2 > 1.0, 1.0 / np.sqrt(np.maximum(v2, 1.0)), 1.0)
+        np.multiply(x, scale, out=up[:, 0])
+        np.multiply(y, scale, out=up[:, 1])
+    else:
+        up[:, 0:2] = a[:, 0:2]  # x * 1.0 is x
+    z = up[:, 2]
+    np.subtract(1.0, v2, out=z)
+    np.maximum(0.0, z, out=z)
+    np.sqrt(z, out=z)
+    return up, np.sqrt(v2)
 
 
 def _empty(batch: SampleBatch, count: int, mode: str = "static") -> TiltBatch:
