@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 from collections import deque
 from collections.abc import Sequence
 from typing import Protocol
@@ -76,15 +77,19 @@ def slope_axes(tb: TiltBatch, settings: SlopeSettings) -> tuple[np.ndarray, np.n
 
 
 # TiltBatch fields copied by `_with_slope` (the frozen record is rebuilt with the slope arrays and
-# flags; `dataclasses.replace` re-reads the field list on every call)
+# flags; `dataclasses.replace` re-reads the field list on every call, and one attrgetter reads all the
+# fields in one C call: this runs once per FIFO batch)
 _TILT_FIELDS = tuple(f.name for f in dataclasses.fields(TiltBatch))
+_GET_FIELDS = operator.attrgetter(*_TILT_FIELDS)
+_SET_FIELDS = tuple(_TILT_FIELDS.index(n) for n in ("flags", "slope_long_deg", "slope_lat_deg"))
 _INVALIDATING = int(INVALIDATING)
 
 
 def _with_slope(result: TiltBatch, flags: np.ndarray, long_deg: np.ndarray, lat_deg: np.ndarray) -> TiltBatch:
-    values = {name: getattr(result, name) for name in _TILT_FIELDS}
-    values["flags"], values["slope_long_deg"], values["slope_lat_deg"] = flags, long_deg, lat_deg
-    return TiltBatch(**values)
+    values = list(_GET_FIELDS(result))
+    i_flags, i_long, i_lat = _SET_FIELDS
+    values[i_flags], values[i_long], values[i_lat] = flags, long_deg, lat_deg
+    return TiltBatch(*values)
 
 
 class Pipeline:

@@ -205,11 +205,11 @@ class StaticTilt:
         axes = self.info.accel_axes
         n = up.shape[0]
         ux, uy, uz = up[:, 0], up[:, 1], up[:, 2]
-        vxy = np.hypot(ux, uy)
         r = np.empty((11, n))
+        vxy = np.hypot(ux, uy, out=r[4])
+        np.arctan2(vxy, uz, out=r[9])  # before the clip below (Vxy may round to just above 1)
         r[0:3] = ux
         r[3] = uy
-        r[4] = vxy
         sigma_f = self._sigma_f
         if axes == 2:
             # asin_error_deg(norm, sigma): asin(min(|s|, 1)) - asin(clip(min(|s|, 1) - sigma))
@@ -224,7 +224,6 @@ class StaticTilt:
         np.arccos(r[3], out=r[7])
         np.arcsin(clip, out=clip)
         np.arctan2(uy, uz, out=r[8])
-        np.arctan2(vxy, uz, out=r[9])
         np.arctan2(ux, uy, out=r[10])
         if axes == 2:
             np.subtract(r[5], r[6], out=r[5])
@@ -245,7 +244,7 @@ class StaticTilt:
                 phi = sign * phi
         else:
             # radial error of asin(Vxy), at least the tangential one (sigma) near level
-            err = np.maximum(err, math.degrees(sigma_f))
+            err = np.maximum(err, math.degrees(sigma_f), out=err)
         if fill is not None and fill[0] < self._n:
             err = err * np.sqrt(self._n / fill)  # fewer samples averaged while settling
         return TiltBatch(
@@ -274,13 +273,15 @@ class StaticTilt:
             flags[fill < self._n] |= _SETTLING
         if self.info.accel_axes == 3:
             off = np.abs(norm - 1.0) > self._rest_tol
-        else:
+            if off.any():
+                flags[off] |= _NOT_AT_REST
+        elif (norm > 1.0).any():  # both 2-axis flags need a row over 1 g (one test for the usual batch)
             off = norm > 1.0 + self._rest_tol
             over = (norm > 1.0) & ~off
             if over.any():
                 flags[over] |= _OVER_1G
-        if off.any():
-            flags[off] |= _NOT_AT_REST
+            if off.any():
+                flags[off] |= _NOT_AT_REST
         bflags = int(batch.flags)
         pending = self._pending
         if not (bflags & _CARRIED_BATCH_BITS) and not any(pending.values()):
