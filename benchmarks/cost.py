@@ -131,8 +131,8 @@ def _rss_kib() -> int:
 
 
 async def _run(spec: dict[str, Any]) -> dict[str, Any]:
-    from gatewayd.daemon import Daemon
-    from gatewayd.systemd import Notifier
+    from gatewayd.runtime.daemon import Daemon
+    from gatewayd.runtime.systemd import Notifier
 
     config = _config(spec)
     bus = _ThreadTimedBus()

@@ -57,10 +57,10 @@ port = {port}
 def serve(port: int, records_path: str, state_dir: str) -> int:
     """The server process: the daemon with the Modbus output and a recorder, until SIGTERM."""
     from gatewayd.config.load import loads_config
-    from gatewayd.daemon import Daemon
     from gatewayd.outputs.base import Output
     from gatewayd.outputs.modbus.server import ModbusOutput
-    from gatewayd.systemd import Notifier
+    from gatewayd.runtime.daemon import Daemon
+    from gatewayd.runtime.systemd import Notifier
 
     records: list[tuple[int, float, float]] = []
 

@@ -231,8 +231,8 @@ def _outputs(which: str, rate_hz: float) -> Any:
 async def _run_daemon(seconds: float, rate_hz: float, watermark: int, which: str = "jsonlines"
                       ) -> dict[str, Any]:
     from gatewayd.config.schema import Config
-    from gatewayd.daemon import Daemon
-    from gatewayd.systemd import Notifier
+    from gatewayd.runtime.daemon import Daemon
+    from gatewayd.runtime.systemd import Notifier
 
     config = dataclasses.replace(
         Config(), sensor=sensor_settings(speed=1.0, watermark=watermark), outputs=_outputs(which, rate_hz))

@@ -171,8 +171,8 @@ def check_samples(path: Path) -> dict[str, Any]:
 
 async def soak(seconds: float, seed: int = 1, tmp: Path | None = None) -> dict[str, Any]:
     from gatewayd.config.load import loads_config
-    from gatewayd.daemon import Daemon
-    from gatewayd.systemd import Notifier
+    from gatewayd.runtime.daemon import Daemon
+    from gatewayd.runtime.systemd import Notifier
 
     own_tmp = None
     if tmp is None:

@@ -1,1 +1,2 @@
-"""gatewayd tests (a regular package: an installed top-level `tests` package, e.g. from eds-utils, must not shadow it)."""
+"""gatewayd tests: a regular package, so an installed top-level `tests` package (eds-utils ships one)
+cannot shadow it."""

@@ -25,7 +25,7 @@ from typing import Any
 import pytest
 
 from tests import attack_bus
-from tests.test_systemd import FakeSystemd
+from tests.support.systemd import FakeSystemd
 
 REPO = Path(__file__).resolve().parents[1]
 QUIET = """

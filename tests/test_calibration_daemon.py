@@ -14,9 +14,9 @@ from gatewayd.calibration import store
 from gatewayd.calibration.store import AccelCalibration, CalibrationRecord, SensorIdentity
 from gatewayd.commands import COMMANDS, CommandError, CommandErrorKind
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
 from gatewayd.estimators.result import ResultFlag
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.daemon import Daemon
+from gatewayd.runtime.systemd import Notifier
 from tests.support.daemon import Collect, start, stop
 
 EMULATED = SensorIdentity("iis2iclx", "emulator", 0x6A)

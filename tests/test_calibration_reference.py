@@ -24,8 +24,8 @@ from gatewayd.calibration.runtime2d import cross_axis_max, unobservable_rotation
 from gatewayd.calibration.stage import CalibrationStage, settings_from_record
 from gatewayd.commands import CommandError, CommandErrorKind
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.daemon import Daemon
+from gatewayd.runtime.systemd import Notifier
 from tests import calibration_population as pop
 from tests.support.daemon import Collect, stop
 

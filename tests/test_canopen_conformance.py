@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from gatewayd.daemon import Daemon
+from gatewayd.runtime.daemon import Daemon
 from tests.canopen_master import RemoteMaster
 from tests.helpers import KeepBus, stop_daemon, wait_for
 from tests.support.canopen import NODE, PSI, THETA, config_text, i16, start_daemon, u

@@ -249,7 +249,8 @@ def test_replay_scenario_needs_a_file(tmp_path: Path) -> None:
     _, p = one_problem(tmp_path, '[sensor.emulator]\nscenario = "replay"\nreplay_file = "m.csv"\n')
     assert "no such file" in p.expected  # stat'ed by check-config (issue 21)
     (tmp_path / "m.csv").write_text("t,pitch_deg,roll_deg\n0,0,0\n")
-    cfg = loads_config(f'[sensor.emulator]\nscenario = "replay"\nreplay_file = "{tmp_path / "m.csv"}"\n', "x.toml")
+    text = f'[sensor.emulator]\nscenario = "replay"\nreplay_file = "{tmp_path / "m.csv"}"\n'
+    cfg = loads_config(text, "x.toml")
     assert cfg.sensor.emulator.replay_file == str(tmp_path / "m.csv")
 
 

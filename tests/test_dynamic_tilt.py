@@ -181,7 +181,7 @@ def test_gyro_saturation_is_flagged_and_recovered():
 
 
 def test_vibration_scenario_from_emulator_physics():
-    from gatewayd.emulator import motion
+    from gatewayd.emulator import scenarios as motion
     from gatewayd.emulator.errors import ErrorModel
     from gatewayd.emulator.physics import SensorPhysics
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gatewayd.emulator import motion
+from gatewayd import geometry
+from gatewayd.emulator import scenarios
 from gatewayd.estimators.dynamic import DynamicTilt
 from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
 from gatewayd.estimators.result import ResultFlag
@@ -45,10 +46,10 @@ def run_dynamic(r) -> tuple[np.ndarray, np.ndarray, DynamicTilt]:
 
 
 def test_shocks_scenario_is_a_fixed_pose_with_zero_net_velocity() -> None:
-    scn = motion.Shocks(peak_g=10.0)
+    scn = scenarios.Shocks(peak_g=10.0)
     t = np.arange(0.0, 1.4, 1e-4)
     tr = scn.truth(t)
-    np.testing.assert_allclose(tr.up, np.broadcast_to(motion.up_from_angles(12.0, -20.0), tr.up.shape),
+    np.testing.assert_allclose(tr.up, np.broadcast_to(geometry.up_from_angles(12.0, -20.0), tr.up.shape),
                                atol=1e-12)
     assert np.abs(tr.rate_dps).max() == 0.0
     lin = tr.specific_force_g - tr.up
@@ -56,7 +57,7 @@ def test_shocks_scenario_is_a_fixed_pose_with_zero_net_velocity() -> None:
     # push and stop: each 10 ms sine period integrates to zero velocity (no drift away)
     assert np.abs(lin.sum(axis=0) * 1e-4).max() < 1e-6
     with pytest.raises(ValueError, match="duration_s"):
-        motion.Shocks(duration_s=1.0, period_s=0.5)
+        scenarios.Shocks(duration_s=1.0, period_s=0.5)
 
 
 # Bounds: measured (benchmarks/fusion.py, 120 s; here 30 s, evaluated after 10 s) with margin, and the

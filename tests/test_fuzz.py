@@ -21,9 +21,9 @@ import can
 import pytest
 
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
 from gatewayd.outputs import can_bus
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.daemon import Daemon
+from gatewayd.runtime.systemd import Notifier
 from tests.helpers import free_port
 from tests.support.config import build_config
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 
 from gatewayd.cli import main as cli_main
-from gatewayd.commands import GatewayStatus
 from gatewayd.estimators.result import ResultFlag, TiltResult
 from gatewayd.outputs.modbus import docs
 from gatewayd.outputs.modbus import map as M
+from gatewayd.outputs.snapshot import GatewayStatus
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -200,7 +200,7 @@ async def test_unlock_validated_write_save_and_restart(tmp_path: Path) -> None:
 async def test_preset_and_zero_set_act_on_the_core_angles(tmp_path: Path) -> None:
     stand_in = None
     with contextlib.suppress(ImportError):
-        import gatewayd.calibration.commands  # noqa: F401  (registers zero_set / preset)
+        import gatewayd.commands  # noqa: F401  (registers zero_set / preset)
     if "preset" not in COMMANDS or "zero_set" not in COMMANDS:
         async def offset_to(gw: Any, axis: str, value: float) -> None:
             r = gw.status().last_result

@@ -231,8 +231,10 @@ def test_roll_rate_from_the_gyro_in_dynamic_mode() -> None:
     from gatewayd.config.load import apply_overrides
     from gatewayd.config.schema import Config
     from gatewayd.emulator import make_emulated_bus
-    from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature
+    from gatewayd.emulator.kinematics import WithTemperature
     from gatewayd.emulator.physics import ErrorModel, SensorPhysics
+    from gatewayd.emulator.scenarios import PoseTrajectory
+    from gatewayd.emulator.temperature import ConstantTemperature
     from gatewayd.pipeline import Pipeline
     from gatewayd.profiles.stage import ProfileStage
     from gatewayd.sensors.clock import ManualClock

@@ -21,8 +21,11 @@ import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from gatewayd.config.load import loads_config
-from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature, pose_matrix
+from gatewayd.emulator.kinematics import WithTemperature
+from gatewayd.emulator.scenarios import PoseTrajectory
+from gatewayd.emulator.temperature import ConstantTemperature
 from gatewayd.estimators.result import TiltResult
+from gatewayd.geometry import pose_matrix
 from gatewayd.outputs import build_outputs, can_bus
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.profiles.rollover import EVENTS_FILE

@@ -28,8 +28,10 @@ import pytest
 
 from gatewayd.config.load import loads_config
 from gatewayd.emulator import make_emulated_bus
-from gatewayd.emulator.motion import ConstantTemperature, PoseTrajectory, WithTemperature
+from gatewayd.emulator.kinematics import WithTemperature
 from gatewayd.emulator.physics import ErrorModel, SensorPhysics
+from gatewayd.emulator.scenarios import PoseTrajectory
+from gatewayd.emulator.temperature import ConstantTemperature
 from gatewayd.outputs.base import Output, Snapshot
 from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.systemd import Notifier

@@ -27,8 +27,8 @@ from selenium import webdriver
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 
+from gatewayd import geometry
 from gatewayd.calibration.fixture import pose_rotation
-from gatewayd.emulator import motion as m
 from tests.helpers import free_port, stop_daemon
 from tests.support.web import PITCH, ROLL, FixtureBus, config_text, start
 
@@ -130,7 +130,7 @@ async def test_live_value_follows_the_emulators_pose(tmp_path: Path, browser: Br
         await browser.until(lambda: near(browser, "slope-lat", ROLL, 0.05), 5.0, "roll shown")
         assert await browser.text("valid") == "valid"
         await browser.screenshot("web-level.png")
-        rig.turn(m.pose_matrix(-7.0, 12.0)[0])
+        rig.turn(geometry.pose_matrix(-7.0, 12.0)[0])
         await browser.until(lambda: near(browser, "slope-long", -7.0, 0.05), 10.0, "new pitch shown")
         await browser.until(lambda: near(browser, "slope-lat", 12.0, 0.05), 5.0, "new roll shown")
         # the tumble guide on the same live stream: the part placed at position 0 of the 4-point tumble

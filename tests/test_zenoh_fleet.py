@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from tests.zenoh_procs import Proc, daemon_toml, free_port, open_session, start_router
 
 from gatewayd.outputs.zenoh import codec
+from tests.zenoh_procs import Proc, daemon_toml, free_port, open_session, start_router
 
 RATE_HZ = 20.0  # tilt results per sensor second of every daemon here (emulator in real time)
 

@@ -22,10 +22,6 @@ from gatewayd.commands.layer import (
     register_command,
 )
 
-# Compatibility for `from gatewayd.commands import GatewayStatus` (tests/test_modbus_map.py): the
-# record lives with the Snapshot in gatewayd.outputs.snapshot. Remove once no importer is left.
-from gatewayd.outputs.snapshot import GatewayStatus
-
 __all__ = [
     "COMMANDS",
     "PARAMETERS_FILE",
@@ -37,7 +33,6 @@ __all__ = [
     "CommandSpec",
     "DaemonHost",
     "Gateway",
-    "GatewayStatus",
     "Handler",
     "calibration",
     "firmware_version",

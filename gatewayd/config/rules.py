@@ -21,7 +21,7 @@ from gatewayd.estimators import settings as estimator_settings
 from gatewayd.outputs.canopen import settings as canopen_settings
 from gatewayd.outputs.j1939.settings import rules as j1939_rules
 from gatewayd.outputs.modbus import settings as modbus_settings
-from gatewayd.outputs.zenoh_settings import rules as zenoh_rules
+from gatewayd.outputs.zenoh.settings import rules as zenoh_rules
 from gatewayd.profiles import rules as profile_rules
 from gatewayd.sensors import rules as sensor_rules
 

@@ -20,7 +20,7 @@ from gatewayd.outputs.canopen.settings import CanOpenSettings
 from gatewayd.outputs.j1939.settings import J1939Settings
 from gatewayd.outputs.modbus.settings import ModbusSettings
 from gatewayd.outputs.web.settings import WebSettings
-from gatewayd.outputs.zenoh_settings import ZenohSettings
+from gatewayd.outputs.zenoh.settings import ZenohSettings
 from gatewayd.profiles.settings import ProfileSettings
 from gatewayd.sensors.settings import BusSettings, EmulatorSettings, SensorSettings
 

@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.daemon import Daemon
+from gatewayd.runtime.systemd import Notifier
 from tests.helpers import wait_for
 
 EDS = str(Path(__file__).resolve().parents[2] / "docs" / "gatewayd.eds")

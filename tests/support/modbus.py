@@ -23,10 +23,10 @@ from typing import Any
 from pymodbus.client import AsyncModbusTcpClient
 
 from gatewayd.config.load import loads_config
-from gatewayd.daemon import Daemon
 from gatewayd.outputs.modbus.server import ModbusOutput
+from gatewayd.runtime.daemon import Daemon
 from gatewayd.runtime.status import query, socket_path
-from gatewayd.systemd import Notifier
+from gatewayd.runtime.systemd import Notifier
 from tests.support.daemon import angle_sigmas_deg
 
 PITCH, ROLL, ODR = 10.0, -20.0, 104

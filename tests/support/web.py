@@ -7,10 +7,10 @@ import asyncio
 from pathlib import Path
 from typing import Any
 
+from gatewayd import geometry
 from gatewayd.calibration.fixture import Fixture
 from gatewayd.config.load import loads_config
 from gatewayd.emulator import make_emulated_bus
-from gatewayd.emulator import motion as m
 from gatewayd.emulator.errors import ErrorModel
 from gatewayd.emulator.physics import SensorPhysics
 from gatewayd.outputs.web.server import WebOutput
@@ -28,7 +28,7 @@ class FixtureBus:
     device a calibration has something to find on."""
 
     def __init__(self, pitch_deg: float, roll_deg: float, errors: dict[str, Any] | None = None) -> None:
-        self.fixture = Fixture(m.pose_matrix(pitch_deg, roll_deg)[0])
+        self.fixture = Fixture(geometry.pose_matrix(pitch_deg, roll_deg)[0])
         self.errors = errors or {}
         self.bus: Any = None
         self.clock: Any = None

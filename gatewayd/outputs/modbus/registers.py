@@ -19,9 +19,9 @@ from typing import TYPE_CHECKING, Any
 from gatewayd.config.load import get_value
 
 if TYPE_CHECKING:
-    from gatewayd.commands import GatewayStatus
     from gatewayd.config.schema import Config
     from gatewayd.estimators.result import TiltResult
+    from gatewayd.outputs.snapshot import GatewayStatus
 
 INPUT = "input"  # FC 04
 HOLDING = "holding"  # FC 03 read, FC 06 / FC 16 write

@@ -29,8 +29,8 @@ from aiohttp import web
 
 from gatewayd.commands import COMMANDS, CommandError, CommandErrorKind
 from gatewayd.outputs.base import Output
+from gatewayd.outputs.endpoints import endpoints
 from gatewayd.outputs.web import payload
-from gatewayd.outputs.web.endpoints import endpoints
 from gatewayd.outputs.web.metrics import WebMetrics
 from gatewayd.outputs.web.security import load_or_create_token, same_origin, token_ok, token_path
 from gatewayd.outputs.web.settings import TOKEN_HEADER, WebSettings, page_url
