@@ -16,13 +16,17 @@ acceleration, innovation gating, and a strong bias update whenever a rest detect
 
 Cost: scalar Python per sample (quaternion step, one vector rotation, the low-pass), numpy only for
 batch I/O; the Kalman step runs at `update_rate_hz` on a sample-count schedule, so results do not
-depend on how samples are chunked into batches.
+depend on how samples are chunked into batches. This pure-Python code is the reference; the setting
+``core`` selects the numba port of the same filter (gatewayd/estimators/dynamic_core.py, one compiled
+call per batch), which tests/test_dynamic_core.py holds to this one within 1e-9.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -33,6 +37,7 @@ from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
 D2R = math.pi / 180.0
 R2D = 180.0 / math.pi
 G_MS2 = 9.80665
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,7 +106,18 @@ class DynamicTilt:
                           if info.gyro_full_scale_dps > 0 else math.inf)
         self._acc_sat = (s.gyro_saturation_fraction * info.accel_full_scale_g
                          if info.accel_full_scale_g > 0 else math.inf)
+        self._core: ModuleType | None = None
+        self._core_state: np.ndarray | None = None
+        self._core = _load_core(s.core)
+        if self._core is not None:
+            self._params = self._core.layout.params_from(s, self._ts, self._k, self._lp, self._lpf,
+                                                         self._gyro_sat, self._acc_sat)
         self.reset()
+
+    @property
+    def core(self) -> str:
+        """The implementation in use: "compiled" (numba) or "python" (the reference)."""
+        return "python" if self._core is None else "compiled"
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -141,6 +157,8 @@ class DynamicTilt:
         self._was_sat = False
         self._fast_ok = False
         self._pending_sat_rad = 0.0  # worst-case angle missed while the gyro saturated (adds coherently)
+        if self._core is not None:
+            self._core_state = self._pack()
 
     def _reset_block(self) -> None:
         # sums over the current Kalman block: dt, gyro (rad/s), |g|^2, acc, (|a|-1)^2, |w|^2 dt,
@@ -168,17 +186,22 @@ class DynamicTilt:
 
     @property
     def gyro_bias_dps(self) -> tuple[float, float, float]:
+        self._sync_from_core()
         return (self._b[0] * R2D, self._b[1] * R2D, self._b[2] * R2D)
 
     def set_gyro_bias(self, bias_dps: tuple[float, float, float], sigma_dps: float) -> None:
         """Seed the bias (e.g. from a stored calibration) with its 1-sigma uncertainty."""
+        self._sync_from_core()
         self._b = [v * D2R for v in bias_dps]
         for i in range(2, 5):
             for j in range(5):
                 self._P[i][j] = self._P[j][i] = 0.0
             self._P[i][i] = (sigma_dps * D2R) ** 2
+        if self._core is not None:
+            self._core_state = self._pack()
 
     def diagnostics(self) -> DynamicDiagnostics:
+        self._sync_from_core()
         P = self._P
         return DynamicDiagnostics(
             gyro_bias_dps=self.gyro_bias_dps,
@@ -202,6 +225,8 @@ class DynamicTilt:
         """Process one FIFO batch; per-sample results in a `TiltBatch` (mode "dynamic")."""
         if batch.gyro_dps is None:
             raise ValueError("dynamic tilt got a batch without gyro data")
+        if self._core is not None:
+            return self._update_compiled(batch)
         n = len(batch)
         first = self._count
         if n == 0:
@@ -394,6 +419,87 @@ class DynamicTilt:
         self._count += n
         out = np.asarray(rec, dtype=float).reshape(n, 9)
         return _make_batch(t, out, first, batch.temperature_c, acc)
+
+    # ------------------------------------------------------------------ compiled core
+    def _update_compiled(self, batch: SampleBatch) -> TiltBatch:
+        """The same filter in one numba call (dynamic_core.run_batch); state in `_core_state`."""
+        core, st = self._core, self._core_state
+        assert core is not None and st is not None and batch.gyro_dps is not None
+        first = int(st[core.layout.COUNT])
+        if len(batch) == 0:
+            return _empty_batch(first, batch.temperature_c)
+        t = np.array(batch.t, dtype=np.float64)  # a copy: the result owns its timestamps
+        acc = np.ascontiguousarray(batch.accel_g, dtype=np.float64)
+        gyr = np.ascontiguousarray(batch.gyro_dps, dtype=np.float64)
+        sat_all = bool(batch.flags & BatchFlag.GYRO_SATURATED) and not math.isfinite(self._gyro_sat)
+        first_flags = _FIFO_OVERRUN if (batch.flags & BatchFlag.FIFO_OVERRUN or batch.dropped) else 0
+        q, up, lin, bias, err, flags, ang = core.run_batch(t, acc, gyr, sat_all, first_flags, st,
+                                                           self._params)
+        return TiltBatch(t=t, up=up, error_deg=err, flags=flags, temperature_c=batch.temperature_c,
+                         first_count=first, mode="dynamic", quaternion=q, gyro_bias_dps=bias, gravity_g=up,
+                         linear_accel_g=lin, pitch_deg=ang[0], roll_deg=ang[1], inclination_deg=ang[2],
+                         theta_deg=ang[3], psi_deg=ang[4], phi_deg=ang[5], tilt_asin_deg=ang[6],
+                         tilt_acos_deg=ang[7], tilt_atan_deg=ang[8])
+
+    def _pack(self) -> np.ndarray:
+        """The Python attributes as the compiled core's state vector (layout in dynamic_core)."""
+        assert self._core is not None
+        c = self._core.layout
+        st = np.zeros(c.STATE_SIZE)
+        st[c.Q:c.Q + 4] = self._q
+        st[c.B:c.B + 3] = self._b
+        st[c.LPZ:c.LPZ + 12] = self._lpz
+        st[c.LPY:c.LPY + 6] = self._lpy
+        st[c.W2], st[c.A2], st[c.W_FAST] = self._w2, self._a2, self._w_fast
+        st[c.VEL:c.VEL + 2] = self._vel
+        st[c.V2], st[c.D2] = self._v2, self._d2
+        if self._g_prev is not None:
+            st[c.G_PREV:c.G_PREV + 3] = self._g_prev
+            st[c.HAS_G_PREV] = 1.0
+        st[c.P0:c.P0 + 25] = np.asarray(self._P, dtype=float).ravel()
+        st[c.BLK:c.BLK + 15] = self._blk
+        st[c.BLK_N] = self._blk_n
+        st[c.RXY0:c.RXY0 + 6] = self._rxy0
+        st[c.EXT_MS] = self._ext_ms
+        if self._rest_ref is not None:
+            st[c.REST_REF:c.REST_REF + 6] = self._rest_ref
+            st[c.HAS_REST_REF] = 1.0
+        st[c.REST_TIME], st[c.AT_REST], st[c.NOISE_RAD] = self._rest_time, self._at_rest, self._noise_rad
+        st[c.FLAGS_NOW], st[c.ERR_DEG], st[c.COUNT] = self._flags_now, self._err_deg, self._count
+        st[c.N_REJ], st[c.N_CORR], st[c.N_SHOCK] = self._n_rej, self._n_corr, self._n_shock
+        st[c.N_SAT], st[c.N_GAP], st[c.N_RESTART] = self._n_sat, self._n_gap, self._n_restart
+        st[c.PENDING_TILT_VAR], st[c.WAS_SAT] = self._pending_tilt_var, self._was_sat
+        st[c.FAST_OK], st[c.PENDING_SAT_RAD] = self._fast_ok, self._pending_sat_rad
+        st[c.STARTED], st[c.T_PREV] = self._started, self._t_prev
+        return st
+
+    def _sync_from_core(self) -> None:
+        """Copy the compiled core's state back into the Python attributes (diagnostics, bias seeding)."""
+        if self._core is None or self._core_state is None:
+            return
+        c, st = self._core.layout, self._core_state
+        v = st.tolist()
+        self._q = v[c.Q:c.Q + 4]
+        self._b = v[c.B:c.B + 3]
+        self._lpz = v[c.LPZ:c.LPZ + 12]
+        self._lpy = v[c.LPY:c.LPY + 6]
+        self._w2, self._a2, self._w_fast = v[c.W2], v[c.A2], v[c.W_FAST]
+        self._vel = v[c.VEL:c.VEL + 2]
+        self._v2, self._d2 = v[c.V2], v[c.D2]
+        self._g_prev = tuple(v[c.G_PREV:c.G_PREV + 3]) if v[c.HAS_G_PREV] else None  # type: ignore[assignment]
+        self._P = [v[c.P0 + 5 * i:c.P0 + 5 * i + 5] for i in range(5)]
+        self._blk = v[c.BLK:c.BLK + 15]
+        self._blk_n = int(v[c.BLK_N])
+        self._rxy0 = tuple(v[c.RXY0:c.RXY0 + 6])
+        self._ext_ms = v[c.EXT_MS]
+        self._rest_ref = v[c.REST_REF:c.REST_REF + 6] if v[c.HAS_REST_REF] else None
+        self._rest_time, self._at_rest, self._noise_rad = v[c.REST_TIME], bool(v[c.AT_REST]), v[c.NOISE_RAD]
+        self._flags_now, self._err_deg, self._count = int(v[c.FLAGS_NOW]), v[c.ERR_DEG], int(v[c.COUNT])
+        self._n_rej, self._n_corr, self._n_shock = int(v[c.N_REJ]), int(v[c.N_CORR]), int(v[c.N_SHOCK])
+        self._n_sat, self._n_gap, self._n_restart = int(v[c.N_SAT]), int(v[c.N_GAP]), int(v[c.N_RESTART])
+        self._pending_tilt_var, self._was_sat = v[c.PENDING_TILT_VAR], bool(v[c.WAS_SAT])
+        self._fast_ok, self._pending_sat_rad = bool(v[c.FAST_OK]), v[c.PENDING_SAT_RAD]
+        self._started, self._t_prev = bool(v[c.STARTED]), v[c.T_PREV]
 
     def _store(self, qw: float, qx: float, qy: float, qz: float, *lp: float) -> None:
         self._q = [qw, qx, qy, qz]
@@ -652,6 +758,35 @@ class DynamicTilt:
                 z[o] = r00 * vx + r01 * vy + r02 * vz
                 z[o + 1] = r10 * vx + r11 * vy + r12 * vz
                 z[o + 2] = r20 * vx + r21 * vy + r22 * vz
+
+
+_FIFO_OVERRUN = int(ResultFlag.FIFO_OVERRUN)
+
+
+def _load_core(choice: str) -> ModuleType | None:
+    """The compiled core for `core` = "compiled"/"auto" (None: the Python reference).
+
+    It is imported and run once on one sample here, so that a missing numba, a compile failure or an
+    unusable cache shows at start-up: "auto" then falls back to the reference with a warning,
+    "compiled" fails with the reason.
+    """
+    if choice == "python":
+        return None
+    try:
+        from gatewayd.estimators import dynamic_core as core
+
+        st = np.zeros(core.layout.STATE_SIZE)
+        core.run_batch(np.zeros(1), np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), False, 0, st,
+                       core.layout.params_from(DynamicTiltSettings(), 0.01, 3, _butter2(3.5, 0.01),
+                                        _butter2(1.5, 0.01), 1000.0, 10.0))
+    except Exception as e:  # ImportError, numba's compile errors: the reference still works
+        if choice == "compiled":
+            raise ValueError(f"estimator.dynamic.core = \"compiled\" but the compiled core is unavailable "
+                             f"({type(e).__name__}: {e}); install numba or set core = \"auto\"") from e
+        log.warning("dynamic filter: compiled core unavailable (%s: %s); using the Python reference",
+                    type(e).__name__, e)
+        return None
+    return core
 
 
 def _scalar_update(P: list[list[float]], dx: list[float], j: int, res: float, r: float) -> None:

@@ -161,6 +161,13 @@ class DynamicTiltSettings:
         30.0, unit="Hz", min=1.0, max=2000.0,
         doc="Rate of the Kalman correction (the gyro is integrated at every sample); like MotionDI's "
             "decimation, it trades CPU for nothing measurable above ~20 Hz.")
+    core: str = setting(
+        "auto", choices=("auto", "python", "compiled"),
+        doc="Which implementation runs the filter: \"compiled\" is the numba core "
+            "(gatewayd/estimators/dynamic_core.py, ~10x cheaper per sample, compiled once and cached on "
+            "disk: set NUMBA_CACHE_DIR to a writable directory under ProtectSystem), \"python\" the "
+            "pure-Python reference it is tested against (same results to 1e-9), \"auto\" the compiled "
+            "core when numba imports and compiles, else the reference.")
     max_gap_s: float = setting(
         0.2, unit="s", min=0.001, max=60.0,
         doc="Timestamp gaps up to this are bridged by integrating the gyro (with added uncertainty); "
