@@ -171,3 +171,24 @@ def test_status_is_not_computed_for_a_batch_nobody_takes() -> None:
         ten.offer_batch(fault_result(t[i:i + 3], i), StatusOnce(make))
     # 1 s of 833 Hz in 278 batches, 10 due results (one per 0.1 s): 10 statuses, not 278
     assert 9 <= made <= 11 and made == ten.offered
+
+
+def test_modbus_and_j1939_declare_what_they_send() -> None:
+    from gatewayd.outputs.j1939.node import J1939Output
+    from gatewayd.outputs.j1939.settings import J1939Settings
+    from gatewayd.outputs.modbus.server import ModbusOutput
+    from gatewayd.outputs.modbus.settings import ModbusSettings
+
+    # Modbus answers requests from the newest snapshot: held per batch, its task never woken
+    modbus = ModbusOutput(ModbusSettings())
+    assert modbus.needed_rate_hz() == LATEST_ONLY
+    runner = OutputRunner("modbus", modbus, 0.0)
+    t = 1.0 + np.arange(6) / ODR_HZ
+    runner.offer_batch(fault_result(t, 0), _status())
+    assert len(runner.mailbox) == 0 and modbus.last_snapshot is not None
+    assert modbus.registers.result is modbus.last_snapshot.result  # what the next request encodes
+    # J1939 sends SSI2 every ssi2_period_ms (default 10 ms: 100 Hz), SSI every ssi_period_ms (0 = off):
+    # its need is the fastest positive period; neither periodic = requests only (latest only)
+    assert J1939Output(J1939Settings()).needed_rate_hz() == 1000.0 / J1939Settings().ssi2_period_ms
+    assert J1939Output(J1939Settings(ssi2_period_ms=50, ssi_period_ms=20)).needed_rate_hz() == 50.0
+    assert J1939Output(J1939Settings(ssi2_period_ms=0, ssi_period_ms=0)).needed_rate_hz() == LATEST_ONLY
