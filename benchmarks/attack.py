@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from tests import attack_bus  # noqa: E402
-from tests.test_attack import GYRO_SAVES, Proc, emulator_config, factory_config  # noqa: E402
+from tests.support.attack import GYRO_SAVES, Proc, emulator_config, factory_config  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results" / "attack.json"
 
@@ -106,8 +106,8 @@ def bad_bus(tmp: Path, quick: bool, mode: str) -> dict[str, Any]:
 
 
 def bad_config_reloads(tmp: Path, quick: bool) -> dict[str, Any]:
-    from tests.test_attack import ready_after_reloading
-    from tests.test_systemd import FakeSystemd
+    from tests.support.attack import ready_after_reloading
+    from tests.support.systemd import FakeSystemd
 
     fake = FakeSystemd(str(tmp / "notify.sock"))
     cfg = tmp / "g.toml"

@@ -1,6 +1,6 @@
 """Soak: the daemon at maximum ODR with every output active and random faults, for a while.
 
-One command: ``python benchmarks/soak.py [--seconds 600]`` (tests/test_soak.py runs 60 s of it).
+One command: ``python benchmarks/soak.py [--seconds 600]`` (tests/runtime/test_soak.py runs 60 s of it).
 An in-process daemon runs an emulated IIS2ICLX at 833 Hz (its maximum ODR) in real time with JSON
 lines (every sample, to a file), Modbus TCP (a client polls every 10 ms), zenoh (a subscriber),
 CANopen and J1939 on one python-can virtual bus (a listener counts frames). Every 2-5 s a random

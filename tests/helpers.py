@@ -6,7 +6,11 @@ import asyncio
 import socket
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+TESTS_DIR = Path(__file__).resolve().parent  # scripts run by path in their own process live here
+REPO_ROOT = TESTS_DIR.parent  # docs/, config/, benchmarks/ of the checkout under test
 
 
 def free_port() -> int:

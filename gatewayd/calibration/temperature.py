@@ -24,7 +24,7 @@ poses that share mirrors (0 and 180: +-c) and the fit averages it out.
 Removing an axis' offset drift does not increase the worst error over a full turn and the temperature
 range: an offset's tilt error changes sign under a 180 deg reversal and the sensitivity term's does
 not, so the largest error over the circle is at least the offset part plus the rest
-(tests/test_calibration_population.py draws devices and checks every one).
+(tests/calibration/test_calibration_population.py draws devices and checks every one).
 """
 
 from __future__ import annotations

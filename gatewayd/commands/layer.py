@@ -48,7 +48,8 @@ PARAMETERS_FILE = "parameters.toml"  # saved protocol writes, under gateway.stat
 # The config keys a protocol may write (fnmatch patterns), defined once: `set_config` refuses any
 # other key, and parameters.toml (saved protocol writes) loads only these, so a file planted in the
 # state directory cannot turn on writes, move a listener or enable zenoh commands. Every key in the
-# Modbus holding map, the CANopen object dictionary and the LSS store is in here (tests/test_commands.py).
+# Modbus holding map, the CANopen object dictionary and the LSS store is in here
+# (tests/commands/test_commands.py).
 PROTOCOL_WRITABLE_KEYS: tuple[str, ...] = (
     "slope.source", "slope.*.invert", "slope.*.offset_deg", "slope.*.differential_offset_deg",
     "estimator.mode", "estimator.average_samples", "estimator.lowpass_hz",

@@ -160,7 +160,7 @@ class StaticTilt:
         arithmetic: the AN5551 formulas of `an5551` are evaluated here on one block for the whole batch
         (every asin argument clipped and taken in one call, every angle turned into degrees in one
         call), with the same operations in the same order per element as the one-formula functions,
-        so the results are bit-identical to them (tests/test_static_fused.py keeps that reference).
+        so the results are bit-identical to them (tests/estimators/test_static_fused.py keeps that reference).
         """
         count0 = self._count
         nrows = len(batch)

@@ -2,7 +2,7 @@
 
 Sources are the keys of ../shared/reference/sensors.md (P1 = iis2iclx-pid, P2 = ism330dhcx-pid,
 I1/I2 = ST IIO drivers, K = Linux st_lsm6dsx). Because driver and emulator both read this table, the
-tests also pin the byte values from the reference sheet literally (tests/test_registers.py): a wrong
+tests also pin the byte values from the reference sheet literally (tests/sensors/test_registers.py): a wrong
 entry here must not pass by agreeing with itself.
 
 Reset values other than WHO_AM_I are not in the reference (its "Not confirmed" list, item 3); the ones

@@ -1,0 +1,103 @@
+"""DynamicTilt on real BROAD trials (../shared/data/imu/broad): regression bounds on inclination RMSE.
+
+Skipped with the reason when the data directory is absent (CI puts shared/ beside the clone). The
+metric and loading are benchmarks/broad.py, the same code benchmarks/fusion.py uses.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+import numpy as np
+import pytest
+
+from gatewayd.estimators.dynamic import DynamicTilt
+from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
+from gatewayd.estimators.result import ResultFlag
+from gatewayd.sensors.base import SampleBatch, SensorInfo
+from tests.helpers import REPO_ROOT
+
+_spec = importlib.util.spec_from_file_location(
+    "gatewayd_bench_broad", REPO_ROOT / "benchmarks" / "broad.py")
+assert _spec is not None and _spec.loader is not None
+broad = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = broad  # dataclasses look their module up
+_spec.loader.exec_module(broad)
+
+if not broad.trial_paths():
+    pytest.skip(f"BROAD data not found at {broad.broad_dir()} (set GATEWAYD_BROAD_DIR)",
+                allow_module_level=True)
+
+
+def run_trial(prefix: str, batch: int = 128):
+    path = broad.find_trial(prefix)
+    if path is None:
+        pytest.skip(f"trial {prefix}* missing in {broad.broad_dir()}")
+    tr = broad.load_trial(path)
+    info = SensorInfo(chip="ism330dhcx", bus="test", address=0x6B, accel_axes=3, has_gyro=True, odr_hz=tr.fs,
+                      accel_full_scale_g=16.0, accel_sensitivity_g_per_lsb=0.488e-3,
+                      gyro_full_scale_dps=4000.0, gyro_sensitivity_dps_per_lsb=0.14)
+    f = DynamicTilt(DynamicTiltSettings(), info)
+    outs = [f.update(SampleBatch(t=tr.t[i:i + batch], accel_g=tr.accel_g[i:i + batch],
+                                 gyro_dps=tr.gyro_dps[i:i + batch])) for i in range(0, len(tr.t), batch)]
+    up = np.concatenate([o.up for o in outs])
+    flags = np.concatenate([o.flags for o in outs])
+    err = broad.inclination_error_deg(up, tr.up_ref)
+    return tr, f, err, flags
+
+
+# Bounds: the defaults' RMSE (docs/fusion.md; the defaults were chosen by leave-one-group-out
+# cross-validation, benchmarks/fusion_cv.py, and these trials' cross-validated RMSE is the same) plus
+# ~20 %, with VQF 6D on the same trial for scale. They catch a regression to instantaneous-accelerometer
+# behaviour (fast translation: 10-30 deg for such filters), a lost bias estimate (VQF without bias
+# estimation: ~+0.3-0.6 deg), a lost gyro-delay compensation (fast rotation 09: 0.87 without it) and a
+# blend stuck on the fast low-pass (attached magnet 32: 0.7-1.1 deg).
+@pytest.mark.parametrize(("prefix", "bound", "why"), [
+    ("15_", 0.52, "fast translation, 5.5 g sustained: measured 0.43, VQF 0.47"),
+    ("24_", 0.56, "tapping shocks up to 16 g: measured 0.46, VQF 0.61"),
+    ("08_", 1.40, "fast rotation with breaks, 1360 dps: measured 1.16, VQF 1.76"),
+    ("09_", 0.56, "fast rotation with breaks, 1218 dps: measured 0.46, VQF 0.87"),
+    ("32_", 0.66, "attached magnet (hand-held translation + rotation): measured 0.55, VQF 0.56"),
+])
+def test_broad_trial_rmse(prefix: str, bound: float, why: str) -> None:
+    tr, f, err, flags = run_trial(prefix)
+    st = broad.error_stats(err, tr.mask)
+    assert st["rmse"] < bound, f"{tr.name}: RMSE {st['rmse']:.3f} deg >= {bound} ({why})"
+    d = f.diagnostics()
+    # every trial starts and ends at rest: the rest detector must have fired and learnt a bias that
+    # matches the mean gyro over the final rest (within 0.05 dps: the rest segments' own spread)
+    assert d.at_rest
+    final_rest = tr.gyro_dps[-int(10 * tr.fs):].mean(axis=0)
+    assert np.allclose(d.gyro_bias_dps, final_rest, atol=0.05), (d.gyro_bias_dps, final_rest)
+    assert (flags & ResultFlag.DYNAMIC).all()
+
+
+def test_fast_translation_is_flagged_as_external_acceleration() -> None:
+    tr, _f, _err, flags = run_trial("15_")
+    ext = (flags & ResultFlag.EXTERNAL_ACCEL) != 0
+    # shaken at up to 5.5 g for most of the movement phase, quiet at rest
+    assert ext[tr.mask].mean() > 0.5
+    assert ext[: int(20 * tr.fs)].mean() < 0.05
+
+
+def test_error_deg_covers_the_real_error() -> None:
+    # error_deg is a radial 1-sigma-like estimate (covariance + calibration floor + rate term). For a
+    # 2-D Gaussian error, r <= sigma_radial holds 63 % of the time and r <= 2 sigma_radial 98 %. The
+    # BROAD error also holds the reference's own 0.3-0.4 deg and the IMU's misalignment, so the stated
+    # coverage is looser: per trial >= 45 % within error_deg, >= 93 % within 2 error_deg (measured on
+    # 02/08/10/15/24/28/32: 48-87 % and 95-99 %). Not useless either: median error_deg < 2.5 x the
+    # median real error (measured 1.1-1.8 x), which catches a constant large error report.
+    for prefix in ("08_", "15_", "32_"):
+        tr, f, err, _flags = run_trial(prefix)
+        path = broad.find_trial(prefix)
+        assert path is not None
+        f2 = DynamicTilt(DynamicTiltSettings(), f.info)
+        ed = np.concatenate([f2.update(SampleBatch(t=tr.t[i:i + 128], accel_g=tr.accel_g[i:i + 128],
+                                                   gyro_dps=tr.gyro_dps[i:i + 128])).error_deg
+                             for i in range(0, len(tr.t), 128)])
+        m = tr.mask & np.isfinite(err)
+        e, s = err[m], ed[m]
+        assert np.mean(e <= s) >= 0.45, (tr.name, np.mean(e <= s))
+        assert np.mean(e <= 2 * s) >= 0.93, (tr.name, np.mean(e <= 2 * s))
+        assert np.median(s) < 2.5 * np.median(e), (tr.name, np.median(s), np.median(e))
