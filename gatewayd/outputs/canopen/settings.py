@@ -128,9 +128,10 @@ class CanOpenSettings:
 # The PDO-mappable objects and their sizes come from the object dictionary's table (od.py). Checking a
 # config must not import the CAN stack (od.py builds on the canopen library), so the rule reads
 # `PDO_BITS`, that table's mappable entries and bit lengths, copied here;
-# tests/outputs/canopen/test_canopen_pdo_bits.py checks the copy equals `derive_pdo_bits()` (od.py's
-# own answer) and prints the new literal if not. A mapping entry the copy does not know is handed to od.py's `mappable` for its exact message, so the
-# config file and the SDO writes of 1A00h+n get the one check and the one wording.
+# tests/outputs/canopen/test_canopen_pdo_bits.py checks the copy equals `derive_pdo_bits()` (od.py's own
+# answer) and prints the new literal if not. A mapping entry the copy does not know is handed to od.py's
+# `mappable` for its exact message, so the config file and the SDO writes of 1A00h+n get the one check and
+# the one wording.
 
 PDO_BITS: dict[tuple[int, int], int] = {  # (index, sub) -> bits, the mappable entries of od.OBJECTS
     (0x1001, 0): 8,  # Error register
