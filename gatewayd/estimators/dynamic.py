@@ -18,7 +18,7 @@ Cost: scalar Python per sample (quaternion step, one vector rotation, the low-pa
 batch I/O; the Kalman step runs at `update_rate_hz` on a sample-count schedule, so results do not
 depend on how samples are chunked into batches. This pure-Python code is the reference; the setting
 ``core`` selects the numba port of the same filter (gatewayd/estimators/dynamic_core.py, one compiled
-call per batch), which tests/test_dynamic_core.py holds to this one within 1e-9.
+call per batch), which tests/estimators/test_dynamic_core.py holds to this one within 1e-9.
 """
 
 from __future__ import annotations
@@ -431,15 +431,14 @@ class DynamicTilt:
         t = np.array(batch.t, dtype=np.float64)  # a copy: the result owns its timestamps
         acc = np.ascontiguousarray(batch.accel_g, dtype=np.float64)
         gyr = np.ascontiguousarray(batch.gyro_dps, dtype=np.float64)
-        sat_all = bool(batch.flags & BatchFlag.GYRO_SATURATED) and not math.isfinite(self._gyro_sat)
-        first_flags = _FIFO_OVERRUN if (batch.flags & BatchFlag.FIFO_OVERRUN or batch.dropped) else 0
-        q, up, lin, bias, err, flags, ang = core.run_batch(t, acc, gyr, sat_all, first_flags, st,
-                                                           self._params)
-        return TiltBatch(t=t, up=up, error_deg=err, flags=flags, temperature_c=batch.temperature_c,
-                         first_count=first, mode="dynamic", quaternion=q, gyro_bias_dps=bias, gravity_g=up,
-                         linear_accel_g=lin, pitch_deg=ang[0], roll_deg=ang[1], inclination_deg=ang[2],
-                         theta_deg=ang[3], psi_deg=ang[4], phi_deg=ang[5], tilt_asin_deg=ang[6],
-                         tilt_acos_deg=ang[7], tilt_atan_deg=ang[8])
+        bf = int(batch.flags)  # IntFlag arithmetic costs ~1 us an operation; ints do not
+        sat_all = bool(bf & _GYRO_SATURATED) and not math.isfinite(self._gyro_sat)
+        first_flags = _FIFO_OVERRUN if (bf & _BATCH_FIFO_OVERRUN or batch.dropped) else 0
+        q, up, lin, bias, err, flags, a0, a1, a2, a3, a4, a5, a6, a7, a8 = core.run_batch(
+            t, acc, gyr, sat_all, first_flags, st, self._params)
+        # field order of TiltBatch (see _new_tilt_batch)
+        return _new_tilt_batch((t, up, a0, a1, a2, a3, a4, a5, a6, a7, a8, err, flags, batch.temperature_c,
+                                first, "dynamic", q, bias, None, None, up, lin, None))
 
     def _pack(self) -> np.ndarray:
         """The Python attributes as the compiled core's state vector (layout in dynamic_core)."""
@@ -761,6 +760,21 @@ class DynamicTilt:
 
 
 _FIFO_OVERRUN = int(ResultFlag.FIFO_OVERRUN)
+_GYRO_SATURATED = int(BatchFlag.GYRO_SATURATED)
+_BATCH_FIFO_OVERRUN = int(BatchFlag.FIFO_OVERRUN)
+# TiltBatch is a frozen slots dataclass of 23 fields: its __init__ costs 7-12 us, most of the compiled
+# core's per-batch cost at small batches. It has no __post_init__, so setting the slots directly builds
+# the same object (tests/estimators/test_dynamic_core.py compares every field with the reference's TiltBatch).
+_TILT_BATCH_SLOTS = tuple(getattr(TiltBatch, f) for f in TiltBatch.__dataclass_fields__)
+assert not hasattr(TiltBatch, "__post_init__"), "TiltBatch grew a __post_init__: _new_tilt_batch skips it"
+
+
+def _new_tilt_batch(values: tuple) -> TiltBatch:
+    """TiltBatch(*values) without the frozen dataclass __init__ (values in field order)."""
+    obj = object.__new__(TiltBatch)
+    for slot, v in zip(_TILT_BATCH_SLOTS, values):  # noqa: B905 (lengths fixed: 23 fields, 23 values)
+        slot.__set__(obj, v)
+    return obj
 
 
 def _load_core(choice: str) -> ModuleType | None:

@@ -9,7 +9,8 @@ numba's default place beside this file or in ``NUMBA_CACHE_DIR``, which a system
 
 Exactness: every expression keeps the reference's operation order, and Python's ``max``/``min`` are
 mirrored by `_pmax`/`_pmin` (they treat NaN as Python does), so both agree to rounding
-(tests/test_dynamic_core.py: 1e-9 on BROAD and the emulator scenarios, gaps, restarts and saturation).
+(tests/estimators/test_dynamic_core.py: 1e-9 on BROAD and the emulator scenarios, gaps, restarts and
+saturation).
 
 The filter state is one float64 vector (layout in dynamic_core_step, packed and unpacked by
 `DynamicTilt`), the settings another (`params_from`). Importing this module imports numba: only
@@ -76,8 +77,8 @@ def _clip1(v: float, lo: float) -> float:
 def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, first_flags: int,
               st: np.ndarray, p: np.ndarray):
     """One FIFO batch through the filter; returns (quaternion, up, linear_accel_g, gyro_bias_dps,
-    error_deg, flags, angles) with angles rows: pitch, roll, inclination, theta, psi, phi, tilt_asin,
-    tilt_acos, tilt_atan (degrees). `st` is updated in place."""
+    error_deg, flags, pitch, roll, inclination, theta, psi, phi, tilt_asin, tilt_acos, tilt_atan), the
+    angles in degrees. `st` is updated in place."""
     n = t.shape[0]
     qo = np.empty((n, 4))
     bo = np.empty((n, 3))
@@ -277,10 +278,12 @@ def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, fi
     st[T_PREV] = t[n - 1]
     st[COUNT] += n
 
-    # outputs: normalised quaternion, up vector, angles (the reference's _make_batch / _angles)
+    # outputs: normalised quaternion, up vector, angles (the reference's _make_batch / _angles); nine
+    # separate angle arrays, as the result holds them (slicing rows of one array in Python costs more)
     up = np.empty((n, 3))
     lin = np.empty((n, 3))
-    ang = np.empty((9, n))
+    pitch, roll, incl, psi, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    acos_y, atan_xy = np.empty(n), np.empty(n)
     for i in range(n):
         w, x, y, z = qo[i, 0], qo[i, 1], qo[i, 2], qo[i, 3]
         nq = math.sqrt(w * w + x * x + y * y + z * z)
@@ -291,14 +294,14 @@ def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, fi
         uz = 1 - 2 * (x * x + y * y)
         up[i, 0], up[i, 1], up[i, 2] = ux, uy, uz
         lin[i, 0], lin[i, 1], lin[i, 2] = acc[i, 0] - ux, acc[i, 1] - uy, acc[i, 2] - uz
-        asx = math.asin(_clip1(ux, -1.0)) * R2D
-        ang[0, i] = asx
-        ang[1, i] = math.atan2(uy, uz) * R2D
-        ang[2, i] = math.acos(_clip1(uz, -1.0)) * R2D
-        ang[3, i] = asx
-        ang[4, i] = math.asin(_clip1(uy, -1.0)) * R2D
-        ang[5, i] = math.asin(_clip1(math.sqrt(ux * ux + uy * uy), 0.0)) * R2D
-        ang[6, i] = asx
-        ang[7, i] = math.acos(_clip1(uy, -1.0)) * R2D
-        ang[8, i] = math.atan2(ux, uy) * R2D
-    return qo, up, lin, bo, err_o, fl_o, ang
+        pitch[i] = math.asin(_clip1(ux, -1.0)) * R2D
+        roll[i] = math.atan2(uy, uz) * R2D
+        incl[i] = math.acos(_clip1(uz, -1.0)) * R2D
+        psi[i] = math.asin(_clip1(uy, -1.0)) * R2D
+        phi[i] = math.asin(_clip1(math.sqrt(ux * ux + uy * uy), 0.0)) * R2D
+        acos_y[i] = math.acos(_clip1(uy, -1.0)) * R2D
+        atan_xy[i] = math.atan2(ux, uy) * R2D
+    # theta_deg and tilt_asin_deg equal pitch_deg (the reference computes the same arcsin three times):
+    # copies, so that no consumer sees one array under three names
+    return (qo, up, lin, bo, err_o, fl_o, pitch, roll, incl, pitch.copy(), psi, phi, pitch.copy(), acos_y,
+            atan_xy)

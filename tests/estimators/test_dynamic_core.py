@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,12 +21,12 @@ from gatewayd.estimators.dynamic import DynamicTilt
 from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
 from gatewayd.estimators.result import ResultFlag
 from gatewayd.sensors.base import BatchFlag, SampleBatch, SensorInfo
+from tests.helpers import REPO_ROOT
 
 if importlib.util.find_spec("numba") is None:
     pytest.skip("numba is not installed: the compiled core is unavailable (core = \"auto\" uses the "
                 "reference)", allow_module_level=True)
 
-ROOT = Path(__file__).resolve().parents[1]
 TOL = 1e-9  # the brief's agreement bound; measured differences are ~1e-13 (rounding in libm calls)
 FIELDS = ("quaternion", "up", "gyro_bias_dps", "error_deg", "linear_accel_g", "pitch_deg", "roll_deg",
           "inclination_deg", "theta_deg", "psi_deg", "phi_deg", "tilt_asin_deg", "tilt_acos_deg",
@@ -35,7 +34,7 @@ FIELDS = ("quaternion", "up", "gyro_bias_dps", "error_deg", "linear_accel_g", "p
 
 
 def _bench(name: str):
-    path = ROOT / "benchmarks" / f"{name}.py"
+    path = REPO_ROOT / "benchmarks" / f"{name}.py"
     spec = importlib.util.spec_from_file_location(f"gatewayd_bench_{name}", path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
