@@ -77,8 +77,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from gatewayd.calibration import store
     from gatewayd.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, _load
+    from gatewayd.runtime.storage import StateDirError, resolve_state_dir
 
     cfg, _ = _load(args.config)
+    try:
+        # the directory the daemon uses: a non-root user beside a packaged install (/var/lib/gatewayd
+        # root-only) finds the per-user store the daemon fell back to, not a bare [Errno 13]
+        cfg = resolve_state_dir(cfg, announce=False)
+    except StateDirError as exc:  # a configured directory this user cannot use: one line, exit 2
+        print(f"calibrate {args.action}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     state = cfg.gateway.state_dir
     try:
         if args.action == "show":

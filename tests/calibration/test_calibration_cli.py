@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +15,7 @@ import pytest
 
 from gatewayd.calibration import store
 from gatewayd.cli import main
+from tests.helpers import REPO_ROOT
 
 
 def config(tmp_path: Path) -> str:
@@ -122,3 +128,52 @@ def test_factory_temperature_run_two_point_and_n_point(
     assert n.accel.bias_tempco_g_per_c[1] == pytest.approx(kb_true[1], abs=1e-6)
     assert n.accel.bias_tempco_g_per_c[0] == pytest.approx(kb_true[0], abs=1e-6)  # x ~0 g: offset only
     assert n.accel.sensitivity_tempco_per_c[1] == pytest.approx(dev.sensitivity_tempco_per_c[1], abs=2e-6)
+
+
+# --- not root (issue 17) ---------------------------------------------------------------------------
+
+NOBODY = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups",
+          # only to reach the venv under /root (0700): search/read, never write; access(2) and every
+          # write are still checked as nobody
+          "--inh-caps=+dac_read_search", "--ambient-caps=+dac_read_search"]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="becoming user nobody needs root (setpriv)")
+def test_non_root_user_reads_and_writes_the_per_user_store(request: pytest.FixtureRequest) -> None:
+    """As the daemon does (runtime.storage.resolve_state_dir): with the default state directory not
+    usable by this user (/var/lib/gatewayd root-only, or not creatable under /var/lib), `calibrate`
+    uses the per-user store. Old code: a bare ``[Errno 13]``, or a directory the daemon never reads."""
+    from gatewayd.runtime.storage import DEFAULT_STATE_DIR
+
+    top = Path(tempfile.mkdtemp(prefix="gatewayd-nobody-cal-", dir="/tmp"))  # nobody can search /tmp
+    request.addfinalizer(lambda: shutil.rmtree(top, ignore_errors=True))
+    top.chmod(0o755)
+    home = top / "home"
+    home.mkdir()
+    home.chmod(0o777)
+    cfg = top / "g.toml"  # the default gateway.state_dir: not configured
+    cfg.write_text("[sensor.emulator]\n")
+    record = store.CalibrationRecord(store.SensorIdentity("iis2iclx", "emulator", 0x6A), method="import",
+                                     quality="GOOD", residual_mg=0.2)
+    exported = top / "cal.json"
+    exported.write_text(store.dumps(record))
+    for p in (cfg, exported):
+        p.chmod(0o644)
+    env = {k: v for k, v in os.environ.items() if k != "XDG_STATE_HOME"}
+    env.update(HOME=str(home), PYTHONPATH=str(REPO_ROOT), GATEWAYD_CONFIG=str(top / "missing.toml"))
+
+    def calibrate(*argv: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*NOBODY, sys.executable, "-m", "gatewayd", "calibrate", *argv, "--config",
+                               str(cfg)], capture_output=True, text=True, timeout=60, cwd=top, env=env,
+                              check=False)
+
+    user_store = home / ".local" / "state" / "gatewayd" / "calibration.json"
+    probe = subprocess.run([*NOBODY, "test", "-w", DEFAULT_STATE_DIR], check=False)
+    assert probe.returncode != 0, f"{DEFAULT_STATE_DIR} is writable by nobody: nothing to fall back from"
+    r = calibrate("show")
+    assert r.returncode == 0 and f"no calibration stored ({user_store})" in r.stdout, r
+    r = calibrate("import", str(exported))
+    assert r.returncode == 0 and str(user_store) in r.stdout, r
+    r = calibrate("show")
+    assert r.returncode == 0 and '"method": "import"' in r.stdout and "Traceback" not in r.stderr, r
+    assert user_store.stat().st_uid == 65534  # written by nobody, in nobody's HOME
