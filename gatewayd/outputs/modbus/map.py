@@ -30,6 +30,7 @@ from gatewayd.outputs.modbus.registers import (
     DecodeError,
     Frame,
     Register,
+    angle,
     cfg,
     cfg_code,
     decode_write,
@@ -131,10 +132,13 @@ ANGLES: tuple[tuple[str, str, str], ...] = (
     ("roll_deg", "roll_raw", "AN5551 roll atan2(up_y, up_z) (eq. 8), before the [slope] stage."),
 )
 
+INVALID_DOC = (" Reads the type's 'no value' sentinel (int16 -32768, int32 -2147483648, float32 NaN) "
+               "while the result is not valid (status bit 0 clear: saturated, sensor fault, stale, ...).")
+NO_VALUE = " The sentinel while the result is not valid."
 PITCH_DOC = ("Pitch = longitudinal slope: the [slope] stage's output (source angle theta or pitch, "
-             "inversion, offset, differential offset; zero-set and preset act on it).")
+             "inversion, offset, differential offset; zero-set and preset act on it)." + INVALID_DOC)
 ROLL_DOC = ("Roll = lateral slope: the [slope] stage's output (source psi or roll, inversion, offset, "
-            "differential offset; zero-set and preset act on it).")
+            "differential offset; zero-set and preset act on it)." + INVALID_DOC)
 
 
 def _counter(key: str, sub: str = "") -> Callable[[Frame], Any]:
@@ -150,8 +154,8 @@ def _counter(key: str, sub: str = "") -> Callable[[Frame], Any]:
 def _inputs() -> tuple[Register, ...]:
     r: list[Register] = [
         Register(INPUT, 0, "status", "bits", "Status bits (table below).", get=status_word, core=True),
-        Register(INPUT, 1, "pitch", "int16", PITCH_DOC, "deg", 0.01, res("slope_long_deg"), core=True),
-        Register(INPUT, 2, "roll", "int16", ROLL_DOC, "deg", 0.01, res("slope_lat_deg"), core=True),
+        Register(INPUT, 1, "pitch", "int16", PITCH_DOC, "deg", 0.01, angle("slope_long_deg"), core=True),
+        Register(INPUT, 2, "roll", "int16", ROLL_DOC, "deg", 0.01, angle("slope_lat_deg"), core=True),
         Register(INPUT, 3, "sample_counter", "uint32", "Samples since start, wraps at 2^32; a new value "
                  "means a new sample.", get=res("sample_count"), core=True),
         Register(INPUT, 5, "result_flags", "bits",
@@ -185,20 +189,23 @@ def _inputs() -> tuple[Register, ...]:
                  "s", 1.0, lambda f: math.ceil(f.unlock_remaining_s) if f.unlocked else 0),
     ]
     for i, (attr, name, doc) in enumerate(ANGLES):
-        r.append(Register(INPUT, 20 + i, f"{name}_i16", "int16", doc, "deg", 0.01, res(attr)))
+        r.append(Register(INPUT, 20 + i, f"{name}_i16", "int16", doc + NO_VALUE, "deg", 0.01,
+                          angle(attr)))
     r.append(Register(INPUT, 30, "word_order_check", "uint32", "Constant 0x01020304 (16909060): reads "
                       "0x0102, 0x0304 with word_order = big, 0x0304, 0x0102 with little.",
                       get=lambda f: WORD_ORDER_PATTERN))
-    r.append(Register(INPUT, 40, "pitch_i32", "int32", PITCH_DOC, "deg", 0.001, res("slope_long_deg")))
-    r.append(Register(INPUT, 42, "roll_i32", "int32", ROLL_DOC, "deg", 0.001, res("slope_lat_deg")))
+    r.append(Register(INPUT, 40, "pitch_i32", "int32", PITCH_DOC, "deg", 0.001, angle("slope_long_deg")))
+    r.append(Register(INPUT, 42, "roll_i32", "int32", ROLL_DOC, "deg", 0.001, angle("slope_lat_deg")))
     for i, (attr, name, doc) in enumerate(ANGLES):
-        r.append(Register(INPUT, 44 + 2 * i, f"{name}_i32", "int32", doc, "deg", 0.001, res(attr)))
-    r.append(Register(INPUT, 100, "pitch_f32", "float32", PITCH_DOC, "deg", None, res("slope_long_deg"),
+        r.append(Register(INPUT, 44 + 2 * i, f"{name}_i32", "int32", doc + NO_VALUE, "deg", 0.001,
+                          angle(attr)))
+    r.append(Register(INPUT, 100, "pitch_f32", "float32", PITCH_DOC, "deg", None, angle("slope_long_deg"),
                       core=True))
-    r.append(Register(INPUT, 102, "roll_f32", "float32", ROLL_DOC, "deg", None, res("slope_lat_deg"),
+    r.append(Register(INPUT, 102, "roll_f32", "float32", ROLL_DOC, "deg", None, angle("slope_lat_deg"),
                       core=True))
     for i, (attr, name, doc) in enumerate(ANGLES):
-        r.append(Register(INPUT, 104 + 2 * i, f"{name}_f32", "float32", doc, "deg", None, res(attr)))
+        r.append(Register(INPUT, 104 + 2 * i, f"{name}_f32", "float32", doc + NO_VALUE, "deg", None,
+                          angle(attr)))
     a = 104 + 2 * len(ANGLES)  # 122
     r += [
         Register(INPUT, a, "temperature_f32", "float32", "Sensor die temperature.", "degC", None,

@@ -171,6 +171,18 @@ def res(attr: str) -> Callable[[Frame], Any]:
     return lambda f: None if f.result is None else getattr(f.result, attr)
 
 
+def angle(attr: str) -> Callable[[Frame], Any]:
+    """A getter for an angle: None (the type's sentinel, e.g. int16 0x8000) unless the result is valid
+    and fresh, so a PLC that reads only the angle registers never sees a clipped or stale angle that looks
+    good (the same rule as the CANopen 6010h/6020h error value and the J1939 error indicator)."""
+    def get(f: Frame) -> Any:
+        r = f.result
+        if r is None or not r.valid or f.stale:
+            return None
+        return getattr(r, attr)
+    return get
+
+
 def cfg(key: str) -> Callable[[Frame], Any]:
     """A getter: a config value (dotted key) of the frame's config."""
     return lambda f: None if f.config is None else get_value(f.config, key)

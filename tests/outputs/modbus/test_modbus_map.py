@@ -91,7 +91,10 @@ def test_missing_values_read_as_sentinels_and_out_of_range_saturates() -> None:
     f = M.Frame(result(slope_long_deg=nan, slope_lat_deg=400.0, temperature_c=nan, error_deg=nan,
                        valid=False, flags=ResultFlag.SENSOR_FAULT), status(), None)
     regs = M.encode_inputs(f)
-    assert regs[1] == 0x8000 and regs[2] == 32767  # NaN sentinel; 400 deg saturates short of it
+    # an invalid result: every angle is the sentinel (issue 16 item 7), whatever its value
+    assert regs[1] == 0x8000 and regs[2] == 0x8000
+    valid = M.encode_inputs(M.Frame(result(slope_long_deg=nan, slope_lat_deg=400.0), status(), None))
+    assert valid[1] == 0x8000 and valid[2] == 32767  # NaN sentinel; 400 deg saturates short of it
     assert regs[6] == 0x8000 and regs[7] == 0xFFFF
     assert (regs[40], regs[41]) == (0x8000, 0)
     assert math.isnan(struct.unpack(">f", struct.pack(">HH", *regs[100:102]))[0])
