@@ -54,6 +54,8 @@ STATUS_BITS: tuple[tuple[int, str, str], ...] = (
     (8, "saturated", "A raw axis hit full scale."),
     (9, "external_acceleration", "Not at rest: external acceleration disturbs the angles."),
     (10, "writes_unlocked", "The write window of the connection reading it is open (holding register 0)."),
+    (11, "storage_fault", "A save to the state directory failed (disk full, read-only); the angles stay "
+         "valid, the save is retried."),
 )
 
 CAL_STATES = ("uncalibrated", "calibrated", "collecting", "invalid", "disabled", "no sensor", "error")
@@ -84,6 +86,7 @@ def status_word(f: Frame) -> int:
         "saturated": bool(flags & F.SATURATED),
         "external_acceleration": bool(flags & (F.NOT_AT_REST | F.EXTERNAL_ACCEL)),
         "writes_unlocked": f.unlocked,
+        "storage_fault": f.status is not None and bool((f.status.counters or {}).get("storage_fault")),
     }
     return sum(1 << bit for bit, name, _ in STATUS_BITS if bits[name])
 

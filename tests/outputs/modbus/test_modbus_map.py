@@ -126,6 +126,13 @@ def test_status_bits(flags: ResultFlag, cal: dict[str, str], stale: bool, bits: 
     assert {b for b in range(16) if word >> b & 1} == bits
 
 
+def test_storage_fault_bit_from_the_pushed_status() -> None:
+    """Issue 21: a failed save is its own status bit (11); the angles stay valid (bit 0)."""
+    word = M.status_word(M.Frame(result(), status(counters={"storage_fault": "[Errno 28] No space"}), None))
+    assert {b for b in range(16) if word >> b & 1} == {0, 11}
+    assert M.status_word(M.Frame(result(), status(counters={"storage_fault": None}), None)) == 1
+
+
 def test_calibration_codes() -> None:
     regs = M.encode_inputs(M.Frame(result(), status(calibration={"state": "calibrated", "quality": "GOOD"}),
                                    None))
