@@ -43,7 +43,7 @@ class PluginCommand:
 PLUGIN_COMMANDS: tuple[PluginCommand, ...] = (
     PluginCommand("calibrate", "run a calibration procedure and store the result",
                   "gatewayd.calibration.cli"),
-    PluginCommand("budget", "accuracy budget (AN5551) for a configuration", "gatewayd.budget"),
+    PluginCommand("budget", "accuracy budget (AN5551) for a configuration", "gatewayd.budget.cli"),
     PluginCommand("modbus-map", "print the Modbus register map", "gatewayd.outputs.modbus.cli"),
     PluginCommand("status", "query a running gateway", "gatewayd.runtime.status"),
     PluginCommand("zenoh", "subscribe to, query and command gateways over zenoh",

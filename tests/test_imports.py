@@ -42,7 +42,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("pipeline", ("pipeline", "replay")),
     ("commands", ("commands", "commands.*", "*.commands")),
     ("outputs", ("outputs", "outputs.*", "status", "systemd")),
-    ("runtime", ("daemon", "runtime", "runtime.*", "cli", "*.cli", "calibration.cli", "__main__")),
+    ("runtime", ("daemon", "runtime", "runtime.*", "cli", "*.cli", "calibration.cli", "budget.cli",
+                 "__main__")),
 )
 
 MAX_LINES = 500

@@ -180,3 +180,41 @@ def test_cli_bad_input_exits_2(capsys) -> None:
     assert cli_main(["budget", "--sensor", "iis2iclx", "--samples", "60", "--odr", "50"]) == 0
     cap = capsys.readouterr()
     assert "no 50 Hz ODR (nearest 52 Hz)" in cap.err and "zero-g offset" in cap.out
+
+
+def _budget_json(capsys: pytest.CaptureFixture[str], *argv: str) -> dict:
+    assert cli_main(["budget", *argv, "--json", "--samples", "60"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_cli_takes_a_gateway_config(tmp_path, capsys) -> None:
+    """Issue 17: `budget --sensor gatewayd.toml` wanted a sensor parameter file. A file with a [sensor]
+    or [gateway] table is read as a gateway config: its chip, ODR and full scale are the budget's."""
+    cfg = tmp_path / "gatewayd.toml"
+    cfg.write_text('[sensor]\nchip = "ism330dhcx"\nodr_hz = 208.0\naccel_full_scale_g = 4.0\n'
+                   'gyro_full_scale_dps = 500.0\n[estimator]\nmode = "dynamic"\n', encoding="utf-8")
+    from_config = _budget_json(capsys, "--sensor", str(cfg))
+    assert from_config["sensor"]["chip"] == "ism330dhcx", from_config["sensor"]
+    assert from_config["conditions"]["odr_hz"] == 208.0
+    assert from_config["conditions"]["full_scale_g"] == 4.0
+    by_hand = _budget_json(capsys, "--sensor", "ism330dhcx", "--odr", "208", "--full-scale", "4")
+    assert from_config["rows"] == by_hand["rows"]  # the same budget as the part with the same settings
+    overridden = _budget_json(capsys, "--sensor", str(cfg), "--odr", "52")
+    assert overridden["conditions"]["odr_hz"] == 52.0  # an option given still wins
+    only_gateway = tmp_path / "gw.toml"  # [gateway] alone: the embedded defaults (iis2iclx, 52 Hz, 2 g)
+    only_gateway.write_text('[gateway]\nid = "gw7"\n', encoding="utf-8")
+    defaults = _budget_json(capsys, "--sensor", str(only_gateway))
+    assert defaults["conditions"]["odr_hz"] == 52.0 and defaults["conditions"]["full_scale_g"] == 2.0
+
+
+def test_cli_wrong_sensor_file_says_what_it_takes(tmp_path, capsys) -> None:
+    bad_config = tmp_path / "bad.toml"
+    bad_config.write_text('[sensor]\nchip = "lis3dh"\n', encoding="utf-8")
+    assert cli_main(["budget", "--sensor", str(bad_config)]) == 2
+    err = capsys.readouterr().err
+    assert "sensor.chip" in err and "lis3dh" in err and "read as a gateway config" in err, err
+    neither = tmp_path / "neither.toml"
+    neither.write_text('[outputs.modbus]\nenabled = false\n', encoding="utf-8")
+    assert cli_main(["budget", "--sensor", str(neither)]) == 2
+    err = capsys.readouterr().err
+    assert "neither.toml: outputs: unknown table" in err and "a gateway config ([sensor] or [gateway]" in err
