@@ -8,7 +8,9 @@ root (root reads a mode-000 file).
 
 Wrong input is: a missing file, a directory where a file is expected, an unreadable file, a file that is
 not what it should be (garbage, not UTF-8), a missing output directory, a bad option value. Not wrong
-input, and not here: a daemon that is not running (``status``: exit 1), hardware that is absent.
+input, and not here: a daemon that is not running (``status``: exit 1), a zenoh router that is not up
+(``zenoh``: exit 1), hardware that is absent. Cases that need another user than the one running the
+tests (`ROOT_ONLY`: a state directory only its owner may use) skip, saying so, when not run as root.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from gatewayd.cli import build_parser
 
 NOBODY = 65534
 AS_ROOT = os.geteuid() == 0
+# (command path, label) of cases that are wrong input only for another user: run as nobody, so as root
+ROOT_ONLY = {(("calibrate", "show"), "unreadable state dir")}
 
 
 def command_paths() -> list[tuple[str, ...]]:
@@ -76,7 +80,14 @@ class Files:
         private.chmod(0o700)
         self.private_config = base / "private.toml"  # a state directory nobody may read
         self.private_config.write_text(f'[gateway]\nstate_dir = "{private}"\n')
-        for p in (self.garbage, self.binary, self.csv, self.config, self.private_config):
+        self.bad_chip_config = base / "bad-chip.toml"  # a gateway config (it has [sensor]) with a wrong key
+        self.bad_chip_config.write_text('[sensor]\nchip = "lis3dh"\n')
+        self.neither_toml = base / "neither.toml"  # valid TOML, neither a gateway config nor a part file
+        self.neither_toml.write_text('[outputs.modbus]\nenabled = false\n')
+        self.json5_garbage = base / "garbage.json5"
+        self.json5_garbage.write_text("{ not json5 ][\n")
+        for p in (self.garbage, self.binary, self.csv, self.config, self.private_config, self.bad_chip_config,
+                  self.neither_toml, self.json5_garbage):
             p.chmod(0o644)
 
 
@@ -122,16 +133,33 @@ def _cases() -> dict[tuple[str, ...], list[tuple[str, tuple[str, ...], bool]]]:
                                                            "{missing}"), False)],
         ("budget",): [*(case for case in _input_cases("budget", "--sensor", "{F}")),
                       ("bad odr", ("budget", "--sensor", "iis2iclx", "--odr", "fast"), False),
-                      ("unknown part", ("budget", "--sensor", "lis3dh"), False)],
+                      ("unknown part", ("budget", "--sensor", "lis3dh"), False),
+                      ("gateway config with a bad chip", ("budget", "--sensor", "{bad_chip_config}"), False),
+                      ("neither config nor part file", ("budget", "--sensor", "{neither_toml}"), False),
+                      ("negative odr", ("budget", "--sensor", "iis2iclx", "--odr", "-1"), False)],
         ("modbus-map",): [("check without output", ("modbus-map", "--check"), False),
                           ("output is a directory", ("modbus-map", "-o", "{directory}"), False),
                           ("missing output dir", ("modbus-map", "-o", "{no_dir}"), False)],
-        ("status",): [*(case for case in _input_cases("status", "--config", "{F}"))],
+        ("status",): [*(case for case in _input_cases("status", "--config", "{F}")),
+                      ("socket is a directory", ("status", "--socket", "{directory}"), False),
+                      ("socket is a regular file", ("status", "--socket", "{csv}"), False)],
         ("zenoh",): [("no action", ("zenoh",), False), ("bad mode", ("zenoh", "--mode", "router", "alive"),
-                                                         False)],
-        ("zenoh", "sub"): [("bad count", ("zenoh", "sub", "-n", "many"), False)],
-        ("zenoh", "get"): [("no key", ("zenoh", "get"), False)],
-        ("zenoh", "cmd"): [("no name", ("zenoh", "cmd", "gatewayd/gw1/tilt0"), False)],
+                                                         False),
+                     ("missing config file", ("zenoh", "--config-file", "{missing}", "alive"), False),
+                     ("config file is a directory", ("zenoh", "--config-file", "{directory}", "alive"),
+                      False),
+                     ("unreadable config file", ("zenoh", "--config-file", "{unreadable}", "alive"), AS_ROOT),
+                     ("config file not JSON5", ("zenoh", "--config-file", "{json5_garbage}", "alive"), False),
+                     ("bogus endpoint", ("zenoh", "--connect", "bogus", "alive"), False),
+                     ("zero timeout", ("zenoh", "--timeout", "0", "alive"), False)],
+        ("zenoh", "sub"): [("bad count", ("zenoh", "sub", "-n", "many"), False),
+                           ("bogus endpoint", ("zenoh", "--connect", "tcp/", "sub", "-n", "1"), False)],
+        ("zenoh", "get"): [("no key", ("zenoh", "get"), False),
+                           ("missing config file", ("zenoh", "--config-file", "{missing}", "get", "k"),
+                            False)],
+        ("zenoh", "cmd"): [("no name", ("zenoh", "cmd", "gatewayd/gw1/tilt0"), False),
+                           ("bogus endpoint", ("zenoh", "--connect", "udp:1", "cmd", "gatewayd/gw1/tilt0",
+                                               "zero_set"), False)],
         ("zenoh", "alive"): [("bad timeout", ("zenoh", "--timeout", "soon", "alive"), False)],
         ("canopen-docs",): [("output is a file", ("canopen-docs", "--output", "{csv}"), False),
                             ("missing output dir", ("canopen-docs", "--output", "{no_dir}"), False),
@@ -186,8 +214,11 @@ def test_every_command_has_wrong_input_cases() -> None:
                          ids=[f"{' '.join(c[0])}: {c[1]}" for c in ALL_CASES])
 def test_wrong_input_exits_2_without_traceback(path: tuple[str, ...], label: str, argv: tuple[str, ...],
                                               as_nobody: bool, files: Files) -> None:
+    if (path, label) in ROOT_ONLY and not AS_ROOT:
+        pytest.skip("needs root: the case is wrong input only for another user (run as nobody via setpriv)")
     r = run(argv, files, as_nobody)
     assert "Traceback" not in r.stderr, r.stderr
+    assert ".rs:" not in r.stderr, r.stderr  # no Rust source path (zenoh's errors carry them)
     assert r.returncode == 2, (r.returncode, r.stderr)
     message = r.stderr.strip()
     assert message, "no message"

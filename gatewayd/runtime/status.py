@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import socket
+import stat
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -367,9 +368,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the raw JSON document")
 
 
+def not_a_socket(path: Path) -> str | None:
+    """Why ``path`` cannot be a status socket (it exists and is something else), or None. A missing
+    path is left to `query` ("no gatewayd answers"): the daemon is not running, or not yet."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"{exc.strerror or exc}"
+    if stat.S_ISSOCK(mode):
+        return None
+    what = "a directory" if stat.S_ISDIR(mode) else \
+        ("a regular file" if stat.S_ISREG(mode) else "another kind of file")
+    return f"is not a socket ({what}; expected the daemon's {SOCKET_NAME} in its gateway.state_dir)"
+
+
 def main(args: argparse.Namespace) -> int:
     if args.socket:
         path = Path(args.socket)
+        problem = not_a_socket(path)
+        if problem is not None:  # bad input, not a daemon that is down (exit 1 is for that)
+            print(f"gatewayd status: --socket {path}: {problem}", file=sys.stderr)
+            return 2
     else:
         from gatewayd.config.load import ConfigError, resolve_config
 

@@ -10,11 +10,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+# zenoh's errors end with the Rust source line that raised them (" at /root/.cargo/.../lib.rs:1507."):
+# of no use to the user, and it makes one problem two screens wide
+_RUST_LOCATION = re.compile(r"\s*\bat \S+\.rs:\d+\.?")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,7 +54,7 @@ def _open(args: argparse.Namespace) -> Any:
     from gatewayd.outputs.zenoh.session import session_config
     from gatewayd.outputs.zenoh.settings import ZenohSettings
 
-    settings = ZenohSettings(mode=args.mode, listen=(), connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
+    settings = ZenohSettings(mode=args.mode, listen=(), connect=tuple(args.connect or [DEFAULT_CONNECT]),
                              multicast_scouting=args.multicast_scouting, config_file=args.config_file,
                              timestamps=False)
     return zenoh.open(session_config(settings))
@@ -66,12 +73,66 @@ def _print(obj: Any) -> None:
     print(json.dumps(obj, separators=(",", ":")), flush=True)
 
 
+def without_rust_location(text: str) -> str:
+    """zenoh's message without the Rust source paths it carries."""
+    return _RUST_LOCATION.sub("", text).strip()
+
+
+def one_line(text: str) -> str:
+    """A zenoh message on one line: a JSON5 parse error (a pest report: ``--> L:C``, the source line,
+    ``= expected ...``) becomes ``at line L:C: expected ...``."""
+    text = without_rust_location(text)
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if len(lines) <= 1:
+        return text
+    where = re.search(r"-->\s*(\d+:\d+)", text)
+    said = [ln.lstrip("=").strip() for ln in lines if ln.startswith("=")]
+    head = lines[0].split("-->")[0].strip().rstrip(":")
+    return f"{head}: not valid JSON5" + (f" at line:column {where.group(1)}" if where else "") + \
+        (f": {'; '.join(said)}" if said else "")
+
+
+def arguments_problem(args: argparse.Namespace) -> str | None:
+    """Bad input found before a session is opened (exit 2): the options, named, and what they take."""
+    from gatewayd.outputs.zenoh.settings import endpoints_problem
+
+    if args.connect:
+        problem = endpoints_problem(tuple(args.connect))
+        if problem is not None:
+            return f"--connect: expected {problem}"
+    if args.config_file:
+        p = Path(args.config_file)
+        if not p.is_file():
+            why = "is a directory" if p.is_dir() else \
+                ("is not a regular file" if p.exists() else "no such file")
+            return f"--config-file {p}: {why} (expected a zenoh JSON5 config file)"
+        if not os.access(p, os.R_OK):
+            return f"--config-file {p}: permission denied (expected a readable zenoh JSON5 config file)"
+    if not args.timeout > 0:
+        return f"--timeout {args.timeout:g}: expected a positive number of seconds"
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
+    problem = arguments_problem(args)
+    if problem is not None:
+        print(f"gatewayd zenoh: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        from gatewayd.outputs.zenoh.session import ZenohConfigError  # imports zenoh
+    except ImportError as exc:
+        print(f"gatewayd zenoh: the zenoh Python package (eclipse-zenoh) is not installed ({exc})",
+              file=sys.stderr)
+        return EXIT_FAILURE
     try:
         session = _open(args)
-    except Exception as exc:
-        print(f"gatewayd zenoh: cannot open a session ({', '.join(args.connect) or 'tcp/127.0.0.1:7447'}): "
-              f"{exc}", file=sys.stderr)
+    except ZenohConfigError as exc:  # a config file zenoh does not accept (its JSON5): bad input
+        message = one_line(str(exc)).replace("outputs.zenoh.config_file = ", "--config-file ")
+        print(f"gatewayd zenoh: {message}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:  # nobody to connect to, a port in use: a runtime failure
+        print(f"gatewayd zenoh: cannot open a session ({', '.join(args.connect) or DEFAULT_CONNECT}): "
+              f"{one_line(str(exc))}", file=sys.stderr)
         return EXIT_FAILURE
     try:
         return _run(session, args)
