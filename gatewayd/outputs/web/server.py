@@ -214,7 +214,10 @@ class WebOutput(Output):
 
     async def _state(self, request: web.Request) -> web.Response:
         snap = self.last_snapshot
-        status = self._status()
+        # the status now, not the newest pushed one: a snapshot's status is as old as its result (up
+        # to 1/rate_hz, more while this output's mailbox lags), and the page reads this right after a
+        # command (a tumble's last step applies a calibration): it must show what the command did
+        status = self.gateway.status() if self.gateway is not None else self._status()
         chip = status.chip if status is not None else "iis2iclx"
         s = self.settings
         status_block = payload.status_doc(status)
