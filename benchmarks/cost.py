@@ -55,7 +55,7 @@ PI4_SLOWDOWN = 5.0
 PI4_SOURCE = ("assumed, not measured on a Pi: pyperformance-style pure-Python runs on a Pi 4 (Cortex-A72 "
               "1.5 GHz) are commonly 4-6x slower per core than a ~3 GHz x86-64 core; issue 18 says 3-5x")
 BUS_METHODS = ("read_byte_data", "write_byte_data", "read_i2c_block_data", "write_i2c_block_data", "i2c_rdwr")
-OUTPUT_SETS = ("json", "all", "all+web")
+OUTPUT_SETS = ("json", "all", "all+web")  # and "json+NAME" (--child only): one output's share
 
 
 # --- one configuration (child process) -------------------------------------------------------------
@@ -120,6 +120,12 @@ def _config(spec: dict[str, Any]) -> Any:
             ov.update({"outputs.web.port": 0})
         else:
             ov["outputs.web.enabled"] = False
+        if spec["outputs"].startswith("json+"):  # one output's share: JSON lines and that output only
+            keep = spec["outputs"].removeprefix("json+")
+            for n in ("zenoh", "modbus", "canopen", "j1939", "web"):
+                ov[f"outputs.{n}.enabled"] = n == keep
+            if keep == "web":
+                ov["outputs.web.port"] = 0
     return apply_overrides(Config(), ov, source="benchmarks/cost.py")
 
 
