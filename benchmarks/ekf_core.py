@@ -9,9 +9,9 @@ cut into batches of 1, 4, 16, 64 and 256 samples, one call per batch as the daem
 kernel alone (dynamic_core.run_batch: what the TiltBatch around it costs is the difference), VQF's
 per-sample `update` (one Python call per sample, the loop in Python) and its `updateBatch` (one call per
 batch). Cost = thread CPU time per sample (time.thread_time: other processes on a loaded machine do not
-count), best of --repeats; the ratios are what to read (absolute figures vary 1.6-3.2x between runs on
-a shared box). The target (issue 18): compiled per-sample cost at the daemon's batch <= VQF's
-per-sample `update`.
+count), best of --repeats run interleaved; the ratios are what to read (absolute figures vary
+1.6-3.2x between runs on a shared box). The target (issue 18): compiled per-sample cost at the
+daemon's batch <= VQF's per-sample `update`.
 
 Start-up: a fresh interpreter imports gatewayd's filter, builds it and produces its first result, once
 with an empty numba cache (cold: compiles) and once with that cache filled (warm), wall time; target
@@ -62,60 +62,67 @@ def stream(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t, acc, gyr
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        c0 = time.thread_time()
-        fn()
-        best = min(best, time.thread_time() - c0)
-    return best
-
-
 def costs(n: int, repeats: int) -> dict[str, dict[str, float]]:
-    """us of thread CPU per sample, per filter and batch size."""
+    """us of thread CPU per sample, per filter and batch size (best of `repeats`, interleaved)."""
     from vqf import VQF
+
+    from gatewayd.estimators import dynamic_core
 
     t, acc, gyr = stream(n)
     gyr_rad = np.ascontiguousarray(np.radians(gyr))
     acc_ms2 = np.ascontiguousarray(acc * G)
-    from gatewayd.estimators import dynamic_core
-
-    out: dict[str, dict[str, float]] = {k: {} for k in ("reference", "compiled", "compiled_kernel",
-                                                         "vqf_update", "vqf_updateBatch")}
+    names = ("reference", "compiled", "compiled_kernel", "vqf_update", "vqf_updateBatch")
+    out: dict[str, dict[str, float]] = {k: {} for k in names}
     for b in BATCHES:
         batches = [SampleBatch(t=t[i:i + b], accel_g=acc[i:i + b], gyro_dps=gyr[i:i + b])
                    for i in range(0, n, b)]
-        for name, core in (("reference", "python"), ("compiled", "compiled")):
-            def run(core=core, batches=batches) -> None:
-                f = DynamicTilt(DynamicTiltSettings(core=core), info())
+
+        # each maker builds a fresh filter outside the clock and returns the timed loop
+        def tilt(core: str, batches=batches):
+            f = DynamicTilt(DynamicTiltSettings(core=core), info())
+
+            def loop() -> None:  # results dropped as they come, as the daemon's fan-out does
                 for sb in batches:
                     f.update(sb)
-            # construction (and the compiled core's one-sample check) is outside what we want: subtract it
-            empty = _best(lambda core=core: DynamicTilt(DynamicTiltSettings(core=core), info()), repeats)
-            out[name][str(b)] = (_best(run, repeats) - empty) / n * 1e6
+            return loop
 
-        def kernel(batches=batches) -> None:
-            # dynamic_core.run_batch alone (its 15 output arrays included), no TiltBatch, no checks
+        def kernel(batches=batches):
+            # dynamic_core.run_batch alone (its 4 output arrays included), no TiltBatch, no checks
             f = DynamicTilt(DynamicTiltSettings(core="compiled"), info())
             st, p = f._core_state, f._params
-            for sb in batches:
-                dynamic_core.run_batch(sb.t, sb.accel_g, sb.gyro_dps, False, 0, st, p)
 
-        empty = _best(lambda: DynamicTilt(DynamicTiltSettings(core="compiled"), info()), repeats)
-        out["compiled_kernel"][str(b)] = (_best(kernel, repeats) - empty) / n * 1e6
+            def loop() -> None:
+                for sb in batches:
+                    dynamic_core.run_batch(sb.t, sb.accel_g, sb.gyro_dps, False, 0, st, p)
+            return loop
 
-        def vqf_update() -> None:
+        def vqf_update():
             v = VQF(1.0 / ODR)
-            for i in range(n):
-                v.update(gyr_rad[i], acc_ms2[i])
 
-        def vqf_batch(b: int = b) -> None:
+            def loop() -> None:
+                for i in range(n):
+                    v.update(gyr_rad[i], acc_ms2[i])
+            return loop
+
+        def vqf_batch(b: int = b):
             v = VQF(1.0 / ODR)
-            for i in range(0, n, b):
-                v.updateBatch(gyr_rad[i:i + b], acc_ms2[i:i + b])
 
-        out["vqf_update"][str(b)] = _best(vqf_update, repeats) / n * 1e6
-        out["vqf_updateBatch"][str(b)] = _best(vqf_batch, repeats) / n * 1e6
+            def loop() -> None:
+                for i in range(0, n, b):
+                    v.updateBatch(gyr_rad[i:i + b], acc_ms2[i:i + b])
+            return loop
+
+        makers = {"reference": lambda: tilt("python"), "compiled": lambda: tilt("compiled"),
+                  "compiled_kernel": kernel, "vqf_update": vqf_update, "vqf_updateBatch": vqf_batch}
+        best = dict.fromkeys(names, float("inf"))
+        for _ in range(repeats):  # interleaved: a burst of load on the machine hits every filter alike
+            for name in names:
+                timed = makers[name]()
+                c0 = time.thread_time()
+                timed()
+                best[name] = min(best[name], time.thread_time() - c0)
+        for name in names:
+            out[name][str(b)] = best[name] / n * 1e6
     return out
 
 
@@ -161,7 +168,7 @@ def startup() -> dict[str, dict[str, float]]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=8192, help="samples per run (default 8192)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-startup", action="store_true", help="skip the cold/warm start-up measurement")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ekf_core.json")
     a = ap.parse_args(argv)

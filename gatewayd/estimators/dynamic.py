@@ -108,6 +108,7 @@ class DynamicTilt:
                          if info.accel_full_scale_g > 0 else math.inf)
         self._core: ModuleType | None = None
         self._core_state: np.ndarray | None = None
+        self._core_count = 0  # the state's sample count as a Python int (cheaper to read per batch)
         self._core = _load_core(s.core)
         if self._core is not None:
             self._params = self._core.layout.params_from(s, self._ts, self._k, self._lp, self._lpf,
@@ -159,6 +160,7 @@ class DynamicTilt:
         self._pending_sat_rad = 0.0  # worst-case angle missed while the gyro saturated (adds coherently)
         if self._core is not None:
             self._core_state = self._pack()
+            self._core_count = self._count
 
     def _reset_block(self) -> None:
         # sums over the current Kalman block: dt, gyro (rad/s), |g|^2, acc, (|a|-1)^2, |w|^2 dt,
@@ -199,6 +201,7 @@ class DynamicTilt:
             self._P[i][i] = (sigma_dps * D2R) ** 2
         if self._core is not None:
             self._core_state = self._pack()
+            self._core_count = self._count
 
     def diagnostics(self) -> DynamicDiagnostics:
         self._sync_from_core()
@@ -423,22 +426,31 @@ class DynamicTilt:
     # ------------------------------------------------------------------ compiled core
     def _update_compiled(self, batch: SampleBatch) -> TiltBatch:
         """The same filter in one numba call (dynamic_core.run_batch); state in `_core_state`."""
-        core, st = self._core, self._core_state
-        assert core is not None and st is not None and batch.gyro_dps is not None
-        first = int(st[core.layout.COUNT])
-        if len(batch) == 0:
+        # every line here costs at small batches (a 16-sample batch takes ~7 us in the kernel): no IntFlag
+        # arithmetic (~1 us an operation), the sample count kept as a Python int beside the state's
+        assert self._core is not None
+        first = self._core_count
+        t = np.ascontiguousarray(batch.t, dtype=np.float64)
+        n = t.shape[0]
+        if n == 0:
             return _empty_batch(first, batch.temperature_c)
-        t = np.array(batch.t, dtype=np.float64)  # a copy: the result owns its timestamps
+        self._core_count = first + n
         acc = np.ascontiguousarray(batch.accel_g, dtype=np.float64)
         gyr = np.ascontiguousarray(batch.gyro_dps, dtype=np.float64)
-        bf = int(batch.flags)  # IntFlag arithmetic costs ~1 us an operation; ints do not
-        sat_all = bool(bf & _GYRO_SATURATED) and not math.isfinite(self._gyro_sat)
-        first_flags = _FIFO_OVERRUN if (bf & _BATCH_FIFO_OVERRUN or batch.dropped) else 0
-        q, up, lin, bias, err, flags, a0, a1, a2, a3, a4, a5, a6, a7, a8 = core.run_batch(
-            t, acc, gyr, sat_all, first_flags, st, self._params)
-        # field order of TiltBatch (see _new_tilt_batch)
-        return _new_tilt_batch((t, up, a0, a1, a2, a3, a4, a5, a6, a7, a8, err, flags, batch.temperature_c,
-                                first, "dynamic", q, bias, None, None, up, lin, None))
+        sat_all = False
+        first_flags = 0
+        if batch.flags:
+            bf = int(batch.flags)
+            sat_all = bool(bf & _GYRO_SATURATED) and not math.isfinite(self._gyro_sat)
+            first_flags = _FIFO_OVERRUN if bf & _BATCH_FIFO_OVERRUN else 0
+        if batch.dropped:
+            first_flags = _FIFO_OVERRUN
+        q, vec, blk, flags = self._core.run_batch(t, acc, gyr, sat_all, first_flags, self._core_state,
+                                                  self._params)
+        up, lin, bias = vec  # contiguous (n, 3) views
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, err, t_out = blk  # contiguous (n,) views; t_out: a copy of t
+        return _new_tilt_batch(t_out, up, a0, a1, a2, a3, a4, a5, a6, a7, a8, err, flags, batch.temperature_c,
+                               first, q, bias, lin)
 
     def _pack(self) -> np.ndarray:
         """The Python attributes as the compiled core's state vector (layout in dynamic_core)."""
@@ -764,17 +776,48 @@ _GYRO_SATURATED = int(BatchFlag.GYRO_SATURATED)
 _BATCH_FIFO_OVERRUN = int(BatchFlag.FIFO_OVERRUN)
 # TiltBatch is a frozen slots dataclass of 23 fields: its __init__ costs 7-12 us, most of the compiled
 # core's per-batch cost at small batches. It has no __post_init__, so setting the slots directly builds
-# the same object (tests/estimators/test_dynamic_core.py compares every field with the reference's TiltBatch).
-_TILT_BATCH_SLOTS = tuple(getattr(TiltBatch, f) for f in TiltBatch.__dataclass_fields__)
+# the same object (tests/estimators/test_dynamic_core.py compares every field with the reference's).
+_TILT_BATCH_FIELDS = (
+    "t", "up", "pitch_deg", "roll_deg", "inclination_deg", "theta_deg", "psi_deg", "phi_deg", "tilt_asin_deg",
+    "tilt_acos_deg", "tilt_atan_deg", "error_deg", "flags", "temperature_c", "first_count", "mode",
+    "quaternion", "gyro_bias_dps", "slope_long_deg", "slope_lat_deg", "gravity_g", "linear_accel_g",
+    "profile")
+assert tuple(TiltBatch.__dataclass_fields__) == _TILT_BATCH_FIELDS, "TiltBatch changed: see _new_tilt_batch"
 assert not hasattr(TiltBatch, "__post_init__"), "TiltBatch grew a __post_init__: _new_tilt_batch skips it"
+_SET = tuple(getattr(TiltBatch, f).__set__ for f in _TILT_BATCH_FIELDS)  # the slots' setters
 
 
-def _new_tilt_batch(values: tuple) -> TiltBatch:
-    """TiltBatch(*values) without the frozen dataclass __init__ (values in field order)."""
-    obj = object.__new__(TiltBatch)
-    for slot, v in zip(_TILT_BATCH_SLOTS, values):  # noqa: B905 (lengths fixed: 23 fields, 23 values)
-        slot.__set__(obj, v)
-    return obj
+def _new_tilt_batch(t: np.ndarray, up: np.ndarray, pitch: np.ndarray, roll: np.ndarray, incl: np.ndarray,
+                    theta: np.ndarray, psi: np.ndarray, phi: np.ndarray, tasin: np.ndarray, tacos: np.ndarray,
+                    tatan: np.ndarray, err: np.ndarray, flags: np.ndarray, temperature_c: float, first: int,
+                    q: np.ndarray, bias: np.ndarray, lin: np.ndarray) -> TiltBatch:
+    """A dynamic-mode TiltBatch without the frozen dataclass __init__ (unrolled: ~3 us, not 7-12)."""
+    o = object.__new__(TiltBatch)
+    s = _SET
+    s[0](o, t)
+    s[1](o, up)
+    s[2](o, pitch)
+    s[3](o, roll)
+    s[4](o, incl)
+    s[5](o, theta)
+    s[6](o, psi)
+    s[7](o, phi)
+    s[8](o, tasin)
+    s[9](o, tacos)
+    s[10](o, tatan)
+    s[11](o, err)
+    s[12](o, flags)
+    s[13](o, temperature_c)
+    s[14](o, first)
+    s[15](o, "dynamic")
+    s[16](o, q)
+    s[17](o, bias)
+    s[18](o, None)
+    s[19](o, None)
+    s[20](o, up)  # gravity_g is the up vector, as in the reference
+    s[21](o, lin)
+    s[22](o, None)
+    return o
 
 
 def _load_core(choice: str) -> ModuleType | None:

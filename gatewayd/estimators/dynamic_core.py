@@ -76,13 +76,16 @@ def _clip1(v: float, lo: float) -> float:
 @jit
 def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, first_flags: int,
               st: np.ndarray, p: np.ndarray):
-    """One FIFO batch through the filter; returns (quaternion, up, linear_accel_g, gyro_bias_dps,
-    error_deg, flags, pitch, roll, inclination, theta, psi, phi, tilt_asin, tilt_acos, tilt_atan), the
-    angles in degrees. `st` is updated in place."""
+    """One FIFO batch through the filter; returns (quaternion (n, 4), vec (3, n, 3): up, linear_accel_g,
+    gyro_bias_dps, blk (10, n): pitch, roll, inclination, theta, psi, phi, tilt_asin, tilt_acos,
+    tilt_atan in degrees, error_deg and a copy of t, flags (n,)). `st` is updated in place."""
     n = t.shape[0]
+    # outputs in 4 arrays (each array handed to Python costs ~0.5 us; views of rows are cheaper):
+    # rows of blk: nine angles, error_deg, a copy of t; vec[0], vec[1], vec[2]: up, linear_accel_g, bias
     qo = np.empty((n, 4))
-    bo = np.empty((n, 3))
-    err_o = np.empty(n)
+    vec = np.empty((3, n, 3))
+    blk = np.empty((11, n))
+    blk[10] = t
     fl_o = np.empty(n, dtype=np.int64)
     ts = p[P_TS]
     k = p[P_K]
@@ -258,8 +261,8 @@ def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, fi
             fl = int(st[FLAGS_NOW])
             err = st[ERR_DEG]
         qo[i, 0], qo[i, 1], qo[i, 2], qo[i, 3] = qw, qx, qy, qz
-        bo[i, 0], bo[i, 1], bo[i, 2] = bx * R2D, by * R2D, bz * R2D
-        err_o[i] = err
+        vec[2, i, 0], vec[2, i, 1], vec[2, i, 2] = bx * R2D, by * R2D, bz * R2D
+        blk[9, i] = err
         fl_o[i] = fl | extra
 
     st[Q], st[Q + 1], st[Q + 2], st[Q + 3] = qw, qx, qy, qz
@@ -278,12 +281,7 @@ def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, fi
     st[T_PREV] = t[n - 1]
     st[COUNT] += n
 
-    # outputs: normalised quaternion, up vector, angles (the reference's _make_batch / _angles); nine
-    # separate angle arrays, as the result holds them (slicing rows of one array in Python costs more)
-    up = np.empty((n, 3))
-    lin = np.empty((n, 3))
-    pitch, roll, incl, psi, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    acos_y, atan_xy = np.empty(n), np.empty(n)
+    # outputs: normalised quaternion, up vector, angles (the reference's _make_batch / _angles)
     for i in range(n):
         w, x, y, z = qo[i, 0], qo[i, 1], qo[i, 2], qo[i, 3]
         nq = math.sqrt(w * w + x * x + y * y + z * z)
@@ -292,16 +290,16 @@ def run_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, sat_all: bool, fi
         ux = 2 * (x * z - w * y)
         uy = 2 * (y * z + w * x)
         uz = 1 - 2 * (x * x + y * y)
-        up[i, 0], up[i, 1], up[i, 2] = ux, uy, uz
-        lin[i, 0], lin[i, 1], lin[i, 2] = acc[i, 0] - ux, acc[i, 1] - uy, acc[i, 2] - uz
-        pitch[i] = math.asin(_clip1(ux, -1.0)) * R2D
-        roll[i] = math.atan2(uy, uz) * R2D
-        incl[i] = math.acos(_clip1(uz, -1.0)) * R2D
-        psi[i] = math.asin(_clip1(uy, -1.0)) * R2D
-        phi[i] = math.asin(_clip1(math.sqrt(ux * ux + uy * uy), 0.0)) * R2D
-        acos_y[i] = math.acos(_clip1(uy, -1.0)) * R2D
-        atan_xy[i] = math.atan2(ux, uy) * R2D
-    # theta_deg and tilt_asin_deg equal pitch_deg (the reference computes the same arcsin three times):
-    # copies, so that no consumer sees one array under three names
-    return (qo, up, lin, bo, err_o, fl_o, pitch, roll, incl, pitch.copy(), psi, phi, pitch.copy(), acos_y,
-            atan_xy)
+        vec[0, i, 0], vec[0, i, 1], vec[0, i, 2] = ux, uy, uz
+        vec[1, i, 0], vec[1, i, 1], vec[1, i, 2] = acc[i, 0] - ux, acc[i, 1] - uy, acc[i, 2] - uz
+        asx = math.asin(_clip1(ux, -1.0)) * R2D
+        blk[0, i] = asx  # pitch
+        blk[1, i] = math.atan2(uy, uz) * R2D  # roll
+        blk[2, i] = math.acos(_clip1(uz, -1.0)) * R2D  # inclination
+        blk[3, i] = asx  # theta
+        blk[4, i] = math.asin(_clip1(uy, -1.0)) * R2D  # psi
+        blk[5, i] = math.asin(_clip1(math.sqrt(ux * ux + uy * uy), 0.0)) * R2D  # phi
+        blk[6, i] = asx  # tilt_asin
+        blk[7, i] = math.acos(_clip1(uy, -1.0)) * R2D  # tilt_acos
+        blk[8, i] = math.atan2(ux, uy) * R2D  # tilt_atan
+    return qo, vec, blk, fl_o

@@ -2,7 +2,7 @@
 
 Both run the same batches; every output (angles, quaternion, bias, error_deg, flags) and the final
 diagnostics must agree within 1e-9 (the port keeps the reference's operation order, so the only
-differences are libm-level rounding, ~1e-13 measured), on a BROAD trial, the four emulator scenarios
+differences are libm-level rounding, <= 2.6e-10 measured), on a BROAD trial, the four emulator scenarios
 as the real driver read them, and a stream edited to walk every special path: bridged gaps, restarts
 after long and backward gaps, gyro saturation (known and unknown full scale), shocks, NaN samples,
 FIFO overrun and batch sizes from 1 to 64. Skipped with the reason when numba is not installed.
@@ -27,9 +27,12 @@ if importlib.util.find_spec("numba") is None:
     pytest.skip("numba is not installed: the compiled core is unavailable (core = \"auto\" uses the "
                 "reference)", allow_module_level=True)
 
-TOL = 1e-9  # the brief's agreement bound; measured differences are ~1e-13 (rounding in libm calls)
-FIELDS = ("quaternion", "up", "gyro_bias_dps", "error_deg", "linear_accel_g", "pitch_deg", "roll_deg",
-          "inclination_deg", "theta_deg", "psi_deg", "phi_deg", "tilt_asin_deg", "tilt_acos_deg",
+# the agreement bound: rounding only (libm calls, summation order in numpy); measured 3e-14 .. 6e-12 on
+# the emulator scenarios and 2.6e-10 on BROAD 24 (degrees, where a rounding difference in a near-vertical
+# up vector is amplified by acos/atan2); a porting error shows as 1e-3 or more
+TOL = 1e-9
+FIELDS = ("quaternion", "up", "gravity_g", "gyro_bias_dps", "error_deg", "linear_accel_g", "pitch_deg",
+          "roll_deg", "inclination_deg", "theta_deg", "psi_deg", "phi_deg", "tilt_asin_deg", "tilt_acos_deg",
           "tilt_atan_deg")
 
 
@@ -63,6 +66,9 @@ def compare(ref: DynamicTilt, fast: DynamicTilt, batches: list[SampleBatch]) -> 
     for k, b in enumerate(batches):
         a, c = ref.update(b), fast.update(b)
         assert c.first_count == a.first_count and c.mode == a.mode
+        assert (c.slope_long_deg, c.slope_lat_deg, c.profile) == (None, None, None)
+        assert (a.slope_long_deg, a.slope_lat_deg, a.profile) == (None, None, None)
+        np.testing.assert_array_equal(c.temperature_c, a.temperature_c)
         np.testing.assert_array_equal(c.flags, a.flags, err_msg=f"flags, batch {k}")
         np.testing.assert_array_equal(c.t, a.t)
         for name in FIELDS:
