@@ -156,10 +156,14 @@ def startup() -> dict[str, dict[str, float]]:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
         for label in ("cold", "warm", "warm_again"):
             w0 = time.perf_counter()
+            c0 = os.times()
             p = subprocess.run([sys.executable, "-c", _STARTUP], env=env, cwd=ROOT, capture_output=True,
                                text=True, check=True)
             r = json.loads(p.stdout.strip().splitlines()[-1])
             r["process_s"] = time.perf_counter() - w0  # interpreter start included
+            c1 = os.times()  # CPU of the child: steadier than wall time on a loaded machine
+            r["process_cpu_s"] = ((c1.children_user - c0.children_user)
+                                  + (c1.children_system - c0.children_system))
             res[label] = r
         res["cache_bytes"] = {"total": sum(f.stat().st_size for f in Path(cache).rglob("*") if f.is_file())}
     return res
@@ -204,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         for label in ("cold", "warm", "warm_again"):
             s = result["startup"][label]
             print(f"start-up {label:>10}: import {s['import_s']:.2f} s, build {s['construct_s']:.2f} s, "
-                  f"first output {s['first_output_s']:.2f} s (process {s['process_s']:.2f} s)")
+                  f"first output {s['first_output_s']:.2f} s (process {s['process_s']:.2f} s wall, "
+                  f"{s['process_cpu_s']:.2f} s CPU)")
     print(f"written {a.out}")
     return 0
 
