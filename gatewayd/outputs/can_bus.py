@@ -330,21 +330,19 @@ def release(shared: SharedBus, linger_s: float = LINGER_S) -> None:
             shared._close_timer = t
             t.start()
             return
-    _close(shared)
+    _close_if_unused(shared)
 
 
 def _close_if_unused(shared: SharedBus) -> None:
-    with shared._lock:
-        if shared.refs > 0 or shared.closed:
-            return
-    _close(shared)
-
-
-def _close(shared: SharedBus) -> None:
+    """Close the bus unless someone holds it again. "Nobody holds it" and "closed" are decided in one
+    step under the registry lock, the lock `acquire` takes: before, the last release dropped the count
+    and closed the bus afterwards, and an `acquire` in between (a rebuilt output starting as the parked
+    node's time ran out) got a bus that was then shut down under it (every send: "CAN bus closed")."""
     with _REGISTRY_LOCK:
-        if shared.closed:
-            return
-        shared.closed = True
+        with shared._lock:
+            if shared.refs > 0 or shared.closed:
+                return
+            shared.closed = True
         if _BUSES.get(shared.key) is shared:
             del _BUSES[shared.key]
     shared.shutdown()
