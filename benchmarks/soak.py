@@ -8,7 +8,8 @@ fault is injected for 0.1-0.5 s (NACKs, timeouts, cable cut, shock past full sca
 of range, stuck output, brown-out). Every second: RSS, asyncio task count, thread count.
 
 Checks (the same in the test): memory and task counts flat (RSS of the last third within
-``RSS_SLACK_MB`` of the first third's, tasks and threads back to their start values), and no
+``RSS_SLACK_MB`` of the first third's, no kind of task more numerous in the last third than in the
+first at the median sample (`tasks_grown`), the thread floor not higher), and no
 sample lost outside injected faults: in the JSON lines (every sample) the sample counter only
 jumps next to an invalid result, and the chip reports no FIFO loss (dropped_samples == 0).
 Results: benchmarks/results/soak.json and a table.
@@ -21,6 +22,7 @@ import asyncio
 import json
 import random
 import socket
+import statistics
 import sys
 import tempfile
 import threading
@@ -37,6 +39,40 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def task_names(tasks: set[asyncio.Task[Any]]) -> list[str]:
+    """What runs, sorted: each task as its coroutine's qualified name (a leak shows as a name that
+    appears during the run and never goes away; unnamed tasks' "Task-<n>" names would hide that)."""
+    return sorted(getattr(t.get_coro(), "__qualname__", t.get_name()) for t in tasks)
+
+
+def tasks_grown(first: list[dict[str, Any]], last: list[dict[str, Any]]) -> dict[str, list[float]]:
+    """Tasks (by coroutine name) more numerous in the last third than in the first, each third taken
+    at its median sample: {name: [first-third median, last-third median]}; empty when nothing leaked.
+
+    Why per name and medians, not the total floors (minimum per third): two legitimate tasks made the
+    floors differ without a leak (16 vs 15). The Modbus client's connection task starts once the
+    daemon's loop accepts the connection, after the first sample, so the first third's floor lacked
+    it; zenoh's status loop waits in a new `asyncio.wait_for` task each round, so a sample now and
+    then falls between two of them and a third without such a sample has a floor one higher. A leak
+    still shows: a task that stays (a retry never finished) or keeps being added is in more than half
+    of the last third's samples, and more of its kind than in the first third's; a short-lived task (a
+    reload, a recovery in flight) caught in a few samples is not."""
+    def counts(sample: dict[str, Any]) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for name in sample["task_names"]:
+            out[name] = out.get(name, 0) + 1
+        return out
+
+    first_c, last_c = [counts(s) for s in first], [counts(s) for s in last]
+    grown = {}
+    for n in sorted({n for c in first_c + last_c for n in c}):
+        before = statistics.median(c.get(n, 0) for c in first_c)
+        after = statistics.median(c.get(n, 0) for c in last_c)
+        if after > before:
+            grown[n] = [before, after]
+    return grown
 
 
 def rss_mb() -> float:
@@ -204,8 +240,10 @@ async def soak(seconds: float, seed: int = 1, tmp: Path | None = None) -> dict[s
     try:
         while (now := time.monotonic()) - t0 < seconds:
             if now >= next_sample:
-                series.append({"t": now - t0, "rss_mb": rss_mb(), "tasks": len(asyncio.all_tasks()),
-                               "threads": threading.active_count(), "samples": d.stats.samples})
+                tasks = asyncio.all_tasks()
+                series.append({"t": now - t0, "rss_mb": rss_mb(), "tasks": len(tasks),
+                               "threads": threading.active_count(), "samples": d.stats.samples,
+                               "task_names": task_names(tasks)})
                 next_sample += 1.0
             if now >= next_fault and now - t0 < seconds - 2.0:  # the last 2 s stay clean
                 name, inject, clear = rng.choice(FAULTS)
@@ -241,6 +279,7 @@ async def soak(seconds: float, seed: int = 1, tmp: Path | None = None) -> dict[s
         # a leak raises the floor; a short-lived task (a reload, a recovery) caught in one sample does not
         "tasks_floor_first_third": min(s["tasks"] for s in first),
         "tasks_floor_last_third": min(s["tasks"] for s in last),
+        "tasks_grown": tasks_grown(first, last),
         "threads_floor_first_third": min(s["threads"] for s in first),
         "threads_floor_last_third": min(s["threads"] for s in last),
         "clients": {"modbus_ok": clients.modbus_ok, "modbus_err": clients.modbus_err,
@@ -260,7 +299,8 @@ def table(r: dict[str, Any]) -> str:
         ("faults counted", json.dumps(r["faults_by_kind"])),
         ("recoveries", str(r["recoveries"])),
         ("RSS", f"{r['rss_mb_first_third']:.1f} MB (first third) -> {r['rss_mb_last_third']:.1f} MB (last)"),
-        ("asyncio tasks", f"{r['tasks_start']} -> {r['tasks_end']} (max {r['tasks_max']})"),
+        ("asyncio tasks", f"{r['tasks_start']} -> {r['tasks_end']} (max {r['tasks_max']}), "
+                          f"grown: {json.dumps(r['tasks_grown']) if r['tasks_grown'] else 'none'}"),
         ("threads", f"{r['threads_start']} -> {r['threads_end']}"),
         ("loop latency", "last {last:.2f} / mean {mean:.2f} / max {max:.2f} ms".format(
             **r["loop_latency_ms"])),

@@ -27,10 +27,13 @@ async def test_soak_60_s(tmp_path: Path) -> None:
     assert sum(r["faults_injected"].values()) >= 10  # one every 2-5 s (+ up to 0.5 s each) in 58 s
     # every injected fault was seen and recovered from (a brown-out or cut cable shows as more kinds)
     assert r["recoveries"] >= sum(r["faults_injected"].values()) * 0.8
-    # flat: see soak.RSS_SLACK_MB; the task and thread floors (1 s samples) do not rise: a leak raises the
-    # floor, while a short-lived task (a reload, a recovery in flight) caught in one sample does not
+    # flat: see soak.RSS_SLACK_MB; tasks (1 s samples, by coroutine name, see soak.tasks_grown): no kind
+    # more numerous in the last third than in the first at the median sample: a leak (a task that stays,
+    # or more of a kind over time) raises it; a short-lived task caught in a few samples, the Modbus
+    # client's connection task that starts after the first sample, or zenoh's per-round wait_for task
+    # missed by a sample do not; the thread floor does not rise
     assert r["rss_mb_last_third"] - r["rss_mb_first_third"] < soak.RSS_SLACK_MB, r["series"][::10]
-    assert r["tasks_floor_last_third"] <= r["tasks_floor_first_third"], r["series"]
+    assert r["tasks_grown"] == {}, (r["tasks_grown"], r["series"][::5])
     assert r["threads_floor_last_third"] <= r["threads_floor_first_third"], r["series"]
     # no sample lost outside injected faults: no FIFO loss in the chip, counter jumps only next to
     # an invalid result (a re-open restarts the stream)
