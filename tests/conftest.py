@@ -15,6 +15,21 @@ from tests.support.daemon import Collect
 from tests.support.slcan import pty_pair, remote_master
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_filter_warm() -> None:
+    """Compile the dynamic filter's numba core once, before any test times a daemon start: a cold compile
+    takes 10-40 s on a loaded 2-core box (then cached, `cache=True`), a warm load well under 2 s. Without
+    numba the filter falls back to its Python reference and this costs nothing."""
+    from gatewayd.estimators.dynamic import DynamicTilt
+    from gatewayd.estimators.dynamic_settings import DynamicTiltSettings
+    from gatewayd.sensors.base import SensorInfo
+
+    info = SensorInfo(chip="ism330dhcx", bus="warm-up", address=0x6B, accel_axes=3, has_gyro=True,
+                      odr_hz=416.0, accel_full_scale_g=16.0, accel_sensitivity_g_per_lsb=0.488e-3,
+                      gyro_full_scale_dps=2000.0, gyro_sensitivity_dps_per_lsb=0.07)
+    DynamicTilt(DynamicTiltSettings(), info)
+
+
 @pytest.fixture
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 now (tests bind loopback only)."""
