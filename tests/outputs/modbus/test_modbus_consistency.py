@@ -76,13 +76,15 @@ async def test_eight_clients_at_100_hz_never_see_a_mixed_read(tmp_path: Path) ->
         got = {a: regs[a] if a else regs[0] & 1 for a in exp}
         assert got == exp, (count, got, exp)
         counts.add(count)
-    # the reads really saw the pose move: results arrive a FIFO batch at a time (16 samples at 208 Hz,
-    # 13 batches/s), so about 130 distinct samples in 10 s, each with a different pitch; 80 % of that
+    # the reads really saw the pose move: the latency-target watermark hands over one sample per batch
+    # at 208 Hz, and the 8 clients at 100 Hz see most of them; at the least one per former 16-sample
+    # batch (13 batches/s, 130 in 10 s): 80 % of that
     assert len(counts) >= 0.8 * SECONDS * 208 / 16, len(counts)
     # distinct angles, so a mix would show: the 16-bit accelerometer quantisation (61 ug) makes an exact
-    # repeat of both angles possible but rare; 95 % distinct pairs
+    # repeat of both angles possible, and samples 4.8 ms apart on the slow sweep repeat a few % of the
+    # time (94.8 % distinct measured); 90 % distinct pairs
     pairs = {(by_count[c].slope_long_deg, by_count[c].slope_lat_deg) for c in counts}
-    assert len(pairs) >= 0.95 * len(counts)
+    assert len(pairs) >= 0.90 * len(counts), (len(pairs), len(counts))
     # the check catches a mix: the core of one read spliced with the float pairs of a later sample
     a = reads[0]
     b = next(x for x in reads if by_count[x[3] << 16 | x[4]].slope_long_deg != by_count[a[3] << 16 | a[4]]
