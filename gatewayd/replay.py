@@ -53,6 +53,7 @@ import numpy as np
 
 from gatewayd.config.load import apply_overrides
 from gatewayd.config.schema import Config
+from gatewayd.config.statedir import StateDirError, resolve_state_dir
 from gatewayd.estimators.result import TiltBatch
 from gatewayd.pipeline import Pipeline
 from gatewayd.profiles.alarms import AlarmLevel
@@ -194,7 +195,10 @@ def replay(in_path: Path, out_path: Path, config: Config, mode: str | None = Non
         info = sensor_info(config, in_path, first.t, reader.axes, reader.has_gyro, range_g=range_g,
                            range_dps=range_dps)
         try:
-            pipeline = Pipeline(config, info, mode=mode)
+            # the calibration store of the configured part, where this user's daemon would keep it
+            pipeline = Pipeline(resolve_state_dir(config, announce=False), info, mode=mode)
+        except StateDirError as exc:
+            raise ReplayError(f"{in_path}: {exc}") from None
         except ValueError as exc:  # e.g. dynamic without gyro columns: name the file, not only the config
             raise ReplayError(f"{in_path}: {exc}") from None
         summary = ReplaySummary(info.chip, info.accel_axes, info.has_gyro, rate_hz=info.odr_hz,

@@ -77,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from gatewayd.calibration import store
     from gatewayd.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, _load
-    from gatewayd.runtime.storage import StateDirError, resolve_state_dir
+    from gatewayd.config.statedir import StateDirError, resolve_state_dir
 
     cfg, _ = _load(args.config)
     try:

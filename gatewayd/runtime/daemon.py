@@ -38,6 +38,7 @@ from gatewayd.calibration import store
 from gatewayd.calibration.stage import CalibrationStage
 from gatewayd.commands import CommandLayer, DaemonHost, load_saved_parameters
 from gatewayd.config.schema import Config
+from gatewayd.config.statedir import StateDirError, resolve_state_dir
 from gatewayd.estimators.result import ResultFlag, TiltBatch, TiltResult
 from gatewayd.outputs import build_outputs
 from gatewayd.outputs.base import Output, Snapshot
@@ -60,7 +61,7 @@ from gatewayd.runtime.sensor import (
     timing,
 )
 from gatewayd.runtime.status import DaemonStats, StatusReports
-from gatewayd.runtime.storage import StateDirError, StorageFaults, check_state_dir, resolve_state_dir
+from gatewayd.runtime.storage import StorageFaults, check_state_dir
 from gatewayd.runtime.systemd import Notifier
 from gatewayd.runtime.worker import Worker, settle
 from gatewayd.sensors import open as sensor_open

@@ -17,9 +17,10 @@ from typing import TYPE_CHECKING, Any
 
 from gatewayd.config.load import ConfigError, load_config
 from gatewayd.config.schema import Config
+from gatewayd.config.statedir import StateDirError, resolve_state_dir
 from gatewayd.outputs import REGISTRY, build_outputs
 from gatewayd.runtime.logs import LogAggregator, set_log_level
-from gatewayd.runtime.storage import StateDirError, check_state_dir, resolve_state_dir
+from gatewayd.runtime.storage import check_state_dir
 
 if TYPE_CHECKING:
     from gatewayd.commands import CommandLayer

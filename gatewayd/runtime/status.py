@@ -399,7 +399,7 @@ def main(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             print(f"gatewayd status: {exc}", file=sys.stderr)
             return 2
-        from gatewayd.runtime.storage import StateDirError, resolve_state_dir
+        from gatewayd.config.statedir import StateDirError, resolve_state_dir
 
         # the daemon's per-user fallback, if it took one; if it could not start there either, query()
         # names the socket that is not there

@@ -19,13 +19,11 @@ import asyncio
 import contextlib
 import logging
 import os
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from gatewayd.calibration import store
-from gatewayd.config.schema import GatewaySettings
-from gatewayd.persist import remove_orphans, usable_dir, user_state_dir
+from gatewayd.persist import remove_orphans
 
 if TYPE_CHECKING:
     from gatewayd.calibration.stage import CalibrationStage
@@ -37,7 +35,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("gatewayd.daemon")
 
-DEFAULT_STATE_DIR = GatewaySettings().state_dir
 RETRY_FIRST_S = 1.0  # wall s before the first retry of a failed save, doubling
 RETRY_MAX_S = 60.0
 
@@ -56,30 +53,6 @@ def check_state_dir(path: str) -> bool:
         ("is not a directory" if not p.is_dir() else "is not writable")
     log.warning("state directory %s (gateway.state_dir) %s: continuing without saved state", path, why)
     return False
-
-
-class StateDirError(Exception):
-    """A configured state directory that cannot be used (exit 2)."""
-
-
-def resolve_state_dir(cfg: Config, *, announce: bool = True) -> Config:
-    """``cfg`` with the state directory it can use (see the module docstring); StateDirError otherwise."""
-    configured = cfg.gateway.state_dir
-    why = usable_dir(configured)
-    if why is None:
-        return cfg
-    if configured != DEFAULT_STATE_DIR:
-        raise StateDirError(f"gateway.state_dir = {configured!r} {why}: set a directory this user "
-                            "(or the service's StateDirectory=) can write")
-    fallback = user_state_dir()
-    why_user = usable_dir(fallback)
-    if why_user is not None:
-        raise StateDirError(f"state directory {configured} (default) {why}, and the per-user {fallback} "
-                            f"{why_user}: set gateway.state_dir")
-    if announce:
-        log.warning("state directory %s (default) %s: using the per-user %s (set gateway.state_dir to "
-                    "choose)", configured, why, fallback)
-    return replace(cfg, gateway=replace(cfg.gateway, state_dir=str(fallback)))
 
 
 class StorageFaults:

@@ -143,7 +143,7 @@ def test_non_root_user_reads_and_writes_the_per_user_store(request: pytest.Fixtu
     """As the daemon does (runtime.storage.resolve_state_dir): with the default state directory not
     usable by this user (/var/lib/gatewayd root-only, or not creatable under /var/lib), `calibrate`
     uses the per-user store. Old code: a bare ``[Errno 13]``, or a directory the daemon never reads."""
-    from gatewayd.runtime.storage import DEFAULT_STATE_DIR
+    from gatewayd.config.statedir import DEFAULT_STATE_DIR
 
     top = Path(tempfile.mkdtemp(prefix="gatewayd-nobody-cal-", dir="/tmp"))  # nobody can search /tmp
     request.addfinalizer(lambda: shutil.rmtree(top, ignore_errors=True))

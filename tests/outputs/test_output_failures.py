@@ -89,7 +89,7 @@ channel = "{channel}"
         # the sensor loop kept its pace (104 Hz, 20 % slack for a busy machine) and Modbus served the
         # new samples: its counter moved as far as the sensor's, within one FIFO batch and one poll
         assert s1 - s0 > 0.8 * ODR_HZ * elapsed
-        assert abs((c1 - c0) - (s1 - s0)) <= 2 * d.config.sensor.fifo_watermark
+        assert abs((c1 - c0) - (s1 - s0)) <= 2 * d.config.sensor.batch_samples
         # J1939 sends every 10 ms, CANopen heartbeats every 20 ms: all of it failed, counted, not raised
         assert sum(r.output.health().errors for r in can_outputs) > 50
         assert d.fault is None  # the sensor is fine: an output's failure is not a sensor fault
