@@ -81,8 +81,12 @@ def test_calibration_2axis_keeps_nan_z_out() -> None:
     assert math.isnan(out.accel_g[0, 2])
 
 
-def test_calibration_flags_reach_every_row() -> None:
-    p = pl.Pipeline(Config(), info(3))
+def test_calibration_flags_reach_every_row(tmp_path: Path) -> None:
+    # a state directory of its own: the default /var/lib/gatewayd may hold another part's store, or be
+    # unreadable to this user (then the stage rightly flags CALIBRATION_INVALID)
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, gateway=dataclasses.replace(cfg.gateway, state_dir=str(tmp_path)))
+    p = pl.Pipeline(cfg, info(3))
     b = SampleBatch(t=np.arange(4) / 104.0, accel_g=np.tile(up_of(0, 0), (4, 1)))
     assert np.all(p.update(b).flags == 0)
     p.calibration.calibrating = True
