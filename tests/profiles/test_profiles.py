@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,7 +227,7 @@ def test_solar_tracker_modes_and_sign() -> None:
     assert tr.update(0.0, 0.0, 0.0).mode == "night"
 
 
-def test_roll_rate_from_the_gyro_in_dynamic_mode() -> None:
+def test_roll_rate_from_the_gyro_in_dynamic_mode(tmp_path: Path) -> None:
     """ISM330DHCX through the chip emulator, the driver, the EKF and the stage: a 20 deg roll in 2 s."""
     from gatewayd.config.load import apply_overrides
     from gatewayd.config.schema import Config
@@ -243,6 +244,7 @@ def test_roll_rate_from_the_gyro_in_dynamic_mode() -> None:
     cfg = apply_overrides(
         Config(),
         {
+            "gateway.state_dir": str(tmp_path),  # its own store (the default may be unreadable)
             "sensor.chip": "ism330dhcx",
             "sensor.odr_hz": 104.0,
             "estimator.mode": "dynamic",
