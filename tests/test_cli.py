@@ -141,7 +141,7 @@ def test_replay_bad_input_exits_2(tmp_path: Path) -> None:
 
 ENDPOINTS_TOML = """\
 [outputs.modbus.tcp]
-host = "0.0.0.0"
+host = "192.0.2.10"
 port = 502
 [outputs.modbus.rtu]
 enabled = true
@@ -152,7 +152,7 @@ channel = "can0"
 [outputs.j1939]
 interface = "virtual"
 [outputs.zenoh]
-listen = ["tcp/0.0.0.0:7447"]
+listen = ["tcp/192.0.2.10:7447"]
 connect = ["tcp/192.168.1.10:7447"]
 [outputs.web]
 host = "127.0.0.1"
@@ -167,12 +167,12 @@ def test_check_config_lists_every_endpoint_and_warns_for_local_only(tmp_path: Pa
     r = gatewayd("check-config", path, tmp_path=tmp_path)
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
-    first = lines.index("  endpoints: modbus tcp 0.0.0.0:502 unit 1, rtu /dev/ttyUSB0 19200 8E1 unit 1")
+    first = lines.index("  endpoints: modbus tcp 192.0.2.10:502 unit 1, rtu /dev/ttyUSB0 19200 8E1 unit 1")
     assert lines[first + 1:first + 6] == [
         "             canopen socketcan can0 node 10 250 kbit/s",
         "             j1939 virtual gatewayd address 128 (in-process bus)",
         "             web http://127.0.0.1:8080/",
-        "             zenoh peer listen tcp/0.0.0.0:7447, connect tcp/192.168.1.10:7447",
+        "             zenoh peer listen tcp/192.0.2.10:7447, connect tcp/192.168.1.10:7447",
         "             jsonlines stdout",
     ]
     warned = [x.split(": warning: ", 1)[1].split(":")[0] for x in r.stderr.splitlines()]
@@ -181,7 +181,8 @@ def test_check_config_lists_every_endpoint_and_warns_for_local_only(tmp_path: Pa
     # a production example has no warning at all
     r = gatewayd("check-config", EXAMPLE, tmp_path=tmp_path)
     assert r.returncode == 0 and r.stderr == "", r.stderr
-    assert "  endpoints: modbus tcp 0.0.0.0:502 unit 1" in r.stdout.splitlines()
+    host = load_config(EXAMPLE).outputs.modbus.tcp.host  # the example serves the plant network
+    assert f"  endpoints: modbus tcp {host}:502 unit 1" in r.stdout.splitlines()
 
 
 def test_eds_and_dbc_are_package_data_and_current() -> None:

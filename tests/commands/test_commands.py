@@ -139,12 +139,14 @@ async def test_planted_parameters_file_applies_only_protocol_keys(tmp_path: Path
     """A parameters.toml written into the state directory by hand (or an attacker) may only carry
     what a protocol could have saved: the rest is refused with a WARNING naming the key."""
     atomic_write_text(tmp_path / "parameters.toml", "[estimator]\naverage_samples = 4\n"
-                      "[outputs.modbus]\nwrites_enabled = true\n[outputs.modbus.tcp]\nhost = \"0.0.0.0\"\n"
+                      "[outputs.modbus]\nwrites_enabled = true\n[outputs.modbus.tcp]\nhost = \"192.0.2.10\"\n"
                       "[outputs.jsonlines]\npath = \"/tmp/elsewhere.jsonl\"\n")
     with caplog.at_level(logging.WARNING, logger="gatewayd.commands"):
         d, task, _ = await start(tmp_path)
     assert d.config.estimator.average_samples == 4  # a protocol key: applied
-    assert d.config.outputs.modbus.writes_enabled is False and d.config.outputs.modbus.tcp.host != "0.0.0.0"
+    # a documentation address (TEST-NET-1) that nothing binds: the refused key must leave the host alone
+    assert d.config.outputs.modbus.writes_enabled is False
+    assert d.config.outputs.modbus.tcp.host != "192.0.2.10"
     assert d.config.outputs.jsonlines.path != "/tmp/elsewhere.jsonl"
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     for key in ("outputs.modbus.writes_enabled", "outputs.modbus.tcp.host", "outputs.jsonlines.path"):
